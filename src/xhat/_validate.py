@@ -1,0 +1,225 @@
+"""The one place where arguments are checked and normalized.
+
+Every public function passes its arguments through here, so that a wrong shape, a non-finite
+value or an invalid covariance gets the same clear message everywhere: the argument's name, what
+was expected and what was given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .exceptions import DataError, ShapeError
+
+# Relative asymmetry accepted (and symmetrized away) in covariances: round-off from products such
+# as A P A' is of order 1e-15; anything far larger is a user error, not round-off.
+SYMMETRY_RTOL = 1e-8
+# Relative tolerance on eigenvalues when deciding semi-definiteness.
+DEFINITE_RTOL = 1e-10
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} and dtype {value.dtype}"
+    return f"{type(value).__name__} {value!r}"[:120]
+
+
+def as_real_array(value: Any, name: str, *, allow_nan: bool = False) -> np.ndarray:
+    """Convert to a float64 array; reject complex, non-numeric and (optionally) non-finite data."""
+    if value is None:
+        raise ShapeError(f"{name}: expected a real array, got None")
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # ragged lists and the like
+        raise ShapeError(f"{name}: expected a real array, got {_describe(value)} ({exc})") from None
+    if np.iscomplexobj(arr):
+        raise ShapeError(f"{name}: expected real values, got complex {arr.dtype}")
+    if arr.dtype == object or not (
+        np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.bool_)
+    ):
+        raise ShapeError(f"{name}: expected a real array, got {_describe(value)}")
+    arr = np.array(arr, dtype=np.float64)
+    bad = ~np.isfinite(arr) if not allow_nan else np.isinf(arr)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise DataError(f"{name}: expected finite values, got {arr[where]} at index {where}")
+    return arr
+
+
+def as_matrix(
+    value: Any,
+    name: str,
+    shape: tuple[int | None, int | None],
+    *,
+    vector_as: str = "none",
+) -> np.ndarray:
+    """A 2-D float array of the given shape (``None`` matches any size).
+
+    Scalars become ``(1, 1)``. A 1-D array is read as a column (``vector_as="column"``), a row
+    (``"row"``), or accepted only when it has one element (``"none"``).
+    """
+    arr = as_real_array(value, name)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        if vector_as == "column":
+            arr = arr.reshape(-1, 1)
+        elif vector_as == "row":
+            arr = arr.reshape(1, -1)
+        elif arr.size == 1:
+            arr = arr.reshape(1, 1)
+        else:
+            raise ShapeError(
+                f"{name}: expected a 2-D array of shape {_fmt(shape)}, got a 1-D array of "
+                f"length {arr.size}"
+            )
+    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected {_fmt(shape)} but found "
+                         f"{arr.shape}")
+    return arr
+
+
+def _fmt(shape: Sequence[int | None]) -> str:
+    return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+
+
+def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> np.ndarray:
+    """A symmetric positive semi-definite (or definite) ``(n, n)`` matrix.
+
+    Asymmetry up to ``SYMMETRY_RTOL`` relative to the largest entry is round-off and is averaged
+    away; more than that is an error.
+    """
+    arr = as_matrix(value, name, (n, n))
+    scale = float(np.max(np.abs(arr))) if arr.size else 0.0
+    asym = float(np.max(np.abs(arr - arr.T))) if arr.size else 0.0
+    if asym > SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
+        raise ShapeError(
+            f"{name}: expected a symmetric matrix, got one with |{name} - {name}'| = {asym:.3g} "
+            f"(largest entry {scale:.3g})"
+        )
+    arr = 0.5 * (arr + arr.T)
+    if n:
+        eig = np.linalg.eigvalsh(arr)
+        tol = DEFINITE_RTOL * max(scale, np.finfo(float).tiny)
+        if positive and eig[0] <= tol:
+            raise ShapeError(
+                f"{name}: expected a positive definite matrix, got smallest eigenvalue "
+                f"{eig[0]:.3g}"
+            )
+        if eig[0] < -tol:
+            raise ShapeError(
+                f"{name}: expected a positive semi-definite matrix, got smallest eigenvalue "
+                f"{eig[0]:.3g}"
+            )
+    return arr
+
+
+def as_state(value: Any, name: str, n: int) -> np.ndarray:
+    """A state vector ``(n,)``; a scalar is accepted when ``n == 1``."""
+    arr = as_real_array(value, name)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim == 2 and 1 in arr.shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (n,):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) but found "
+                         f"{arr.shape}")
+    return arr
+
+
+def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
+    """Measurements ``(..., N, p)``; NaN marks a missing value, infinity is an error.
+
+    A 1-D array is a single series of a one-output model.
+    """
+    arr = as_real_array(y, name, allow_nan=True)
+    if arr.ndim == 1 and p == 1:
+        arr = arr.reshape(-1, 1)
+    if arr.ndim < 2 or arr.shape[-1] != p:
+        raise ShapeError(
+            f"Incompatible dimensions of {name}: expected (N, {p}) for a model with {p} "
+            f"output(s) but found {arr.shape}"
+        )
+    if arr.shape[-2] == 0:
+        raise ShapeError(f"{name}: expected at least one sample, got {arr.shape}")
+    bad = np.isinf(arr)
+    if bad.any():
+        idx = np.argwhere(bad)[0]
+        raise DataError(f"{name}: infinite value at sample {int(idx[-2])} (component "
+                        f"{int(idx[-1])}); use NaN for a missing measurement")
+    return arr
+
+
+def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.ndarray:
+    """Inputs ``(..., N, m)``. ``None`` means zero input, allowed only when not ``required``."""
+    if u is None:
+        if required:
+            raise ShapeError(f"{name}: expected inputs of shape ({N}, {m}) since the model's B "
+                             "or D is nonzero, got None")
+        return np.zeros((N, m))
+    arr = as_real_array(u, name, allow_nan=True)
+    if arr.ndim == 1 and m == 1:
+        arr = arr.reshape(-1, 1)
+    if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({N}, {m}) but found "
+                         f"{arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        idx = np.argwhere(bad)[0]
+        raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample {int(idx[-2])} "
+                        f"(component {int(idx[-1])}); inputs cannot be missing")
+    return arr
+
+
+def as_probability(level: Any, name: str = "level") -> float:
+    """A probability strictly between 0 and 1."""
+    try:
+        value = float(level)
+    except (TypeError, ValueError):
+        raise ShapeError(f"{name}: expected a number in (0, 1), got {_describe(level)}") from None
+    if not 0.0 < value < 1.0:
+        raise ShapeError(f"{name}: expected a number in (0, 1), got {value}")
+    return value
+
+
+def as_choice(value: Any, name: str, choices: Sequence[str]) -> str:
+    """One of a fixed set of strings."""
+    if value not in choices:
+        raise ShapeError(f"{name}: expected one of {', '.join(map(repr, choices))}, got "
+                         f"{value!r}")
+    return str(value)
+
+
+def as_positive_int(value: Any, name: str, *, minimum: int = 1) -> int:
+    """An integer no smaller than ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ShapeError(f"{name}: expected an integer >= {minimum}, got {_describe(value)}")
+    if value < minimum:
+        raise ShapeError(f"{name}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def model_and_data(model: Any, y: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Check that ``model`` is a LinearModel and normalize one record ``y`` (N, p), ``u`` (N, m)."""
+    from .model import LinearModel  # the model module itself validates through this one
+
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    return as_record(y, u, model.p, model.m, required=model.inputs_required)
+
+
+def as_record(
+    y: Any, u: Any, p: int, m: int, *, required: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """One record: measurements ``y`` (N, p) and inputs ``u`` (N, m), C-contiguous."""
+    y = as_outputs(y, p)
+    if y.ndim != 2:
+        raise ShapeError(f"Incompatible dimensions of y: expected (N, {p}) but found {y.shape}")
+    u = as_inputs(u, m, y.shape[0], required=required)
+    if u.ndim != 2:
+        raise ShapeError(f"Incompatible dimensions of u: expected ({y.shape[0]}, {m}) but "
+                         f"found {u.shape}")
+    return np.ascontiguousarray(y), np.ascontiguousarray(u)

@@ -1,0 +1,187 @@
+"""The discrete-time linear Gaussian model, its exact discretization, and the lab's tank."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from ._validate import as_covariance, as_matrix, as_real_array
+from .exceptions import ShapeError
+
+__all__ = ["LinearModel", "tank"]
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class LinearModel:
+    """``x[k+1] = A x[k] + B u[k] + w[k]``, ``y[k] = C x[k] + D u[k] + v[k]``.
+
+    ``w ~ N(0, Q)``, ``v ~ N(0, R)`` and ``E[w v'] = S``. The model is immutable and validated
+    when built: shapes must agree, Q must be positive semi-definite, R positive definite and the
+    joint covariance ``[[Q, S], [S', R]]`` positive semi-definite.
+
+    Parameters
+    ----------
+    A : (n, n) array_like
+    B : (n, m) array_like or None
+        ``None`` means a model without inputs (m = 0). A 1-D array is one input column.
+    C : (p, n) array_like
+        A 1-D array is one output row.
+    D : (p, m) array_like, optional
+        Feed-through; zero when omitted.
+    Q, R : (n, n) and (p, p) array_like
+        Process and measurement noise covariances. A scalar system may use plain floats.
+    S : (n, p) array_like, optional
+        Cross-covariance ``E[w v']``; zero when omitted.
+
+    Examples
+    --------
+    >>> import xhat
+    >>> model = xhat.LinearModel(0.9, 1.9, 0.1, Q=0.1, R=0.1)
+    >>> model.n, model.m, model.p
+    (1, 1, 1)
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
+    _inputs_required: bool = field(repr=False)
+
+    def __init__(
+        self,
+        A: Any,
+        B: Any,
+        C: Any,
+        D: Any = None,
+        *,
+        Q: Any,
+        R: Any,
+        S: Any = None,
+    ) -> None:
+        A = as_matrix(A, "A", (None, None))
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
+                             f"{A.shape}")
+        B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
+        m = B.shape[1]
+        C = as_matrix(C, "C", (None, n), vector_as="row")
+        p = C.shape[0]
+        if p == 0:
+            raise ShapeError("C: expected at least one output row, got shape "
+                             f"{C.shape}")
+        D = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
+        Q = as_covariance(Q, "Q", n)
+        R = as_covariance(R, "R", p, positive=True)
+        S = np.zeros((n, p)) if S is None else as_matrix(S, "S", (n, p), vector_as="column")
+        if S.any():
+            joint = np.block([[Q, S], [S.T, R]])
+            as_covariance(joint, "[[Q, S], [S', R]]", n + p)
+        for key, value in dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S).items():
+            object.__setattr__(self, key, _frozen(value))
+        object.__setattr__(self, "_inputs_required", bool(B.any() or D.any()))
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return self.B.shape[1]
+
+    @property
+    def p(self) -> int:
+        """Number of outputs."""
+        return self.C.shape[0]
+
+    @property
+    def inputs_required(self) -> bool:
+        """True when B or D is nonzero, so that ``u`` must be given."""
+        return self._inputs_required
+
+    @classmethod
+    def from_continuous(
+        cls,
+        A: Any,
+        B: Any,
+        C: Any,
+        D: Any = None,
+        *,
+        T: float,
+        Q: Any,
+        R: Any,
+        S: Any = None,
+    ) -> LinearModel:
+        """Discretize ``dx/dt = A x + B u``, ``y = C x + D u`` exactly with a zero-order hold.
+
+        The noise covariances Q, R and S are given in discrete time, as the lab does.
+
+        Parameters
+        ----------
+        A, B, C, D : array_like
+            Continuous-time matrices, shapes as in :class:`LinearModel`.
+        T : float
+            Sample time, positive.
+
+        Examples
+        --------
+        >>> import xhat
+        >>> m = xhat.LinearModel.from_continuous(-0.1, 2.0, 0.1, T=1.0, Q=0.1, R=0.1)
+        >>> round(float(m.A[0, 0]), 12), round(float(m.B[0, 0]), 12)
+        (0.904837418036, 1.903251639281)
+        """
+        Tf = as_real_array(T, "T")
+        if Tf.ndim != 0 or not Tf > 0:
+            raise ShapeError(f"T: expected a positive sample time, got {T!r}")
+        Ac = as_matrix(A, "A", (None, None))
+        n = Ac.shape[0]
+        if Ac.shape != (n, n):
+            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
+                             f"{Ac.shape}")
+        Bc = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
+        m = Bc.shape[1]
+        # exp([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]: the ZOH discretization in one expm.
+        block = np.zeros((n + m, n + m))
+        block[:n, :n] = Ac
+        block[:n, n:] = Bc
+        E = scipy.linalg.expm(block * float(Tf))
+        return cls(E[:n, :n], E[:n, n:], C, D, Q=Q, R=R, S=S)
+
+
+def tank(
+    kv: float = 0.1, kb: float = 2.0, T: float = 1.0, Q: float = 0.1, R: float = 0.1
+) -> LinearModel:
+    """The lab's tank: ``dV/dt = -kv V + kb u``, measured outflow ``q_out = kv V``.
+
+    Parameters
+    ----------
+    kv : float
+        Outflow coefficient (1/s).
+    kb : float
+        Inflow gain.
+    T : float
+        Sample time.
+    Q, R : float
+        Discrete-time process and measurement noise variances.
+
+    Examples
+    --------
+    >>> import xhat
+    >>> m = xhat.tank()
+    >>> round(float(m.A[0, 0]), 6), round(float(m.B[0, 0]), 6), float(m.C[0, 0])
+    (0.904837, 1.903252, 0.1)
+    """
+    return LinearModel.from_continuous(-kv, kb, kv, T=T, Q=Q, R=R)

@@ -1,0 +1,103 @@
+"""Reproducible noisy data from a model (lab section 2)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import _kernels
+from ._validate import as_inputs, as_positive_int, as_state
+from .exceptions import ShapeError
+from .model import LinearModel
+
+__all__ = ["Trajectory", "simulate"]
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A simulated record.
+
+    Attributes
+    ----------
+    x : (N+1, n) array
+        True states ``x[0..N]``.
+    y : (N, p) array
+        Measurements.
+    u : (N, m) array
+        Inputs.
+    w : (N, n) array
+        Process noise drawn.
+    v : (N, p) array
+        Measurement noise drawn.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    v: np.ndarray
+
+
+def simulate(
+    model: LinearModel, u: Any, x0: Any, *, seed: int | np.random.Generator | None = None
+) -> Trajectory:
+    """Simulate ``N`` steps of the model with Gaussian noise.
+
+    ``[w; v]`` is drawn jointly from ``N(0, [[Q, S], [S', R]])`` with numpy's ``Generator``, so
+    the same seed gives the same record on every machine.
+
+    Parameters
+    ----------
+    model : LinearModel
+    u : (N, m) array_like, or int
+        Inputs; for a model without inputs, the number of steps N.
+    x0 : (n,) array_like
+        Initial state ``x[0]`` (deterministic).
+    seed : int or numpy.random.Generator, optional
+
+    Returns
+    -------
+    Trajectory
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> data = xhat.simulate(xhat.tank(), np.ones(100), 10.0, seed=5)
+    >>> data.x.shape, data.y.shape
+    ((101, 1), (100, 1))
+    """
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    n, m, p = model.n, model.m, model.p
+    if isinstance(u, int | np.integer) and not isinstance(u, bool):
+        if m:
+            raise ShapeError(f"u: expected inputs of shape (N, {m}), got the integer {u}")
+        u = np.zeros((as_positive_int(u, "u"), 0))
+    if u is None:
+        raise ShapeError(f"u: expected inputs of shape (N, {m}) (or N for a model without "
+                         "inputs), got None")
+    arr = np.asarray(u) if not isinstance(u, np.ndarray) else u
+    N = arr.shape[0] if arr.ndim >= 1 else 0
+    if N == 0:
+        raise ShapeError(f"u: expected at least one sample of shape (N, {m}), got {arr.shape}")
+    u = np.ascontiguousarray(as_inputs(u, m, N, required=True))
+    if u.ndim != 2:
+        raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) but found {u.shape}")
+    x0 = as_state(x0, "x0", n)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    # eigh rather than Cholesky: Q may be singular (noise-free states).
+    vals, vecs = np.linalg.eigh(joint)
+    factor = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    noise = rng.standard_normal((N, n + p)) @ factor.T
+    w = np.ascontiguousarray(noise[:, :n])
+    v = np.ascontiguousarray(noise[:, n:])
+    # x[k+1] = A x + [B I] [u; w],  y = C x + [D 0 I] [u; w; v]
+    Bw = np.hstack([model.B, np.eye(n), np.zeros((n, p))])
+    Dw = np.hstack([model.D, np.zeros((p, n)), np.eye(p)])
+    x = np.empty((N + 1, n))
+    y = np.empty((N, p))
+    _kernels.lti_simulate(model.A, Bw, model.C, Dw, np.hstack([u, w, v]), x0, x, y)
+    return Trajectory(x, y, u, w, v)

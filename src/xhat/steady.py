@@ -1,0 +1,313 @@
+"""The steady-state Kalman filter (lab section 5) and the estimator as a system (section 6)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from . import _kernels
+from ._validate import as_choice, as_record, as_state, model_and_data
+from .exceptions import DataError, NotDetectableError, NumericalError, ShapeError
+from .kalman import KalmanResult
+from .model import LinearModel
+
+__all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
+
+# A pole this close to the unit circle is treated as on it: a filter that slow is not
+# converging in any useful sense, and the DARE solution is ill-posed there.
+UNIT_CIRCLE_TOL = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class SteadyState:
+    """The stationary Kalman filter of a time-invariant model.
+
+    Attributes
+    ----------
+    P : (n, n) array
+        A priori error covariance, the stabilizing solution of the filter DARE.
+    L : (n, p) array
+        Predictor gain ``(A P C' + S)(C P C' + R)^-1``; the estimator matrix is ``A - L C``.
+    M : (n, p) array
+        Filter (measurement update) gain ``P C' (C P C' + R)^-1``.
+    Z : (n, n) array
+        A posteriori error covariance ``P - M C P``.
+    poles : (n,) complex array
+        Eigenvalues of ``A - L C``, all strictly inside the unit circle.
+    """
+
+    P: np.ndarray
+    L: np.ndarray
+    M: np.ndarray
+    Z: np.ndarray
+    poles: np.ndarray
+
+
+def _pbh_rank_deficient(A: np.ndarray, C: np.ndarray, lam: complex) -> bool:
+    """True when ``[lam I - A; C]`` loses rank (mode ``lam`` invisible through C)."""
+    n = A.shape[0]
+    M = np.vstack([lam * np.eye(n) - A, C.astype(complex)])
+    s = np.linalg.svd(M, compute_uv=False)
+    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(C, 2)))
+    return bool(s[-1] <= 1e-10 * scale)
+
+
+def _check_admissible(model: LinearModel) -> None:
+    """Refuse models that have no stabilizing DARE solution, naming the offending mode."""
+    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
+    # Decorrelate the noises so that the unit-circle test applies to (A_s, Q_s).
+    Rinv_St = np.linalg.solve(R, S.T)
+    A_s = A - S @ np.linalg.solve(R, C)
+    Q_s = Q - S @ Rinv_St
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) >= 1.0 - UNIT_CIRCLE_TOL and _pbh_rank_deficient(A, C, lam):
+            raise NotDetectableError(
+                f"model: (A, C) is not detectable: the mode {lam:.6g} of A (|.| = {abs(lam):.6g}"
+                ") is not seen by C, so no steady-state estimator can track it"
+            )
+    w, V = np.linalg.eigh(Q_s)
+    G = V[:, w > 1e-12 * max(1.0, float(np.max(np.abs(w))))] * np.sqrt(
+        w[w > 1e-12 * max(1.0, float(np.max(np.abs(w))))]
+    )
+    for lam in np.linalg.eigvals(A_s):
+        if abs(abs(lam) - 1.0) <= 1e-8 and _pbh_rank_deficient(A_s.T, G.T, np.conj(lam)):
+            raise NotDetectableError(
+                f"model: the mode {lam:.6g} of A lies on the unit circle and is not driven by "
+                "the process noise Q, so the Riccati equation has no stabilizing solution"
+            )
+
+
+def steady_state(model: LinearModel) -> SteadyState:
+    """Solve the filter's discrete algebraic Riccati equation (lab section 5).
+
+    ``P = A P A' + Q - (A P C' + S)(C P C' + R)^-1 (A P C' + S)'``, by
+    ``scipy.linalg.solve_discrete_are`` on the dual (control) problem. The model is checked
+    first (detectable, no undriven unit-circle mode) and the answer afterwards: scipy can return
+    a non-stabilizing solution without complaint, xhat cannot.
+
+    Parameters
+    ----------
+    model : LinearModel
+
+    Returns
+    -------
+    SteadyState
+
+    Raises
+    ------
+    NotDetectableError
+        When no stabilizing solution exists.
+
+    Examples
+    --------
+    >>> import xhat
+    >>> ss = xhat.steady_state(xhat.tank())
+    >>> round(float(ss.L[0, 0]), 4), round(float(ss.P[0, 0]), 4)
+    (0.3981, 0.4602)
+    """
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    _check_admissible(model)
+    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
+    try:
+        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R, s=S)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise NotDetectableError(f"model: the filter Riccati equation has no stabilizing "
+                                 f"solution ({exc})") from None
+    P = 0.5 * (P + P.T)
+    Re = C @ P @ C.T + R
+    L = np.linalg.solve(Re.T, (A @ P @ C.T + S).T).T
+    M = np.linalg.solve(Re.T, (P @ C.T).T).T
+    Z = P - M @ C @ P
+    Z = 0.5 * (Z + Z.T)
+    poles = np.linalg.eigvals(A - L @ C)
+    if np.any(np.abs(poles) >= 1.0 - UNIT_CIRCLE_TOL):
+        raise NotDetectableError(
+            f"model: the Riccati solution is not stabilizing (|eig(A - L C)| up to "
+            f"{np.max(np.abs(poles)):.6g}); the model has no stationary filter"
+        )
+    residual = A @ P @ A.T + Q - (A @ P @ C.T + S) @ L.T - P
+    if np.linalg.norm(residual) > 1e-6 * max(1.0, float(np.linalg.norm(P))):
+        raise NumericalError(f"model: the Riccati solution is inaccurate (relative residual "
+                             f"{np.linalg.norm(residual) / max(1.0, np.linalg.norm(P)):.3g})")
+    for arr in (P, L, M, Z, poles):
+        arr.setflags(write=False)
+    return SteadyState(P, L, M, Z, poles)
+
+
+@dataclass(frozen=True, eq=False)
+class Estimator:
+    """The steady-state estimator as a state-space system, as MATLAB's ``kalman`` returns it.
+
+    Input ``[u; y]``, state ``xe``; outputs ``[y_est; x_est]`` (p + n rows). For
+    ``form="delayed"`` the state and the state output are ``x(k|k-1)``; for ``"current"`` the
+    outputs are ``y(k|k)`` and ``x(k|k)``.
+
+    Attributes
+    ----------
+    A, B, C, D : arrays
+        ``(n, n)``, ``(n, m + p)``, ``(p + n, n)``, ``(p + n, m + p)``.
+    L, P : arrays
+        Steady-state predictor gain and a priori covariance.
+    M, Z : arrays
+        Filter gain and a posteriori covariance (used by the "current" form).
+    form : str
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    L: np.ndarray
+    P: np.ndarray
+    M: np.ndarray
+    Z: np.ndarray
+    form: str
+    n_inputs: int
+
+    def simulate(self, u: Any, y: Any, x0: Any) -> np.ndarray:
+        """Run the estimator on a record, like MATLAB's ``lsim(KEST, [u y], x1)``.
+
+        Parameters
+        ----------
+        u : (N, m) array_like
+            Inputs (may be an ``(N, 0)`` array or None for a model without inputs).
+        y : (N, p) array_like
+        x0 : (n,) array_like
+            Initial estimator state.
+
+        Returns
+        -------
+        (N, p + n) array
+            The estimator's outputs ``[y_est, x_est]`` per sample.
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> est = xhat.kalman(xhat.tank())
+        >>> est.simulate(np.ones(3), np.full(3, 2.0), 10.0).shape
+        (3, 2)
+        """
+        n = self.A.shape[0]
+        m = self.n_inputs
+        p = self.D.shape[1] - m
+        yv, uv = as_record(y, u, p, m, required=m > 0)
+        _refuse_missing(yv)
+        x0 = as_state(x0, "x0", n)
+        w = np.ascontiguousarray(np.hstack([uv, yv]))
+        states = np.empty((w.shape[0] + 1, n))
+        out = np.empty((w.shape[0], self.C.shape[0]))
+        _kernels.lti_simulate(self.A, self.B, self.C, self.D, w, x0, states, out)
+        return out
+
+
+def _refuse_missing(y: np.ndarray) -> None:
+    if np.isnan(y).any():
+        k = int(np.argwhere(np.isnan(y))[0, 0])
+        raise DataError(f"y: missing measurement (NaN) at sample {k}; the steady-state "
+                        "estimator has a fixed gain, use kalman_filter for records with gaps")
+
+
+def kalman(model: LinearModel, form: str = "delayed") -> Estimator:
+    """The steady-state estimator in MATLAB's ``kalman(sys, Q, R, N, form)`` convention.
+
+    ``xe[k+1] = (A - L C) xe[k] + [B - L D, L] [u; y]``. The "delayed" form outputs
+    ``[C; I] xe + [[D, 0]; [0, 0]] [u; y]``; the "current" form outputs ``y(k|k)`` and ``x(k|k)``
+    with ``x(k|k) = xe + M (y - C xe - D u)``.
+
+    Parameters
+    ----------
+    model : LinearModel
+    form : {"delayed", "current"}
+
+    Returns
+    -------
+    Estimator
+
+    Examples
+    --------
+    >>> import xhat
+    >>> est = xhat.kalman(xhat.tank())
+    >>> round(float(est.A[0, 0]), 3), [round(float(b), 4) for b in est.B[0]]
+    (0.865, [1.9033, 0.3981])
+    """
+    form = as_choice(form, "form", ("delayed", "current"))
+    ss = steady_state(model)
+    A, B, C, D = model.A, model.B, model.C, model.D
+    n, m, p = model.n, model.m, model.p
+    L, M = ss.L, ss.M
+    Ae = A - L @ C
+    Be = np.hstack([B - L @ D, L])
+    if form == "delayed":
+        Ce = np.vstack([C, np.eye(n)])
+        De = np.vstack([np.hstack([D, np.zeros((p, p))]), np.zeros((n, m + p))])
+    else:
+        ImMC = np.eye(n) - M @ C
+        Ce = np.vstack([C @ ImMC, ImMC])
+        De = np.vstack([
+            np.hstack([D - C @ M @ D, C @ M]),
+            np.hstack([-M @ D, M]),
+        ])
+    for arr in (Ae, Be, Ce, De):
+        arr.setflags(write=False)
+    return Estimator(Ae, Be, Ce, De, ss.L, ss.P, ss.M, ss.Z, form, m)
+
+
+def steady_state_filter(
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any
+) -> KalmanResult:
+    """The Kalman filter with the constant steady-state gain (lab section 5).
+
+    Same recursion as :func:`kalman_filter` with ``L[k] = L_ss`` and ``P[k] = P_ss``, so the
+    bounds are constant, ``xhat[k] -+ z sqrt(P_ss)``. The covariance fields of the result are
+    read-only broadcast views of ``P_ss`` and ``Z_ss``, so a long record costs no covariance
+    memory.
+
+    Parameters
+    ----------
+    model : LinearModel
+    y : (N, p) array_like
+    u : (N, m) array_like, optional
+    x0 : (n,) array_like
+        Initial estimate.
+
+    Returns
+    -------
+    KalmanResult
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> r = xhat.steady_state_filter(xhat.tank(), np.full(4, 2.0), np.ones(4), x0=10.0)
+    >>> round(float(r.gains[0, 0, 0]), 4)
+    0.3981
+    """
+    est = kalman(model, "current")
+    y, u = model_and_data(model, y, u)
+    _refuse_missing(y)
+    n, p = model.n, model.p
+    N = y.shape[0]
+    x0 = as_state(x0, "x0", n)
+    # One pass of the estimator system gives x(k|k-1) as its state and x(k|k) as its output.
+    states = np.empty((N + 1, n))
+    out = np.empty((N, p + n))
+    _kernels.lti_simulate(est.A, est.B, est.C, est.D, np.hstack([u, y]), x0, states, out)
+    innov = y - states[:N] @ model.C.T - u @ model.D.T
+    Re = model.C @ est.P @ model.C.T + model.R
+    chol = np.linalg.cholesky(Re)
+    white = scipy.linalg.solve_triangular(chol, innov.T, lower=True)
+    loglik = -0.5 * (N * (p * np.log(2 * np.pi) + 2 * np.sum(np.log(np.diag(chol))))
+                     + float(np.sum(white * white)))
+    return KalmanResult(
+        predicted_means=states,
+        predicted_covariances=np.broadcast_to(est.P, (N + 1, n, n)),
+        filtered_means=out[:, p:],
+        filtered_covariances=np.broadcast_to(est.Z, (N, n, n)),
+        gains=np.broadcast_to(est.L, (N, n, p)),
+        innovations=innov,
+        innovation_covariances=np.broadcast_to(Re, (N, p, p)),
+        log_likelihood=float(loglik),
+    )
