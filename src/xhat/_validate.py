@@ -76,7 +76,9 @@ def as_matrix(
                 f"{name}: expected a 2-D array of shape {_fmt(shape)}, got a 1-D array of "
                 f"length {arr.size}"
             )
-    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+    if arr.ndim != 2 or any(
+        s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)
+    ):
         raise ShapeError(f"Incompatible dimensions of {name}: expected {_fmt(shape)} but found "
                          f"{arr.shape}")
     return arr

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+import scipy.linalg
+
+import xhat
+
+
+def test_tank_matches_the_lab_discretization(lab_reference):
+    m = xhat.tank()
+    kv, kb, T = (lab_reference["model"][k] for k in ("kv", "kb", "T"))
+    assert m.A[0, 0] == pytest.approx(np.exp(-kv * T), rel=1e-14)
+    assert m.B[0, 0] == pytest.approx((1 - np.exp(-kv * T)) * kb / kv, rel=1e-12)
+    assert m.C[0, 0] == kv
+    assert m.D[0, 0] == 0.0
+    assert round(float(m.A[0, 0]), 12) == 0.904837418036
+    assert round(float(m.B[0, 0]), 12) == 1.903251639281
+    assert (m.n, m.m, m.p) == (1, 1, 1)
+
+
+def test_from_continuous_matches_integral_form():
+    rng = np.random.default_rng(0)
+    Ac = rng.standard_normal((3, 3))
+    Bc = rng.standard_normal((3, 2))
+    T = 0.3
+    m = xhat.LinearModel.from_continuous(Ac, Bc, np.eye(3)[:2], T=T, Q=np.eye(3), R=np.eye(2))
+    # Bd = int_0^T exp(A s) ds B, by dense quadrature of the matrix exponential
+    s = np.linspace(0, T, 2001)
+    vals = np.array([scipy.linalg.expm(Ac * si) for si in s])
+    integral = np.trapezoid(vals, s, axis=0)
+    np.testing.assert_allclose(m.A, scipy.linalg.expm(Ac * T), rtol=1e-12)
+    np.testing.assert_allclose(m.B, integral @ Bc, rtol=1e-6, atol=1e-9)
+
+
+def test_model_is_immutable():
+    m = xhat.tank()
+    with pytest.raises(ValueError):
+        m.A[0, 0] = 1.0
+    with pytest.raises(AttributeError):
+        m.A = np.eye(1)
+
+
+def test_vectors_and_scalars_for_a_scalar_system():
+    m = xhat.LinearModel([0.5], [1.0], [2.0], Q=[[0.1]], R=0.2)
+    assert m.A.shape == m.B.shape == m.C.shape == (1, 1)
+    m2 = xhat.LinearModel(np.eye(2), [1.0, 0.0], [1.0, 1.0], Q=np.eye(2), R=1.0)
+    assert m2.B.shape == (2, 1) and m2.C.shape == (1, 2)
+
+
+def test_no_input_model():
+    m = xhat.LinearModel(0.5, None, 1.0, Q=1.0, R=1.0)
+    assert m.m == 0 and not m.inputs_required
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(A=np.ones((2, 3)), B=None, C=np.ones((1, 2)), Q=np.eye(2), R=1.0), "A"),
+        (dict(A=np.eye(2), B=np.ones((3, 1)), C=np.ones((1, 2)), Q=np.eye(2), R=1.0), "B"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 3)), Q=np.eye(2), R=1.0), "C"),
+        (dict(A=np.eye(2), B=np.ones((2, 1)), C=np.ones((1, 2)), D=np.ones((2, 1)),
+              Q=np.eye(2), R=1.0), "D"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=np.eye(3), R=1.0), "Q"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=[[1.0, 0.5], [0.0, 1.0]], R=1.0), "Q"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=-np.eye(2), R=1.0), "Q"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=np.eye(2), R=0.0), "R"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=np.eye(2), R=-1.0), "R"),
+        (dict(A=[[np.nan, 0], [0, 1]], B=None, C=np.ones((1, 2)), Q=np.eye(2), R=1.0), "A"),
+        (dict(A=np.eye(2) * 1j, B=None, C=np.ones((1, 2)), Q=np.eye(2), R=1.0), "A"),
+        (dict(A="abc", B=None, C=np.ones((1, 2)), Q=np.eye(2), R=1.0), "A"),
+        (dict(A=np.eye(2), B=None, C=np.ones((1, 2)), Q=np.eye(2), R=1.0,
+              S=[[5.0], [0.0]]), "S"),
+    ],
+)
+def test_bad_models_are_refused_with_the_argument_named(kwargs, name):
+    with pytest.raises(xhat.XhatError, match=rf"\b{name}\b") as info:
+        xhat.LinearModel(**kwargs)
+    assert isinstance(info.value, ValueError)
+
+
+def test_round_off_asymmetry_is_symmetrized():
+    Q = np.array([[1.0, 0.2], [0.2 + 1e-14, 1.0]])
+    m = xhat.LinearModel(np.eye(2) * 0.5, None, np.ones((1, 2)), Q=Q, R=1.0)
+    np.testing.assert_array_equal(m.Q, m.Q.T)
+
+
+def test_from_continuous_rejects_bad_sample_time():
+    with pytest.raises(xhat.XhatError, match="T"):
+        xhat.LinearModel.from_continuous(-1.0, 1.0, 1.0, T=0.0, Q=1.0, R=1.0)
