@@ -26,7 +26,7 @@ lab: $(VENV)/.installed
 	$(BIN)/xhat lab --out $(OUT)
 
 test: $(VENV)/.installed-test
-	$(BIN)/ruff check src tests benchmarks examples
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed-bench

@@ -108,7 +108,8 @@ def _why_invalid(case: dict[str, Any]) -> set[str]:
         joint = np.block([[Q, S], [S.T, R]])
         if _min_eig(joint) < -DEFINITE_RTOL * np.abs(joint).max():
             names.add("S")
-    if not names and not case["closed_loop_spectral_radius"] < 1.0:
+    rho = case.get("closed_loop_spectral_radius")
+    if not names and (rho is None or rho >= 1.0):
         names.add("model")
     return names
 
@@ -214,18 +215,14 @@ def _check_solved(case: dict[str, Any]) -> None:
         f"{case['id']}: residual {np.abs(residual).max():.3g} > {atol:.3g}"
     )
 
-    # 2. A covariance: symmetric and positive semi-definite.
-    assert np.array_equal(X, X.T)
-    assert _min_eig(X) >= -1e3 * EPS * x_norm
-
-    # 3. Gains: L = K' for the K of this X; M = X B (R + B'XB)^-1 is the filter gain.
+    # 2. Gains: L = K' for the K of this X; M = X B (R + B'XB)^-1 is the filter gain.
     K = _control_gain(A, B, R, S, X)
     k_scale = max(1.0, float(np.abs(K).max()))
     np.testing.assert_allclose(ss.L, K.T, rtol=0, atol=1e-12 * k_scale)
     M = np.linalg.solve(R + B.T @ X @ B, B.T @ X).T
     np.testing.assert_allclose(ss.M, M, rtol=0, atol=1e-12 * max(1.0, float(np.abs(M).max())))
 
-    # 4. Poles: strictly inside the unit circle and equal to eig(A - B K) of the reference.
+    # 3. Poles: strictly inside the unit circle and equal to eig(A - B K) of the reference.
     rho = float(np.max(np.abs(ss.poles)))
     assert rho < 1.0
     rho_ref = float(case["closed_loop_spectral_radius"])
@@ -234,13 +231,18 @@ def _check_solved(case: dict[str, Any]) -> None:
     # rho_ref == 0: the closed loop is nilpotent (a Jordan block), whose computed eigenvalues are
     # perturbed by eps**(1/size) (0.7 for the 100-state shift system), so only |pole| < 1 holds.
 
-    # 5. X against the exact / reference solutions. Forward error <= condition x backward error:
+    # 4. X against the exact / reference solutions. Forward error <= condition x backward error:
     #    the backward error allowed is the residual tolerance relative to ||X|| (at least 64 eps)
     #    and the condition of the DARE grows like 1 / (1 - rho^2), rho the closed-loop spectral
     #    radius (the Stein operator X -> X - Acl' X Acl has inverse norm ~ 1/(1 - rho^2)).
     #    E.g. the paper machine (scipy_dare_17, rho = 1 - 2.2e-8) allows 1e-6 relative, the
     #    well-conditioned cases about 1e-14.
     rtol_x = max(64 * EPS, atol / x_norm) / (1.0 - rho_ref**2)
+
+    # A covariance: symmetric, and positive semi-definite up to that forward error (scipy_dare_11
+    # has a nearly singular X, smallest eigenvalue ~1e-11 against ||X|| ~ 50).
+    assert np.array_equal(X, X.T)
+    assert _min_eig(X) >= -rtol_x * x_norm
     for key, X_ref, slack in refs:
         scale = float(np.abs(X_ref).max())
         err = float(np.abs(X - X_ref).max()) / scale
