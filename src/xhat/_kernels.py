@@ -233,3 +233,251 @@ def lti_simulate(A, B, C, D, w, x0, states, outputs):
             x[i] = xn[i]
     for i in range(n):
         states[N, i] = x[i]
+
+
+@_jit
+def _inverse_in_place(M, work):
+    """Overwrite the SPD matrix M with its inverse (Gauss-Jordan on SPD, no pivoting needed).
+
+    Returns False when a pivot is not positive. ``work`` is an (n,) scratch vector.
+    """
+    n = M.shape[0]
+    for k in range(n):
+        piv = M[k, k]
+        if not piv > 0.0:
+            return False
+        inv = 1.0 / piv
+        for j in range(n):
+            work[j] = M[k, j]
+        for i in range(n):
+            if i == k:
+                continue
+            f = M[i, k] * inv
+            if f != 0.0:
+                for j in range(n):
+                    M[i, j] -= f * work[j]
+            M[i, k] = -f
+        for j in range(n):
+            M[k, j] = work[j] * inv
+        M[k, k] = inv
+    return True
+
+
+@_jit
+def information_solve(Hd, Hs, rhs, x, cov, want_cov):
+    """Solve the SPD block-tridiagonal system ``H x = rhs`` in O(N n^3).
+
+    ``Hd`` (N+1, n, n) are the diagonal blocks, ``Hs`` (N, n, n) the sub-diagonal blocks
+    ``H[k+1, k]``. Block LDL': ``D[k+1] = Hd[k+1] - Hs[k] D[k]^-1 Hs[k]'``. When ``want_cov``,
+    ``cov`` receives the diagonal blocks of ``H^-1`` (the smoothed covariances) by the backward
+    recursion ``Sigma[k] = D[k]^-1 + M[k]' Sigma[k+1] M[k]``. ``Hd`` is overwritten with
+    ``D^-1`` and ``Hs`` with ``M``. Returns the first block index that is not positive
+    definite, or -1.
+    """
+    K = Hd.shape[0]
+    n = Hd.shape[1]
+    work = np.empty(n)
+    tmp = np.empty((n, n))
+    z = np.empty(n)
+    for k in range(K):
+        if k > 0:
+            # D[k] = Hd[k] - Hs[k-1] Dinv[k-1] Hs[k-1]' = Hd[k] - M[k-1] Hs[k-1]'
+            for i in range(n):
+                for j in range(n):
+                    s = 0.0
+                    for a in range(n):
+                        s += Hs[k - 1, i, a] * Hd[k - 1, a, j]
+                    tmp[i, j] = s  # M[k-1] = Hs[k-1] Dinv[k-1]
+            for i in range(n):
+                for j in range(n):
+                    s = Hd[k, i, j]
+                    for a in range(n):
+                        s -= tmp[i, a] * Hs[k - 1, j, a]
+                    Hd[k, i, j] = s
+            for i in range(n):
+                for j in range(n):
+                    Hs[k - 1, i, j] = tmp[i, j]
+            # forward substitution z[k] = rhs[k] - M[k-1] z[k-1]
+            for i in range(n):
+                s = rhs[k, i]
+                for a in range(n):
+                    s -= tmp[i, a] * x[k - 1, a]
+                x[k, i] = s
+        else:
+            for i in range(n):
+                x[0, i] = rhs[0, i]
+        for i in range(n):
+            for j in range(i + 1, n):
+                s = 0.5 * (Hd[k, i, j] + Hd[k, j, i])
+                Hd[k, i, j] = s
+                Hd[k, j, i] = s
+        if not _inverse_in_place(Hd[k], work):
+            return k
+    # backward: x[K-1] = Dinv z; x[k] = Dinv[k] z[k] - M[k]' x[k+1]
+    for k in range(K - 1, -1, -1):
+        for i in range(n):
+            s = 0.0
+            for a in range(n):
+                s += Hd[k, i, a] * x[k, a]
+            z[i] = s
+        if k < K - 1:
+            for i in range(n):
+                for a in range(n):
+                    z[i] -= Hs[k, a, i] * x[k + 1, a]
+        for i in range(n):
+            x[k, i] = z[i]
+    if want_cov:
+        for i in range(n):
+            for j in range(n):
+                cov[K - 1, i, j] = Hd[K - 1, i, j]
+        for k in range(K - 2, -1, -1):
+            # Sigma[k] = Dinv[k] + M[k]' Sigma[k+1] M[k]
+            for i in range(n):
+                for j in range(n):
+                    s = 0.0
+                    for a in range(n):
+                        s += cov[k + 1, i, a] * Hs[k, a, j]
+                    tmp[i, j] = s
+            for i in range(n):
+                for j in range(n):
+                    s = Hd[k, i, j]
+                    for a in range(n):
+                        s += Hs[k, a, i] * tmp[a, j]
+                    cov[k, i, j] = s
+            for i in range(n):
+                for j in range(i + 1, n):
+                    s = 0.5 * (cov[k, i, j] + cov[k, j, i])
+                    cov[k, i, j] = s
+                    cov[k, j, i] = s
+    return -1
+
+
+@_jit
+def information_assemble(pattern, Hkk, Hnn, Hoff, Ju_next, Jy_next, Ju_k, Jy_k,
+                         y, u, prior_info, prior_vec, Hd, Hs, rhs):
+    """Normal equations of the full-information cost, per-step weights chosen by ``pattern``.
+
+    For step k with pattern c: ``Hd[k] += Hkk[c]``, ``Hd[k+1] += Hnn[c]``, ``Hs[k] = Hoff[c]``,
+    ``rhs[k+1] += Ju_next[c] u[k] + Jy_next[c] y[k]``, ``rhs[k] += Ju_k[c] u[k] + Jy_k[c] y[k]``
+    (``y`` with missing entries set to zero; their columns of the J matrices are zero).
+    """
+    N = y.shape[0]
+    n = Hd.shape[1]
+    m = u.shape[1]
+    p = y.shape[1]
+    for i in range(n):
+        rhs[0, i] = prior_vec[i]
+        for j in range(n):
+            Hd[0, i, j] = prior_info[i, j]
+    for k in range(N):
+        c = pattern[k]
+        for i in range(n):
+            s_next = 0.0
+            s_k = 0.0
+            for j in range(m):
+                s_next += Ju_next[c, i, j] * u[k, j]
+                s_k += Ju_k[c, i, j] * u[k, j]
+            for j in range(p):
+                s_next += Jy_next[c, i, j] * y[k, j]
+                s_k += Jy_k[c, i, j] * y[k, j]
+            rhs[k, i] += s_k
+            rhs[k + 1, i] = s_next
+            for j in range(n):
+                Hd[k, i, j] += Hkk[c, i, j]
+                Hd[k + 1, i, j] = Hnn[c, i, j]
+                Hs[k, i, j] = Hoff[c, i, j]
+
+
+@_jit
+def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
+    """Rauch-Tung-Striebel backward pass over a forward filter's output.
+
+    ``x(k|N) = x(k|k) + J[k] (x(k+1|N) - x(k+1|k))`` with
+    ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^-1`` and that covariance
+    ``P(k|k) A' - M[k] S_o'``: the cross term is there because w[k] is correlated with v[k].
+    Returns the first sample whose predicted covariance is singular, or -1.
+    """
+    N = xf.shape[0]
+    n = A.shape[0]
+    p = C.shape[0]
+    has_cross = False
+    for i in range(n):
+        for j in range(p):
+            if S[i, j] != 0.0:
+                has_cross = True
+    for i in range(n):
+        xs[N, i] = xp[N, i]
+        for j in range(n):
+            Ps[N, i, j] = Pp[N, i, j]
+    work = np.empty(n)
+    obs = np.empty(p, np.int64)
+    cross = np.empty((n, n))
+    J = np.empty((n, n))
+    Pinv = np.empty((n, n))
+    dP = np.empty((n, n))
+    for k in range(N - 1, -1, -1):
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for a in range(n):
+                    s += Pf[k, i, a] * A[j, a]
+                cross[i, j] = s
+        if has_cross:
+            no = 0
+            for r in range(p):
+                if not math.isnan(y[k, r]):
+                    obs[no] = r
+                    no += 1
+            if no > 0:
+                Re = np.empty((no, no))
+                for a in range(no):
+                    for b in range(no):
+                        s = R[obs[a], obs[b]]
+                        for i in range(n):
+                            for j in range(n):
+                                s += C[obs[a], i] * Pp[k, i, j] * C[obs[b], j]
+                        Re[a, b] = s
+                Rinv = np.empty((no, no))
+                _cholesky_inverse(Re, Rinv)
+                # cross -= P C_o' Re^-1 S_o'
+                for i in range(n):
+                    for j in range(n):
+                        s = 0.0
+                        for a in range(no):
+                            pc = 0.0
+                            for t in range(n):
+                                pc += Pp[k, i, t] * C[obs[a], t]
+                            for b in range(no):
+                                s += pc * Rinv[a, b] * S[j, obs[b]]
+                        cross[i, j] -= s
+        for i in range(n):
+            for j in range(n):
+                Pinv[i, j] = Pp[k + 1, i, j]
+        if not _inverse_in_place(Pinv, work):
+            return k + 1
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for a in range(n):
+                    s += cross[i, a] * Pinv[a, j]
+                J[i, j] = s
+        for i in range(n):
+            s = xf[k, i]
+            for a in range(n):
+                s += J[i, a] * (xs[k + 1, a] - xp[k + 1, a])
+            work[i] = s
+        for i in range(n):
+            xs[k, i] = work[i]
+            for j in range(n):
+                dP[i, j] = Ps[k + 1, i, j] - Pp[k + 1, i, j]
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for a in range(n):
+                    for b in range(n):
+                        s += J[i, a] * dP[a, b] * J[j, b]
+                cross[i, j] = Pf[k, i, j] + s
+        for i in range(n):
+            for j in range(n):
+                Ps[k, i, j] = 0.5 * (cross[i, j] + cross[j, i])
+    return -1

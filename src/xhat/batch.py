@@ -1,0 +1,322 @@
+"""Full-information estimation (lab section 3): the whole trajectory as one least-squares problem.
+
+Unconstrained, the normal equations are block-tridiagonal and are solved exactly in O(N n^3) by
+a compiled block LDL' recursion, which also yields the smoothed covariances. With constraints
+the same quadratic is handed, as sparse matrices, to the interior-point QP solver Clarabel.
+``batch_problem`` returns the problem as a cvxpy ``Problem`` for users who want to add their own
+convex terms (the YALMIP route of the lab).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import _kernels
+from ._validate import as_covariance, as_state, model_and_data
+from .constraints import Constraints
+from .exceptions import NumericalError, ShapeError, SolverError
+from .model import LinearModel
+
+__all__ = ["BatchResult", "batch_estimate", "batch_problem"]
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """The full-information estimate.
+
+    Attributes
+    ----------
+    means : (N+1, n) array
+        ``xhat[0..N]``; the last is the estimate of the next state.
+    process_noise : (N, n) array
+        ``xhat[k+1] - A xhat[k] - B u[k]``.
+    measurement_noise : (N, p) array
+        ``y[k] - C xhat[k] - D u[k]`` (NaN where y is missing).
+    cost : float
+        The value of the lab's cost J at the estimate.
+    covariances : (N+1, n, n) array or None
+        Posterior covariances (the inverse Hessian's diagonal blocks); unconstrained only.
+    status : str
+        "solved" for the direct solve, else the QP solver's status.
+    """
+
+    means: np.ndarray
+    process_noise: np.ndarray
+    measurement_noise: np.ndarray
+    cost: float
+    covariances: np.ndarray | None
+    status: str
+
+
+@dataclass(frozen=True, eq=False)
+class InformationForm:
+    """The cost ``J(X) = X' H X - 2 rhs' X + const`` in block form, with per-step weights.
+
+    ``weights[c]`` is the inverse joint covariance of ``[w; v_o]`` for the observation pattern
+    ``c``; ``pattern[k]`` says which one step k uses and ``observed[c]`` which outputs it has.
+    """
+
+    Hd: np.ndarray
+    Hs: np.ndarray
+    rhs: np.ndarray
+    pattern: np.ndarray
+    observed: np.ndarray
+    weights: list[np.ndarray]
+
+
+def _weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndarray]:
+    """Normal-equation blocks of one step whose observed outputs are ``observed`` (p,) bool."""
+    n, p = model.n, model.p
+    o = np.flatnonzero(observed)
+    joint = np.block([[model.Q, model.S[:, o]], [model.S[:, o].T, model.R[np.ix_(o, o)]]])
+    try:
+        chol = np.linalg.cholesky(joint)
+    except np.linalg.LinAlgError:
+        raise ShapeError(
+            "Q: full-information estimation weighs the noise by [[Q, S], [S', R]]^-1, so it "
+            "needs Q positive definite; got a singular joint covariance (use rts_smoother, "
+            "which handles singular Q)"
+        ) from None
+    eye = np.eye(n + len(o))
+    W = np.linalg.solve(chol.T, np.linalg.solve(chol, eye))
+    W = 0.5 * (W + W.T)
+    G = np.vstack([model.A, model.C[o]])
+    BD = np.vstack([model.B, model.D[o]])
+    pad_y = np.zeros((n + len(o), p))
+    pad_y[n:, o] = np.eye(len(o))
+    return dict(
+        W=W,
+        Hkk=G.T @ W @ G,
+        Hnn=W[:n, :n],
+        Hoff=-W[:n] @ G,
+        Ju_next=W[:n] @ BD,
+        Jy_next=-W[:n] @ pad_y,
+        Ju_k=-G.T @ W @ BD,
+        Jy_k=G.T @ W @ pad_y,
+    )
+
+
+def observation_patterns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows of the observed-mask (c, p) and each sample's row index (N,)."""
+    if mask.all():
+        return np.ones((1, mask.shape[1]), dtype=bool), np.zeros(mask.shape[0], dtype=np.int64)
+    observed, pattern = np.unique(mask, axis=0, return_inverse=True)
+    return observed, pattern.reshape(-1).astype(np.int64)
+
+
+def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                     P0inv: np.ndarray) -> InformationForm:
+    """Assemble the block normal equations of the full-information cost for one record."""
+    N = y.shape[0]
+    mask = ~np.isnan(y)
+    observed, pattern = observation_patterns(mask)
+    blocks = [_weights(model, obs) for obs in observed]
+    stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks]))
+             for k in blocks[0] if k != "W"}
+    n = model.n
+    Hd = np.empty((N + 1, n, n))
+    Hs = np.empty((N, n, n))
+    rhs = np.empty((N + 1, n))
+    _kernels.information_assemble(
+        pattern, stack["Hkk"], stack["Hnn"], stack["Hoff"], stack["Ju_next"], stack["Jy_next"],
+        stack["Ju_k"], stack["Jy_k"], np.where(mask, y, 0.0), u, P0inv, P0inv @ x0,
+        Hd, Hs, rhs,
+    )
+    return InformationForm(Hd, Hs, rhs, pattern, observed, [b["W"] for b in blocks])
+
+
+def _prior_information(P0: np.ndarray) -> np.ndarray:
+    try:
+        chol = np.linalg.cholesky(P0)
+    except np.linalg.LinAlgError:
+        raise ShapeError("P0: full-information estimation weighs the prior by P0^-1, so it "
+                         "needs P0 positive definite; got a singular P0") from None
+    inv = np.linalg.solve(chol.T, np.linalg.solve(chol, np.eye(len(P0))))
+    return 0.5 * (inv + inv.T)
+
+
+def residuals(model: LinearModel, X: np.ndarray, y: np.ndarray, u: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Process and measurement noise implied by a trajectory ``X`` (N+1, n)."""
+    w = X[1:] - X[:-1] @ model.A.T - u @ model.B.T
+    v = y - X[:-1] @ model.C.T - u @ model.D.T
+    return w, v
+
+
+def full_information_cost(form: InformationForm, model: LinearModel, X: np.ndarray,
+                          y: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                          P0inv: np.ndarray) -> float:
+    """The lab's cost J of the trajectory ``X``."""
+    w, v = residuals(model, X, y, u)
+    d0 = X[0] - x0
+    total = float(d0 @ P0inv @ d0)
+    for c, W in enumerate(form.weights):
+        rows = form.pattern == c
+        z = np.hstack([w[rows], v[rows][:, form.observed[c]]])
+        total += float(np.einsum("ki,ij,kj->", z, W, z))
+    return total
+
+
+def block_tridiagonal_matrix(Hd: np.ndarray, Hs: np.ndarray) -> sp.csc_matrix:
+    """The sparse symmetric matrix with diagonal blocks ``Hd`` and sub-diagonal blocks ``Hs``."""
+    K, n, _ = Hd.shape
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    base = np.arange(K)[:, None, None] * n
+    rows = [(base + i).ravel(), (base[1:] + i).ravel(), (base[:-1] + j).ravel()]
+    cols = [(base + j).ravel(), (base[:-1] + j).ravel(), (base[1:] + i).ravel()]
+    vals = [Hd.ravel(), Hs.ravel(), Hs.ravel()]
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(K * n, K * n))
+
+
+def _solve_qp(H: sp.csc_matrix, rhs: np.ndarray, A: sp.csr_matrix, lower: np.ndarray,
+              upper: np.ndarray) -> tuple[np.ndarray, str]:
+    """min X'HX - 2 rhs'X s.t. lower <= A X <= upper, by Clarabel."""
+    import clarabel
+
+    hi = np.isfinite(upper)
+    lo = np.isfinite(lower)
+    Ac = sp.vstack([A[hi], -A[lo]], format="csc")
+    b = np.concatenate([upper[hi], -lower[lo]])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
+    settings.tol_feas = 1e-10
+    cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
+    solver = clarabel.DefaultSolver(sp.triu(2.0 * H, format="csc"), -2.0 * rhs.ravel(),
+                                    Ac, b, cones, settings)
+    sol = solver.solve()
+    status = str(sol.status)
+    if status not in ("Solved", "AlmostSolved"):
+        raise SolverError(f"constraints: the constrained full-information QP was not solved; "
+                          f"Clarabel reports {status}")
+    return np.asarray(sol.x), status
+
+
+def batch_estimate(
+    model: LinearModel,
+    y: Any,
+    u: Any = None,
+    *,
+    x0: Any,
+    P0: Any,
+    constraints: Constraints | None = None,
+) -> BatchResult:
+    """Estimate the whole state trajectory by minimizing the lab's cost J (section 3).
+
+    ``J = |x0 - xhat[0]|^2_{P0^-1} + sum_k |[w_k; v_k]|^2_{[[Q, S], [S', R]]^-1}`` with
+    ``w_k = xhat[k+1] - A xhat[k] - B u[k]`` and ``v_k = y[k] - C xhat[k] - D u[k]``. Missing
+    measurements (NaN) drop out of the sum. Unconstrained, the estimate equals the RTS smoother
+    and its last state the Kalman prediction.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Q and P0 must be positive definite (the cost weighs their inverses).
+    y : (N, p) array_like
+    u : (N, m) array_like, optional
+    x0 : (n,) array_like
+        Prior mean of ``x[0]`` (the lab's x1).
+    P0 : (n, n) array_like
+        Prior covariance of ``x[0]`` (the lab's P1).
+    constraints : Constraints, optional
+        Bounds on states and noises, ``G x <= h``; solved as a sparse QP by Clarabel.
+
+    Returns
+    -------
+    BatchResult
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> m = xhat.tank()
+    >>> data = xhat.simulate(m, np.ones(100), 10.0, seed=5)
+    >>> b = xhat.batch_estimate(m, data.y, data.u, x0=10.0, P0=0.2)
+    >>> k = xhat.kalman_filter(m, data.y, data.u, x0=10.0, P0=0.2)
+    >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
+    True
+    """
+    y, u = model_and_data(model, y, u)
+    x0 = as_state(x0, "x0", model.n)
+    P0inv = _prior_information(as_covariance(P0, "P0", model.n))
+    if constraints is not None and not isinstance(constraints, Constraints):
+        raise ShapeError(f"constraints: expected xhat.Constraints, got "
+                         f"{type(constraints).__name__}")
+    form = information_form(model, y, u, x0, P0inv)
+    if constraints is None or constraints.is_empty:
+        Hd, Hs = form.Hd.copy(), form.Hs.copy()
+        X = np.empty_like(form.rhs)
+        cov = np.empty_like(Hd)
+        failed = _kernels.information_solve(Hd, Hs, form.rhs, X, cov, True)
+        if failed >= 0:
+            raise NumericalError(f"the full-information Hessian lost definiteness at state "
+                                 f"{failed}; the problem is too ill-conditioned")
+        status = "solved"
+    else:
+        A, lower, upper = constraints.rows(model, y, u)
+        H = block_tridiagonal_matrix(form.Hd, form.Hs)
+        flat, status = _solve_qp(H, form.rhs, A, lower, upper)
+        X = flat.reshape(-1, model.n)
+        cov = None
+    w, v = residuals(model, X, y, u)
+    cost = full_information_cost(form, model, X, y, u, x0, P0inv)
+    return BatchResult(X, w, v, cost, cov, status)
+
+
+def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any):
+    """The full-information problem as a cvxpy ``Problem``, to extend with any convex term.
+
+    The noise weights enter as ``sum_squares(F @ r)`` with ``F' F`` the inverse covariance,
+    which keeps the problem a plain QP for every solver cvxpy knows.
+
+    Parameters
+    ----------
+    model : LinearModel
+    y : (N, p) array_like
+    u : (N, m) array_like, optional
+    x0 : (n,) array_like
+    P0 : (n, n) array_like
+
+    Returns
+    -------
+    problem : cvxpy.Problem
+        Minimizes J; add constraints with ``cvxpy.Problem(problem.objective,
+        problem.constraints + [...])``.
+    X : cvxpy.Variable
+        The states, shape (N+1, n).
+
+    Examples
+    --------
+    >>> import numpy as np, cvxpy as cp, xhat
+    >>> m = xhat.tank()
+    >>> data = xhat.simulate(m, np.ones(20), 10.0, seed=5)
+    >>> prob, X = xhat.batch_problem(m, data.y, data.u, x0=10.0, P0=0.2)
+    >>> _ = cp.Problem(prob.objective, [X >= 0]).solve(solver="CLARABEL")
+    >>> X.shape
+    (21, 1)
+    """
+    import cvxpy as cp
+
+    y, u = model_and_data(model, y, u)
+    x0 = as_state(x0, "x0", model.n)
+    P0inv = _prior_information(as_covariance(P0, "P0", model.n))
+    n = model.n
+    N = y.shape[0]
+    X = cp.Variable((N + 1, n), name="x")
+    w = X[1:] - X[:-1] @ model.A.T - u @ model.B.T
+    mask = ~np.isnan(y)
+    terms = [cp.sum_squares(np.linalg.cholesky(P0inv).T @ (X[0] - x0))]
+    observed, pattern = observation_patterns(mask)
+    for c, obs in enumerate(observed):
+        rows = np.flatnonzero(pattern == c)
+        o = np.flatnonzero(obs)
+        W = _weights(model, obs)["W"]
+        F = np.linalg.cholesky(W).T
+        v = np.where(mask, y, 0.0)[rows][:, o] - X[rows] @ model.C[o].T - u[rows] @ model.D[o].T
+        z = cp.hstack([w[rows], v]) if len(o) else w[rows]
+        terms.append(cp.sum_squares(z @ F.T))
+    return cp.Problem(cp.Minimize(sum(terms))), X

@@ -1,0 +1,155 @@
+"""Constraints on the estimated trajectory: boxes on x, w and v, and ``G x <= h``.
+
+A constraint set is plain data. ``rows`` turns it into the linear inequalities
+``lower <= A_c X <= upper`` over the stacked states ``X = (x[0], ..., x[N])`` of a record, which
+the full-information problem (sparse) and each moving-horizon window (dense) both solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ._validate import as_matrix, as_real_array
+from .exceptions import ShapeError
+
+__all__ = ["Constraints"]
+
+
+def _bound(value: Any, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = as_real_array(value, name, allow_nan=True)
+    if np.isnan(arr).any():
+        raise ShapeError(f"{name}: expected numbers or +-inf, got NaN")
+    if arr.ndim > 1:
+        raise ShapeError(f"{name}: expected a scalar or a vector, got shape {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class Constraints:
+    """Bounds and linear inequalities on the estimates.
+
+    Parameters
+    ----------
+    x_min, x_max : float or (n,) array_like, optional
+        Box on every estimated state ``xhat[k]``; a scalar applies to every component, and
+        ``-inf``/``inf`` leaves a side open.
+    w_min, w_max : float or (n,) array_like, optional
+        Box on the estimated process noise ``xhat[k+1] - A xhat[k] - B u[k]``.
+    v_min, v_max : float or (p,) array_like, optional
+        Box on the estimated measurement noise ``y[k] - C xhat[k] - D u[k]``.
+    G, h : (q, n) and (q,) array_like, optional
+        ``G xhat[k] <= h`` at every time.
+
+    Examples
+    --------
+    >>> import xhat
+    >>> c = xhat.Constraints(x_min=0.0)
+    >>> c.is_empty
+    False
+    """
+
+    x_min: np.ndarray | None
+    x_max: np.ndarray | None
+    w_min: np.ndarray | None
+    w_max: np.ndarray | None
+    v_min: np.ndarray | None
+    v_max: np.ndarray | None
+    G: np.ndarray | None
+    h: np.ndarray | None
+
+    def __init__(self, x_min: Any = None, x_max: Any = None, w_min: Any = None,
+                 w_max: Any = None, v_min: Any = None, v_max: Any = None, G: Any = None,
+                 h: Any = None) -> None:
+        values = dict(x_min=x_min, x_max=x_max, w_min=w_min, w_max=w_max, v_min=v_min,
+                      v_max=v_max)
+        for key, value in values.items():
+            object.__setattr__(self, key, _bound(value, key))
+        if (G is None) != (h is None):
+            raise ShapeError("G, h: expected both or neither of G and h, got only "
+                             f"{'G' if h is None else 'h'}")
+        if G is not None:
+            G = as_matrix(G, "G", (None, None), vector_as="row")
+            h = as_real_array(h, "h").reshape(-1)
+            if h.shape != (G.shape[0],):
+                raise ShapeError(f"Incompatible dimensions of h: expected ({G.shape[0]},) but "
+                                 f"found {h.shape}")
+        object.__setattr__(self, "G", G)
+        object.__setattr__(self, "h", h)
+        for lo, hi in (("x_min", "x_max"), ("w_min", "w_max"), ("v_min", "v_max")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if a is not None and b is not None:
+                try:
+                    bad = np.any(np.asarray(a) > np.asarray(b))
+                except ValueError:
+                    raise ShapeError(f"{lo}, {hi}: incompatible shapes {a.shape} and "
+                                     f"{b.shape}") from None
+                if bad:
+                    raise ShapeError(f"{lo}, {hi}: infeasible bounds, {lo} = {a} exceeds "
+                                     f"{hi} = {b}")
+
+    @property
+    def is_empty(self) -> bool:
+        """True when nothing is constrained."""
+        return all(getattr(self, k) is None for k in
+                   ("x_min", "x_max", "w_min", "w_max", "v_min", "v_max", "G"))
+
+    def rows(self, model: Any, y: np.ndarray, u: np.ndarray
+             ) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+        """The constraints as ``lower <= A_c X <= upper`` over ``X`` of length ``(N+1) n``.
+
+        ``y`` (N, p) may hold NaN: the bounds on v of a missing measurement are dropped.
+        """
+        n, p = model.n, model.p
+        N = y.shape[0]
+        blocks: list[sp.spmatrix] = []
+        lows: list[np.ndarray] = []
+        highs: list[np.ndarray] = []
+        eye_states = sp.identity((N + 1) * n, format="csr")
+        if self.x_min is not None or self.x_max is not None:
+            blocks.append(eye_states)
+            lows.append(self._side(self.x_min, n, N + 1, -np.inf, "x_min"))
+            highs.append(self._side(self.x_max, n, N + 1, np.inf, "x_max"))
+        if self.w_min is not None or self.w_max is not None:
+            # w[k] = x[k+1] - A x[k] - B u[k]
+            shift = sp.hstack([sp.csr_matrix((N * n, n)), sp.identity(N * n)])
+            prop = sp.hstack([sp.kron(sp.identity(N), model.A), sp.csr_matrix((N * n, n))])
+            blocks.append((shift - prop).tocsr())
+            bu = (u @ model.B.T).reshape(-1)
+            lows.append(self._side(self.w_min, n, N, -np.inf, "w_min") + bu)
+            highs.append(self._side(self.w_max, n, N, np.inf, "w_max") + bu)
+        if self.v_min is not None or self.v_max is not None:
+            # v[k] = y[k] - C x[k] - D u[k], so C x[k] in [y - D u - v_max, y - D u - v_min]
+            obs = ~np.isnan(y.reshape(-1))
+            out = sp.hstack([sp.kron(sp.identity(N), model.C), sp.csr_matrix((N * p, n))])
+            base = (y - u @ model.D.T).reshape(-1)
+            lo = base - self._side(self.v_max, p, N, np.inf, "v_max")
+            hi = base - self._side(self.v_min, p, N, -np.inf, "v_min")
+            blocks.append(out.tocsr()[obs])
+            lows.append(lo[obs])
+            highs.append(hi[obs])
+        if self.G is not None:
+            if self.G.shape[1] != n:
+                raise ShapeError(f"Incompatible dimensions of G: expected (q, {n}) but found "
+                                 f"{self.G.shape}")
+            blocks.append(sp.kron(sp.identity(N + 1), self.G, format="csr"))
+            lows.append(np.full((N + 1) * self.G.shape[0], -np.inf))
+            highs.append(np.tile(self.h, N + 1))
+        if not blocks:
+            return sp.csr_matrix((0, (N + 1) * n)), np.empty(0), np.empty(0)
+        return sp.vstack(blocks, format="csr"), np.concatenate(lows), np.concatenate(highs)
+
+    @staticmethod
+    def _side(value: np.ndarray | None, size: int, times: int, default: float,
+              name: str) -> np.ndarray:
+        if value is None:
+            return np.full(size * times, default)
+        if value.ndim == 1 and value.shape != (size,):
+            raise ShapeError(f"Incompatible dimensions of {name}: expected a scalar or "
+                             f"({size},) but found {value.shape}")
+        return np.tile(np.broadcast_to(value, (size,)), times).astype(float)
