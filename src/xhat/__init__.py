@@ -1,5 +1,7 @@
 """xhat: optimal state estimation for discrete-time linear systems."""
 
+from .batch import BatchResult, batch_estimate, batch_problem
+from .constraints import Constraints
 from .exceptions import (
     DataError,
     NotDetectableError,
@@ -9,26 +11,36 @@ from .exceptions import (
     XhatError,
 )
 from .kalman import KalmanResult, kalman_filter
+from .mhe import MHEResult, MovingHorizonEstimator
 from .model import LinearModel, tank
 from .simulate import Trajectory, simulate
+from .smoother import SmootherResult, rts_smoother
 from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BatchResult",
+    "Constraints",
     "DataError",
     "Estimator",
     "KalmanResult",
     "LinearModel",
+    "MHEResult",
+    "MovingHorizonEstimator",
     "NotDetectableError",
     "NumericalError",
     "ShapeError",
+    "SmootherResult",
     "SolverError",
     "SteadyState",
     "Trajectory",
     "XhatError",
+    "batch_estimate",
+    "batch_problem",
     "kalman",
     "kalman_filter",
+    "rts_smoother",
     "simulate",
     "steady_state",
     "steady_state_filter",

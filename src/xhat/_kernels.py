@@ -481,3 +481,64 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
             for j in range(n):
                 Ps[k, i, j] = 0.5 * (cross[i, j] + cross[j, i])
     return -1
+
+
+@_jit
+def riccati_step(A, C, Q, R, S, P, observed, out):
+    """One step of the predictor covariance recursion, ``P(k+1|k)`` from ``P(k|k-1)``.
+
+    Only the outputs with ``observed[r]`` true enter. Joseph form, as in ``kalman_step_loop``.
+    Returns False when the innovation covariance is not positive definite.
+    """
+    n = A.shape[0]
+    p = C.shape[0]
+    no = 0
+    obs = np.empty(p, np.int64)
+    for r in range(p):
+        if observed[r]:
+            obs[no] = r
+            no += 1
+    Re = np.empty((no, no))
+    for a in range(no):
+        for b in range(no):
+            s = R[obs[a], obs[b]]
+            for i in range(n):
+                for j in range(n):
+                    s += C[obs[a], i] * P[i, j] * C[obs[b], j]
+            Re[a, b] = s
+    Rinv = np.empty((no, no))
+    if no > 0 and math.isnan(_cholesky_inverse(Re, Rinv)):
+        return False
+    G = np.zeros((n, no))
+    for i in range(n):
+        for b in range(no):
+            s = 0.0
+            for a in range(no):
+                t = S[i, obs[a]]
+                for j in range(n):
+                    for c in range(n):
+                        t += A[i, j] * P[j, c] * C[obs[a], c]
+                s += t * Rinv[a, b]
+            G[i, b] = s
+    F = A.copy()
+    for i in range(n):
+        for b in range(no):
+            for j in range(n):
+                F[i, j] -= G[i, b] * C[obs[b], j]
+    for i in range(n):
+        for j in range(n):
+            s = Q[i, j]
+            for a in range(n):
+                for b in range(n):
+                    s += F[i, a] * P[a, b] * F[j, b]
+            for a in range(no):
+                s -= S[i, obs[a]] * G[j, a] + G[i, a] * S[j, obs[a]]
+                for b in range(no):
+                    s += G[i, a] * R[obs[a], obs[b]] * G[j, b]
+            out[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = s
+            out[j, i] = s
+    return True

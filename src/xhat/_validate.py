@@ -27,8 +27,11 @@ def _describe(value: Any) -> str:
     return f"{type(value).__name__} {value!r}"[:120]
 
 
-def as_real_array(value: Any, name: str, *, allow_nan: bool = False) -> np.ndarray:
-    """Convert to a float64 array; reject complex, non-numeric and (optionally) non-finite data."""
+def as_real_array(
+    value: Any, name: str, *, allow_nan: bool = False, allow_inf: bool = False
+) -> np.ndarray:
+    """Convert to a float64 array; reject complex and non-numeric data, and NaN and infinity
+    unless allowed."""
     if value is None:
         raise ShapeError(f"{name}: expected a real array, got None")
     try:
@@ -42,7 +45,7 @@ def as_real_array(value: Any, name: str, *, allow_nan: bool = False) -> np.ndarr
     ):
         raise ShapeError(f"{name}: expected a real array, got {_describe(value)}")
     arr = np.array(arr, dtype=np.float64)
-    bad = ~np.isfinite(arr) if not allow_nan else np.isinf(arr)
+    bad = (np.isnan(arr) & (not allow_nan)) | (np.isinf(arr) & (not allow_inf))
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise DataError(f"{name}: expected finite values, got {arr[where]} at index {where}")

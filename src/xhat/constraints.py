@@ -22,9 +22,7 @@ __all__ = ["Constraints"]
 def _bound(value: Any, name: str) -> np.ndarray | None:
     if value is None:
         return None
-    arr = as_real_array(value, name, allow_nan=True)
-    if np.isnan(arr).any():
-        raise ShapeError(f"{name}: expected numbers or +-inf, got NaN")
+    arr = as_real_array(value, name, allow_inf=True)
     if arr.ndim > 1:
         raise ShapeError(f"{name}: expected a scalar or a vector, got shape {arr.shape}")
     return arr

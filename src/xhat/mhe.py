@@ -1,0 +1,401 @@
+"""Moving horizon estimation (lab section 8): a window QP built once and solved at every sample.
+
+At time t the estimator solves the full-information problem over the last ``horizon`` samples,
+with an arrival cost ``|x_w[0] - xbar|^2_{P_arr^-1}`` standing for everything before the window;
+the window's last state is the estimate of ``x[t]``. ``xbar`` is the estimator's own earlier
+prediction of the window's first state. The arrival weight ``P_arr`` is
+
+* ``"kalman"``: the Kalman predictor covariance ``P(s|s-1)`` of the window's first state, run
+  alongside. Unconstrained, the estimator then *is* the Kalman filter (exactly, not in a limit);
+* ``"steady"``: the Riccati solution ``P_ss``, a fixed weight;
+* ``"fixed"``: ``P0`` throughout, as the lab does.
+
+Built once, solved many times: for a window without missing samples the unconstrained estimate is
+a precomputed linear map of ``(xbar, y_w, u_w)`` (two matrix-vector products a step), and with
+constraints the QP's matrices are fixed and only its linear term and bounds change, which the
+dual active-set solver DAQP (made for exactly these small dense MPC problems) handles in
+microseconds. Windows holding a missing measurement are assembled and solved afresh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import _kernels
+from ._validate import as_choice, as_covariance, as_positive_int, as_state, model_and_data
+from .batch import (
+    _prior_information,
+    _weights,
+    block_tridiagonal_matrix,
+    information_form,
+)
+from .constraints import Constraints
+from .exceptions import DataError, NumericalError, ShapeError, SolverError
+from .model import LinearModel
+
+__all__ = ["MHEResult", "MovingHorizonEstimator"]
+
+# Relative change below which the arrival covariance counts as converged: a few ulps.
+_CONVERGED_RTOL = 4 * np.finfo(float).eps
+_BIG = 1e30  # DAQP's stand-in for an absent bound
+
+
+@dataclass(frozen=True, eq=False)
+class MHEResult:
+    """Moving-horizon estimates of a record.
+
+    Attributes
+    ----------
+    means : (N+1, n) array
+        ``means[0]`` is the prior mean, ``means[k+1]`` the estimate of ``x[k+1]`` after
+        sample k (a prediction, like the lab's ``x(k+1|k)``).
+    active : (N,) bool array
+        Whether a constraint was active in the window QP at that step.
+    """
+
+    means: np.ndarray
+    active: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _WindowMap:
+    """Window of ``L`` samples with arrival information ``Pinv``: ``H X = Rx xbar + Rd d``."""
+
+    H: np.ndarray          # (K n, K n), K = L + 1
+    Rx: np.ndarray         # (K n, n)
+    Rd: np.ndarray         # (K n, L (p + m)), data ordered [y_0, u_0, y_1, u_1, ...]
+    Kx: np.ndarray         # last block row of H^-1 Rx
+    Kd: np.ndarray         # last block row of H^-1 Rd
+
+
+class MovingHorizonEstimator:
+    """A streaming moving horizon estimator: feed one sample at a time with :meth:`update`.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Q positive definite (the window cost weighs ``[[Q, S], [S', R]]^-1``).
+    horizon : int
+        Window length ``Nw >= 1``; before ``Nw`` samples have arrived the window grows from
+        the first sample.
+    x0 : (n,) array_like
+        Prior mean of ``x[0]``.
+    P0 : (n, n) array_like
+        Prior covariance of ``x[0]``, positive definite.
+    arrival : {"kalman", "steady", "fixed"}
+        Arrival-cost weight, see the module documentation.
+    constraints : Constraints, optional
+        Bounds on states and noises and ``G x <= h``, enforced in every window.
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> m = xhat.tank()
+    >>> data = xhat.simulate(m, np.ones(30), 10.0, seed=5)
+    >>> mhe = xhat.MovingHorizonEstimator(m, 10, x0=10.0, P0=0.2)
+    >>> est = [mhe.update(y, u) for y, u in zip(data.y, data.u)]
+    >>> kf = xhat.kalman_filter(m, data.y, data.u, x0=10.0, P0=0.2)
+    >>> bool(np.allclose(np.array(est), kf.predicted_means[1:], atol=1e-9))
+    True
+    """
+
+    def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
+                 arrival: str = "kalman", constraints: Constraints | None = None) -> None:
+        if not isinstance(model, LinearModel):
+            raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+        self.model = model
+        self.horizon = as_positive_int(horizon, "horizon")
+        self.arrival = as_choice(arrival, "arrival", ("kalman", "steady", "fixed"))
+        if constraints is not None and not isinstance(constraints, Constraints):
+            raise ShapeError(f"constraints: expected xhat.Constraints, got "
+                             f"{type(constraints).__name__}")
+        self.constraints = None if constraints is None or constraints.is_empty else constraints
+        n, p, m = model.n, model.p, model.m
+        self._x0 = as_state(x0, "x0", n)
+        self._P0 = as_covariance(P0, "P0", n)
+        self._P0inv = _prior_information(self._P0)
+        _weights(model, np.ones(p, bool))  # refuses a singular Q now, not at the first sample
+        if self.arrival == "steady":
+            from .steady import steady_state
+
+            self._P_steady_inv = _prior_information(steady_state(model).P)
+        Nw = self.horizon
+        self._data = np.zeros((2 * Nw, p + m))
+        self._count = 0
+        self._last_missing = -(10**18)
+        self._pred = np.empty((Nw + 1, n))
+        self._pred[0] = self._x0
+        # "kalman" arrival: P(t|t-1) for the last Nw + 1 times, each with a version id so that
+        # window maps can be cached and reused once the recursion has converged.
+        self._P = np.empty((Nw + 1, n, n))
+        self._P[0] = self._P0
+        self._P_id = np.zeros(Nw + 1, dtype=np.int64)
+        self._next_id = 1
+        self._P_converged = False
+        self._full = np.ones(p, dtype=bool)
+        self._maps: dict[tuple[int, int], _WindowMap] = {}
+        self._bounds: dict[int, tuple] = {}
+        self.last_active = False
+
+    # ----------------------------------------------------------------- streaming interface
+    def update(self, y_k: Any, u_k: Any = None) -> np.ndarray:
+        """Receive sample k (``y[k]``, ``u[k]``) and return the estimate of ``x[k+1]``.
+
+        Parameters
+        ----------
+        y_k : (p,) array_like
+            The measurement; NaN entries are missing.
+        u_k : (m,) array_like, optional
+            The input; required when the model's B or D is nonzero.
+
+        Returns
+        -------
+        (n,) array
+
+        Examples
+        --------
+        >>> import xhat
+        >>> mhe = xhat.MovingHorizonEstimator(xhat.tank(), 10, x0=10.0, P0=0.2)
+        >>> mhe.update(2.0, 1.0).shape
+        (1,)
+        """
+        model = self.model
+        p, m, Nw = model.p, model.m, self.horizon
+        y = self._sample(y_k, p, "y_k", allow_nan=True)
+        if u_k is None:
+            if model.inputs_required:
+                raise ShapeError(f"u_k: expected an input of shape ({m},) since the model's B "
+                                 "or D is nonzero, got None")
+            u = np.zeros(m)
+        else:
+            u = self._sample(u_k, m, "u_k", allow_nan=False)
+        t = self._count  # index of this sample
+        missing = bool(np.isnan(y).any())
+        if missing:
+            self._last_missing = t
+        h = t % Nw
+        self._data[h, :p] = y
+        self._data[h, p:] = u
+        self._data[h + Nw] = self._data[h]
+        if self.arrival == "kalman":
+            self._advance_covariance(t, ~np.isnan(y) if missing else self._full)
+        self._count = t + 1
+        L = min(t + 1, Nw)
+        s = t + 1 - L  # window's first state
+        xbar = self._pred[s % (Nw + 1)]
+        window = self._data[h + Nw - L + 1:h + Nw + 1]
+        if t - self._last_missing < Nw:
+            est = self._solve_fresh(window, xbar, s)
+        else:
+            est = self._solve_mapped(window, xbar, s, L)
+        self._pred[(t + 1) % (Nw + 1)] = est
+        return est.copy()
+
+    def run(self, y: Any, u: Any = None) -> MHEResult:
+        """Estimate a whole record with a fresh estimator of the same settings.
+
+        The streaming state of this estimator is left untouched.
+
+        Parameters
+        ----------
+        y : (N, p) array_like
+        u : (N, m) array_like, optional
+
+        Returns
+        -------
+        MHEResult
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> m = xhat.tank()
+        >>> data = xhat.simulate(m, np.ones(20), 10.0, seed=1)
+        >>> r = xhat.MovingHorizonEstimator(m, 5, x0=10.0, P0=0.2).run(data.y, data.u)
+        >>> r.means.shape
+        (21, 1)
+        """
+        y, u = model_and_data(self.model, y, u)
+        fresh = MovingHorizonEstimator(self.model, self.horizon, x0=self._x0, P0=self._P0,
+                                       arrival=self.arrival, constraints=self.constraints)
+        N = y.shape[0]
+        means = np.empty((N + 1, self.model.n))
+        active = np.zeros(N, dtype=bool)
+        means[0] = self._x0
+        for k in range(N):
+            means[k + 1] = fresh.update(y[k], u[k])
+            active[k] = fresh.last_active
+        return MHEResult(means, active)
+
+    # ------------------------------------------------------------------------ internals
+    @staticmethod
+    def _sample(value: Any, size: int, name: str, *, allow_nan: bool) -> np.ndarray:
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "fiub":
+            raise ShapeError(f"{name}: expected real numbers, got {arr.dtype} {value!r}"[:160])
+        arr = arr.astype(float).reshape(-1)
+        if arr.shape != (size,):
+            raise ShapeError(f"Incompatible dimensions of {name}: expected ({size},) but found "
+                             f"{np.shape(value)}")
+        if not allow_nan and not np.isfinite(arr).all():
+            raise DataError(f"{name}: expected finite values, got {arr}")
+        if allow_nan and np.isinf(arr).any():
+            raise DataError(f"{name}: infinite value {arr}; use NaN for a missing measurement")
+        return arr
+
+    def _advance_covariance(self, t: int, observed: np.ndarray) -> None:
+        """P(t+1|t) from P(t|t-1), unless the recursion has converged and nothing is missing."""
+        Nw = self.horizon
+        i, j = t % (Nw + 1), (t + 1) % (Nw + 1)
+        if self._P_converged and observed is self._full:
+            self._P[j] = self._P[i]
+            self._P_id[j] = self._P_id[i]
+            return
+        model = self.model
+        if not _kernels.riccati_step(model.A, model.C, model.Q, model.R, model.S, self._P[i],
+                                     observed, self._P[j]):
+            raise NumericalError(f"innovation covariance at sample {t} is not positive "
+                                 "definite")
+        change = np.max(np.abs(self._P[j] - self._P[i]))
+        if change <= _CONVERGED_RTOL * max(np.max(np.abs(self._P[i])), 1e-300):
+            self._P[j] = self._P[i]
+            self._P_id[j] = self._P_id[i]
+            self._P_converged = observed is self._full
+        else:
+            self._P_id[j] = self._next_id
+            self._next_id += 1
+            self._P_converged = False
+
+    def _arrival_id(self, s: int) -> int:
+        """Identifies the arrival weight of a window starting at state ``s``."""
+        if s == 0 or self.arrival == "fixed":
+            return 0
+        if self.arrival == "steady":
+            return -1
+        return int(self._P_id[s % (self.horizon + 1)])
+
+    def _arrival(self, s: int) -> np.ndarray:
+        """Arrival information ``P_arr^-1`` for a window starting at state ``s``."""
+        pid = self._arrival_id(s)
+        if pid == 0:
+            return self._P0inv
+        if pid == -1:
+            return self._P_steady_inv
+        return _prior_information(self._P[s % (self.horizon + 1)])
+
+    def _window_map(self, L: int, s: int) -> _WindowMap:
+        key = (L, self._arrival_id(s))
+        cached = self._maps.get(key)
+        if cached is not None:
+            return cached
+        Pinv = self._arrival(s)
+        if len(self._maps) > 4 * self.horizon + 8:
+            self._maps.clear()
+        model = self.model
+        n, p, m = model.n, model.p, model.m
+        blocks = _weights(model, self._full)
+        K = L + 1
+        Hd = np.empty((K, n, n))
+        Hd[:] = blocks["Hkk"] + blocks["Hnn"]
+        Hd[0] = Pinv + blocks["Hkk"]
+        Hd[-1] = blocks["Hnn"]
+        Hs = np.broadcast_to(blocks["Hoff"], (L, n, n))
+        H = block_tridiagonal_matrix(Hd, np.ascontiguousarray(Hs)).toarray()
+        Rx = np.zeros((K * n, n))
+        Rx[:n] = Pinv
+        Rd = np.zeros((K * n, L * (p + m)))
+        for j in range(L):
+            cols = slice(j * (p + m), (j + 1) * (p + m))
+            Rd[j * n:(j + 1) * n, cols] = np.hstack([blocks["Jy_k"], blocks["Ju_k"]])
+            Rd[(j + 1) * n:(j + 2) * n, cols] = np.hstack([blocks["Jy_next"], blocks["Ju_next"]])
+        sol = np.linalg.solve(H, np.hstack([Rx, Rd]))
+        last = sol[-n:]
+        wm = _WindowMap(H, Rx, Rd, np.ascontiguousarray(last[:, :n]),
+                        np.ascontiguousarray(last[:, n:]))
+        self._maps[key] = wm
+        return wm
+
+    def _solve_mapped(self, window: np.ndarray, xbar: np.ndarray, s: int, L: int) -> np.ndarray:
+        wm = self._window_map(L, s)
+        d = window.reshape(-1)
+        est = wm.Kx @ xbar + wm.Kd @ d
+        if self.constraints is None:
+            self.last_active = False
+            return est
+        rhs = wm.Rx @ xbar + wm.Rd @ d
+        A, lo, hi = self._window_bounds(L, d)
+        return self._qp(wm.H, rhs, A, lo, hi, est)
+
+    def _window_bounds(self, L: int, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Constraint rows of a full window, with bounds affine in the window data ``d``."""
+        cached = self._bounds.get(L)
+        if cached is None:
+            model = self.model
+            p, m = model.p, model.m
+            q = L * (p + m)
+
+            def rows_for(vec: np.ndarray):
+                win = vec.reshape(L, p + m)
+                return self.constraints.rows(model, win[:, :p], win[:, p:])
+
+            A, lo0, hi0 = rows_for(np.zeros(q))
+            Lo = np.zeros((len(lo0), q))
+            Hi = np.zeros((len(hi0), q))
+            for c in range(q):
+                e = np.zeros(q)
+                e[c] = 1.0
+                _, lo_c, hi_c = rows_for(e)
+                np.subtract(lo_c, lo0, out=Lo[:, c], where=np.isfinite(lo0))
+                np.subtract(hi_c, hi0, out=Hi[:, c], where=np.isfinite(hi0))
+            lo0 = np.where(np.isfinite(lo0), lo0, -_BIG)
+            hi0 = np.where(np.isfinite(hi0), hi0, _BIG)
+            cached = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
+            self._bounds[L] = cached
+        A, lo0, hi0, Lo, Hi = cached
+        return A, lo0 + Lo @ d, hi0 + Hi @ d
+
+    def _qp(self, H: np.ndarray, rhs: np.ndarray, A: np.ndarray, lo: np.ndarray,
+            hi: np.ndarray, start: np.ndarray | None) -> np.ndarray:
+        """min X'HX - 2 rhs'X s.t. lo <= A X <= hi by DAQP; returns the window's last state."""
+        import daqp
+
+        n = self.model.n
+        if A.shape[0] == 0:
+            self.last_active = False
+            return np.linalg.solve(H, rhs)[-n:]
+        x, _, flag, info = daqp.solve(2.0 * H, -2.0 * rhs, A, hi, lo, np.zeros(len(lo),
+                                      dtype=np.int32))
+        if flag < 1:
+            names = {-1: "primal infeasible", -2: "cycling", -3: "unbounded",
+                     -4: "iteration limit", -5: "nonconvex", -6: "initial working set "
+                     "overdetermined"}
+            raise SolverError(f"constraints: the MHE window QP at sample {self._count - 1} "
+                              f"failed: DAQP reports {names.get(flag, 'exit flag ' + str(flag))}")
+        lam = np.asarray(info["lam"])
+        self.last_active = bool(np.any(np.abs(lam) > 0.0))
+        return np.asarray(x)[-n:]
+
+    def _solve_fresh(self, window: np.ndarray, xbar: np.ndarray, s: int) -> np.ndarray:
+        """A window holding a missing sample: assemble and solve it from scratch."""
+        model = self.model
+        p = model.p
+        y_w = np.ascontiguousarray(window[:, :p])
+        u_w = np.ascontiguousarray(window[:, p:])
+        Pinv = self._arrival(s)
+        form = information_form(model, y_w, u_w, xbar, Pinv)
+        if self.constraints is None:
+            Hd, Hs = form.Hd.copy(), form.Hs.copy()
+            X = np.empty_like(form.rhs)
+            failed = _kernels.information_solve(Hd, Hs, form.rhs, X, np.empty((0, 0, 0)), False)
+            if failed >= 0:
+                raise NumericalError(f"the MHE window Hessian at sample {self._count - 1} is "
+                                     "not positive definite")
+            self.last_active = False
+            return X[-1].copy()
+        A, lo, hi = self.constraints.rows(model, y_w, u_w)
+        H = block_tridiagonal_matrix(form.Hd, form.Hs).toarray()
+        return self._qp(H, form.rhs.reshape(-1), A.toarray(),
+                        np.where(np.isfinite(lo), lo, -_BIG), np.where(np.isfinite(hi), hi, _BIG),
+                        None)
