@@ -56,7 +56,7 @@ def _window_by_cvxpy(model, y_w, u_w, xbar, P_arr, constraints=None):
 @pytest.mark.parametrize("constrained", [False, True])
 def test_each_window_is_the_lab_problem(arrival, constrained):
     """Every estimate is the window problem (arrival = own earlier prediction) solved by cvxpy."""
-    model, x, y, u = drain()
+    model, _, y, u = drain()
     Nw = 10
     c = xhat.Constraints(x_min=0.0) if constrained else None
     r = xhat.MovingHorizonEstimator(model, Nw, x0=2.0, P0=1.0, arrival=arrival,
@@ -83,7 +83,6 @@ def test_constrained_mhe_respects_x_min_and_differs_only_where_active():
     assert r.means.min() >= -1e-9
     assert r.active.any()
     # where no constraint is active the QP's answer is the unconstrained window solution
-    free = xhat.MovingHorizonEstimator(model, 10, x0=2.0, P0=1.0)
     for t in range(len(y)):
         L = min(t + 1, 10)
         s = t + 1 - L
@@ -93,7 +92,6 @@ def test_constrained_mhe_respects_x_min_and_differs_only_where_active():
             assert b.means[-1, 0] < -1e-9 or np.min(b.means) < -1e-9
         else:
             np.testing.assert_allclose(r.means[t + 1], b.means[-1], atol=1e-9)
-    assert free is not mhe
     # and the constraint helps: closer to the truth than the Kalman filter
     err_mhe = np.sqrt(np.mean((r.means[:, 0] - x) ** 2))
     err_kf = np.sqrt(np.mean((kf.predicted_means[:, 0] - x) ** 2))
