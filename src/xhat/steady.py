@@ -155,6 +155,10 @@ class Estimator:
     M, Z : arrays
         Filter gain and a posteriori covariance (used by the "current" form).
     form : str
+    n_inputs : int
+        m, the number of model inputs at the front of ``[u; y]``.
+    inputs_required : bool
+        Whether ``simulate`` needs ``u`` (the model's B or D is nonzero).
     """
 
     A: np.ndarray
@@ -167,6 +171,7 @@ class Estimator:
     Z: np.ndarray
     form: str
     n_inputs: int
+    inputs_required: bool
 
     def simulate(self, u: Any, y: Any, x0: Any) -> np.ndarray:
         """Run the estimator on a record, like MATLAB's ``lsim(KEST, [u y], x1)``.
@@ -194,7 +199,7 @@ class Estimator:
         n = self.A.shape[0]
         m = self.n_inputs
         p = self.D.shape[1] - m
-        yv, uv = as_record(y, u, p, m, required=m > 0)
+        yv, uv = as_record(y, u, p, m, required=self.inputs_required)
         _refuse_missing(yv)
         x0 = as_state(x0, "x0", n)
         w = np.ascontiguousarray(np.hstack([uv, yv]))
@@ -236,9 +241,22 @@ def kalman(model: LinearModel, form: str = "delayed") -> Estimator:
     """
     form = as_choice(form, "form", ("delayed", "current"))
     ss = steady_state(model)
+    return estimator_from_gain(model, ss.L, ss.P, form)
+
+
+def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
+                        form: str = "delayed") -> Estimator:
+    """The estimator system of a given predictor gain L and its a priori covariance P.
+
+    ``kalman`` calls this with the Riccati solution; a gain designed otherwise (by LMIs, say)
+    gets the same system. M and Z follow from P as for the Kalman filter.
+    """
     A, B, C, D = model.A, model.B, model.C, model.D
     n, m, p = model.n, model.m, model.p
-    L, M = ss.L, ss.M
+    Re = C @ P @ C.T + model.R
+    M = np.linalg.solve(Re.T, (P @ C.T).T).T
+    Z = P - M @ C @ P
+    Z = 0.5 * (Z + Z.T)
     Ae = A - L @ C
     Be = np.hstack([B - L @ D, L])
     if form == "delayed":
@@ -251,9 +269,9 @@ def kalman(model: LinearModel, form: str = "delayed") -> Estimator:
             np.hstack([D - C @ M @ D, C @ M]),
             np.hstack([-M @ D, M]),
         ])
-    for arr in (Ae, Be, Ce, De):
+    for arr in (Ae, Be, Ce, De, M, Z):
         arr.setflags(write=False)
-    return Estimator(Ae, Be, Ce, De, ss.L, ss.P, ss.M, ss.Z, form, m)
+    return Estimator(Ae, Be, Ce, De, L, P, M, Z, form, m, model.inputs_required)
 
 
 def steady_state_filter(
