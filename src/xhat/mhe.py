@@ -117,7 +117,7 @@ class MovingHorizonEstimator:
         self._x0 = as_state(x0, "x0", n)
         self._P0 = as_covariance(P0, "P0", n)
         self._P0inv = _prior_information(self._P0)
-        _weights(model, np.ones(p, bool))  # refuses a singular Q now, not at the first sample
+        self._blocks = _weights(model, np.ones(p, bool))  # refuses a singular Q up front
         if self.arrival == "steady":
             from .steady import steady_state
 
@@ -137,6 +137,7 @@ class MovingHorizonEstimator:
         self._P_converged = False
         self._full = np.ones(p, dtype=bool)
         self._maps: dict[tuple[int, int], _WindowMap] = {}
+        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._bounds: dict[int, tuple] = {}
         self.last_active = False
 
@@ -187,10 +188,15 @@ class MovingHorizonEstimator:
         s = t + 1 - L  # window's first state
         xbar = self._pred[s % (Nw + 1)]
         window = self._data[h + Nw - L + 1:h + Nw + 1]
+        key = (L, self._arrival_id(s))
         if t - self._last_missing < Nw:
-            est = self._solve_fresh(window, xbar, s)
-        else:
+            est = self._solve_direct(window, xbar, s, missing=True)
+        elif key in self._maps or key[1] <= 0 or self._P_converged:
+            # a map pays off only when it will be used again: fixed weights, or a converged
+            # Kalman arrival covariance
             est = self._solve_mapped(window, xbar, s, L)
+        else:
+            est = self._solve_direct(window, xbar, s, missing=False)
         self._pred[(t + 1) % (Nw + 1)] = est
         return est.copy()
 
@@ -285,33 +291,52 @@ class MovingHorizonEstimator:
             return self._P_steady_inv
         return _prior_information(self._P[s % (self.horizon + 1)])
 
+    def _window_base(self, L: int) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian of a full L-sample window without its arrival term, and the data map Rd."""
+        cached = self._bases.get(L)
+        if cached is not None:
+            return cached
+        model = self.model
+        n, p, m = model.n, model.p, model.m
+        blocks = self._blocks
+        K = L + 1
+        Hd = np.empty((K, n, n))
+        Hd[:] = blocks["Hkk"] + blocks["Hnn"]
+        Hd[0] = blocks["Hkk"]
+        Hd[-1] = blocks["Hnn"]
+        Hs = np.ascontiguousarray(np.broadcast_to(blocks["Hoff"], (L, n, n)))
+        H = block_tridiagonal_matrix(Hd, Hs).toarray()
+        Rd = np.zeros((K * n, L * (p + m)))
+        step_k = np.hstack([blocks["Jy_k"], blocks["Ju_k"]])
+        step_next = np.hstack([blocks["Jy_next"], blocks["Ju_next"]])
+        for j in range(L):
+            cols = slice(j * (p + m), (j + 1) * (p + m))
+            Rd[j * n:(j + 1) * n, cols] = step_k
+            Rd[(j + 1) * n:(j + 2) * n, cols] = step_next
+        self._bases[L] = (H, Rd)
+        return H, Rd
+
+    def _window_system(self, L: int, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``H X = Rx xbar + Rd d`` for a full L-sample window starting at state s."""
+        H0, Rd = self._window_base(L)
+        Pinv = self._arrival(s)
+        n = self.model.n
+        H = H0.copy()
+        H[:n, :n] += Pinv
+        Rx = np.zeros((H.shape[0], n))
+        Rx[:n] = Pinv
+        return H, Rx, Rd
+
     def _window_map(self, L: int, s: int) -> _WindowMap:
         key = (L, self._arrival_id(s))
         cached = self._maps.get(key)
         if cached is not None:
             return cached
-        Pinv = self._arrival(s)
         if len(self._maps) > 4 * self.horizon + 8:
             self._maps.clear()
-        model = self.model
-        n, p, m = model.n, model.p, model.m
-        blocks = _weights(model, self._full)
-        K = L + 1
-        Hd = np.empty((K, n, n))
-        Hd[:] = blocks["Hkk"] + blocks["Hnn"]
-        Hd[0] = Pinv + blocks["Hkk"]
-        Hd[-1] = blocks["Hnn"]
-        Hs = np.broadcast_to(blocks["Hoff"], (L, n, n))
-        H = block_tridiagonal_matrix(Hd, np.ascontiguousarray(Hs)).toarray()
-        Rx = np.zeros((K * n, n))
-        Rx[:n] = Pinv
-        Rd = np.zeros((K * n, L * (p + m)))
-        for j in range(L):
-            cols = slice(j * (p + m), (j + 1) * (p + m))
-            Rd[j * n:(j + 1) * n, cols] = np.hstack([blocks["Jy_k"], blocks["Ju_k"]])
-            Rd[(j + 1) * n:(j + 2) * n, cols] = np.hstack([blocks["Jy_next"], blocks["Ju_next"]])
-        sol = np.linalg.solve(H, np.hstack([Rx, Rd]))
-        last = sol[-n:]
+        H, Rx, Rd = self._window_system(L, s)
+        n = self.model.n
+        last = np.linalg.solve(H, np.hstack([Rx, Rd]))[-n:]
         wm = _WindowMap(H, Rx, Rd, np.ascontiguousarray(last[:, :n]),
                         np.ascontiguousarray(last[:, n:]))
         self._maps[key] = wm
@@ -377,14 +402,23 @@ class MovingHorizonEstimator:
         self.last_active = bool(np.any(np.abs(lam) > 0.0))
         return np.asarray(x)[-n:]
 
-    def _solve_fresh(self, window: np.ndarray, xbar: np.ndarray, s: int) -> np.ndarray:
-        """A window holding a missing sample: assemble and solve it from scratch."""
+    def _solve_direct(self, window: np.ndarray, xbar: np.ndarray, s: int, *,
+                      missing: bool) -> np.ndarray:
+        """Assemble and solve one window from scratch (missing samples, or a one-off weight)."""
         model = self.model
+        if not missing:
+            L = len(window)
+            d = window.reshape(-1)
+            H, Rx, Rd = self._window_system(L, s)
+            rhs = Rx @ xbar + Rd @ d
+            if self.constraints is None:
+                self.last_active = False
+                return np.linalg.solve(H, rhs)[-model.n:]
+            return self._qp(H, rhs, *self._window_bounds(L, d), None)
         p = model.p
         y_w = np.ascontiguousarray(window[:, :p])
         u_w = np.ascontiguousarray(window[:, p:])
-        Pinv = self._arrival(s)
-        form = information_form(model, y_w, u_w, xbar, Pinv)
+        form = information_form(model, y_w, u_w, xbar, self._arrival(s))
         if self.constraints is None:
             Hd, Hs = form.Hd.copy(), form.Hs.copy()
             X = np.empty_like(form.rhs)
@@ -395,7 +429,8 @@ class MovingHorizonEstimator:
             self.last_active = False
             return X[-1].copy()
         A, lo, hi = self.constraints.rows(model, y_w, u_w)
+        A = A.toarray()
+        lo = np.where(np.isfinite(lo), lo, -_BIG)
+        hi = np.where(np.isfinite(hi), hi, _BIG)
         H = block_tridiagonal_matrix(form.Hd, form.Hs).toarray()
-        return self._qp(H, form.rhs.reshape(-1), A.toarray(),
-                        np.where(np.isfinite(lo), lo, -_BIG), np.where(np.isfinite(hi), hi, _BIG),
-                        None)
+        return self._qp(H, form.rhs.reshape(-1), A, lo, hi, None)
