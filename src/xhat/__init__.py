@@ -11,6 +11,7 @@ from .exceptions import (
     XhatError,
 )
 from .kalman import KalmanResult, kalman_filter
+from .lmi import LMIDesign, lmi_gain, robust_gain
 from .mhe import MHEResult, MovingHorizonEstimator
 from .model import LinearModel, tank
 from .simulate import Trajectory, simulate
@@ -25,6 +26,7 @@ __all__ = [
     "DataError",
     "Estimator",
     "KalmanResult",
+    "LMIDesign",
     "LinearModel",
     "MHEResult",
     "MovingHorizonEstimator",
@@ -40,6 +42,8 @@ __all__ = [
     "batch_problem",
     "kalman",
     "kalman_filter",
+    "lmi_gain",
+    "robust_gain",
     "rts_smoother",
     "simulate",
     "steady_state",

@@ -9,16 +9,19 @@ import numpy as np
 import scipy.linalg
 
 from . import _kernels
-from ._validate import as_choice, as_record, as_state, model_and_data
+from ._validate import (
+    UNIT_CIRCLE_TOL,
+    as_choice,
+    as_record,
+    as_state,
+    check_detectable,
+    model_and_data,
+)
 from .exceptions import DataError, NotDetectableError, NumericalError, ShapeError
 from .kalman import KalmanResult
 from .model import LinearModel
 
 __all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
-
-# A pole this close to the unit circle is treated as on it: a filter that slow is not
-# converging in any useful sense, and the DARE solution is ill-posed there.
-UNIT_CIRCLE_TOL = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,40 +47,6 @@ class SteadyState:
     M: np.ndarray
     Z: np.ndarray
     poles: np.ndarray
-
-
-def _pbh_rank_deficient(A: np.ndarray, C: np.ndarray, lam: complex) -> bool:
-    """True when ``[lam I - A; C]`` loses rank (mode ``lam`` invisible through C)."""
-    n = A.shape[0]
-    M = np.vstack([lam * np.eye(n) - A, C.astype(complex)])
-    s = np.linalg.svd(M, compute_uv=False)
-    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(C, 2)))
-    return bool(s[-1] <= 1e-10 * scale)
-
-
-def _check_admissible(model: LinearModel) -> None:
-    """Refuse models that have no stabilizing DARE solution, naming the offending mode."""
-    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
-    # Decorrelate the noises so that the unit-circle test applies to (A_s, Q_s).
-    Rinv_St = np.linalg.solve(R, S.T)
-    A_s = A - S @ np.linalg.solve(R, C)
-    Q_s = Q - S @ Rinv_St
-    for lam in np.linalg.eigvals(A):
-        if abs(lam) >= 1.0 - UNIT_CIRCLE_TOL and _pbh_rank_deficient(A, C, lam):
-            raise NotDetectableError(
-                f"model: (A, C) is not detectable: the mode {lam:.6g} of A (|.| = {abs(lam):.6g}"
-                ") is not seen by C, so no steady-state estimator can track it"
-            )
-    w, V = np.linalg.eigh(Q_s)
-    G = V[:, w > 1e-12 * max(1.0, float(np.max(np.abs(w))))] * np.sqrt(
-        w[w > 1e-12 * max(1.0, float(np.max(np.abs(w))))]
-    )
-    for lam in np.linalg.eigvals(A_s):
-        if abs(abs(lam) - 1.0) <= 1e-8 and _pbh_rank_deficient(A_s.T, G.T, np.conj(lam)):
-            raise NotDetectableError(
-                f"model: the mode {lam:.6g} of A lies on the unit circle and is not driven by "
-                "the process noise Q, so the Riccati equation has no stabilizing solution"
-            )
 
 
 def steady_state(model: LinearModel) -> SteadyState:
@@ -110,7 +79,7 @@ def steady_state(model: LinearModel) -> SteadyState:
     """
     if not isinstance(model, LinearModel):
         raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
-    _check_admissible(model)
+    check_detectable(model)
     A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
     try:
         P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R, s=S)
