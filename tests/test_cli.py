@@ -15,11 +15,16 @@ def test_lab_writes_summary_data_and_pictures(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert round(summary["steady_state"]["L"][0][0], 4) == 0.3981
     assert round(summary["steady_state"]["P"][0][0], 4) == 0.4602
-    for name in ("kalman", "steady", "estimator"):
+    for name in ("kalman", "steady", "estimator", "batch", "lmi", "mhe"):
         entry = summary["methods"][name]
         assert set(entry) >= {"rmse", "coverage", "seconds"}
         assert 0 < entry["rmse"] < 2 and 0 <= entry["coverage"] <= 1
-    for name in ("data.csv", "data.mat", "data.png", "estimates.png", "bounds.png"):
+    # the draining tank: the Kalman estimate goes negative, the constrained ones do not
+    drain = summary["drain"]
+    assert drain["kalman"]["min_estimate"] < 0
+    assert drain["mhe"]["min_estimate"] > -1e-9 and drain["batch"]["min_estimate"] > -1e-9
+    assert drain["mhe"]["rmse"] < drain["kalman"]["rmse"]
+    for name in ("data.csv", "data.mat", "data.png", "estimates.png", "bounds.png", "drain.png"):
         assert (out / name).stat().st_size > 0
     assert (out / "data.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

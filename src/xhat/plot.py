@@ -45,8 +45,8 @@ class Panel:
 
 
 def save_figure(path: str | os.PathLike[str], panels: list[Panel], *,
-                xlabel: str = "time") -> Path:
-    """Draw panels side by side and write a PNG atomically.
+                xlabel: str = "time", columns: int = 3) -> Path:
+    """Draw panels in a grid, ``columns`` to a row, and write a PNG atomically.
 
     Examples
     --------
@@ -57,9 +57,13 @@ def save_figure(path: str | os.PathLike[str], panels: list[Panel], *,
     >>> p.suffix
     '.png'
     """
-    fig = Figure(figsize=(6.0 * len(panels), 4.0), layout="constrained")
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    for ax, panel in zip(axes, panels, strict=True):
+    cols = min(columns, len(panels))
+    rows = -(-len(panels) // cols)
+    fig = Figure(figsize=(6.0 * cols, 4.0 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    for ax, panel in zip(axes, panels, strict=False):
         for band in panel.bands:
             t = np.arange(len(band.lower))
             ax.fill_between(t, band.lower, band.upper, color=band.color, alpha=0.25,
