@@ -542,3 +542,134 @@ def riccati_step(A, C, Q, R, S, P, observed, out):
             out[i, j] = s
             out[j, i] = s
     return True
+
+
+@_jit
+def _lower_factor(M):
+    """A lower-triangular ``L`` with ``L L' = M M'``, by QR of ``M'`` (the array algorithm)."""
+    _, r = np.linalg.qr(np.ascontiguousarray(M.T))
+    return np.ascontiguousarray(r.T)
+
+
+@_jit
+def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
+                     xp, Pp, xf, Pf, gains, innov, innov_cov):
+    """The Kalman filter propagating Cholesky-like factors of the covariances (array form).
+
+    ``F`` (p+n, p+n) satisfies ``F F' = [[R, S'], [S, Q]]``. Per step the pre-array
+    ``[[C_o P^1/2, F_v,o], [A P^1/2, F_w]]`` is triangularized by QR into
+    ``[[Re^1/2, 0], [Kbar, P+^1/2]]``: the covariance is never formed by subtraction, so it stays
+    positive semi-definite whatever the conditioning. Same outputs and return convention as
+    ``kalman_step_loop``.
+    """
+    N, p = y.shape
+    n = A.shape[0]
+    m = B.shape[1]
+    x = x0.copy()
+    Ps = P0_factor.copy()
+    loglik = 0.0
+    obs = np.empty(p, np.int64)
+    e = np.empty(p)
+    for k in range(N):
+        P = Ps @ Ps.T
+        for i in range(n):
+            xp[k, i] = x[i]
+            for j in range(n):
+                Pp[k, i, j] = 0.5 * (P[i, j] + P[j, i])
+        no = 0
+        for r in range(p):
+            yhat = 0.0
+            for j in range(m):
+                yhat += D[r, j] * u[k, j]
+            for j in range(n):
+                yhat += C[r, j] * x[j]
+            e[r] = y[k, r] - yhat
+            innov[k, r] = e[r]
+            if not math.isnan(y[k, r]):
+                obs[no] = r
+                no += 1
+        CP = C @ Ps
+        Re_full = CP @ CP.T
+        for r in range(p):
+            for c in range(p):
+                s = Re_full[r, c]
+                for j in range(p + n):
+                    s += F[r, j] * F[c, j]
+                innov_cov[k, r, c] = s
+        width = n + p + n
+        pre = np.zeros((no + n, width))
+        post = np.zeros((no + n, width))
+        for a in range(no):
+            for j in range(n):
+                pre[a, j] = CP[obs[a], j]
+                post[a, j] = CP[obs[a], j]
+            for j in range(p + n):
+                pre[a, n + j] = F[obs[a], j]
+                post[a, n + j] = F[obs[a], j]
+        APs = A @ Ps
+        for i in range(n):
+            for j in range(n):
+                pre[no + i, j] = APs[i, j]
+                post[no + i, j] = Ps[i, j]
+            for j in range(p + n):
+                pre[no + i, n + j] = F[p + i, j]
+        Lp = _lower_factor(pre)
+        Lf = _lower_factor(post)
+        # normalized innovation z = Re^-1/2 e_o by forward substitution
+        z = np.empty(no)
+        logdet = 0.0
+        for a in range(no):
+            d = Lp[a, a]
+            if not abs(d) > 0.0:
+                return math.nan, k
+            s = e[obs[a]]
+            for b in range(a):
+                s -= Lp[a, b] * z[b]
+            z[a] = s / d
+            logdet += 2.0 * math.log(abs(d))
+        if no > 0:
+            quad = 0.0
+            for a in range(no):
+                quad += z[a] * z[a]
+            loglik -= 0.5 * (no * LOG_2PI + logdet + quad)
+        # gains: G = Kbar Re^-1/2, M = Mbar Re^-1/2 (Re^1/2 lower triangular, from either array)
+        for i in range(n):
+            for r in range(p):
+                gains[k, i, r] = 0.0
+        for i in range(n):
+            for b in range(no - 1, -1, -1):
+                s = Lp[no + i, b]
+                for c in range(b + 1, no):
+                    s -= gains[k, i, obs[c]] * Lp[c, b]
+                gains[k, i, obs[b]] = s / Lp[b, b]
+        Mz = np.zeros(n)
+        for i in range(n):
+            s = 0.0
+            for a in range(no):
+                s += Lf[no + i, a] * (z[a] * Lp[a, a] / Lf[a, a])
+            Mz[i] = s
+        for i in range(n):
+            xf[k, i] = x[i] + Mz[i]
+        Pfs = np.ascontiguousarray(Lf[no:, no:no + n])
+        Pfm = Pfs @ Pfs.T
+        for i in range(n):
+            for j in range(n):
+                Pf[k, i, j] = 0.5 * (Pfm[i, j] + Pfm[j, i])
+        xn = np.empty(n)
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += A[i, j] * x[j]
+            for j in range(m):
+                s += B[i, j] * u[k, j]
+            for a in range(no):
+                s += Lp[no + i, a] * z[a]
+            xn[i] = s
+        x = xn
+        Ps = np.ascontiguousarray(Lp[no:, no:no + n])
+    P = Ps @ Ps.T
+    for i in range(n):
+        xp[N, i] = x[i]
+        for j in range(n):
+            Pp[N, i, j] = 0.5 * (P[i, j] + P[j, i])
+    return loglik, -1

@@ -144,7 +144,7 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
 
     A 1-D array is a single series of a one-output model.
     """
-    arr = as_real_array(y, name, allow_nan=True)
+    arr = as_real_array(y, name, allow_nan=True, allow_inf=True)
     if arr.ndim == 1 and p == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != p:
@@ -169,7 +169,7 @@ def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.
             raise ShapeError(f"{name}: expected inputs of shape ({N}, {m}) since the model's B "
                              "or D is nonzero, got None")
         return np.zeros((N, m))
-    arr = as_real_array(u, name, allow_nan=True)
+    arr = as_real_array(u, name, allow_nan=True, allow_inf=True)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:

@@ -89,8 +89,15 @@ def confidence_bounds(
     return means - z * sd, means + z * sd
 
 
+def psd_factor(M: np.ndarray) -> np.ndarray:
+    """A square ``F`` with ``F F' = M`` for a symmetric positive semi-definite M (eigh-based,
+    so a singular M is fine)."""
+    w, V = np.linalg.eigh(M)
+    return np.ascontiguousarray(V * np.sqrt(np.clip(w, 0.0, None)))
+
+
 def kalman_filter(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard"
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
 
@@ -114,6 +121,12 @@ def kalman_filter(
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``, positive semi-definite.
+    method : {"standard", "square_root"}
+        "standard" updates the covariance in Joseph form. "square_root" propagates a factor
+        ``P^1/2`` by QR (the array algorithm), so the covariance is never formed by subtraction
+        and stays positive semi-definite even where round-off defeats the Joseph form (huge
+        prior with an almost noise-free sensor, nearly unobservable modes, Q = 0); it costs
+        about twice as much.
 
     Returns
     -------
@@ -139,11 +152,18 @@ def kalman_filter(
     gains = np.empty((N, n, p))
     innov = np.empty((N, p))
     innov_cov = np.empty((N, p, p))
-    loglik, failed = _kernels.kalman_step_loop(
-        model.A, model.B, model.C, model.D, model.Q, model.R, model.S,
-        np.ascontiguousarray(y), np.ascontiguousarray(u), x0, P0,
-        xp, Pp, xf, Pf, gains, innov, innov_cov,
-    )
+    method = as_choice(method, "method", ("standard", "square_root"))
+    if method == "standard":
+        loglik, failed = _kernels.kalman_step_loop(
+            model.A, model.B, model.C, model.D, model.Q, model.R, model.S,
+            y, u, x0, P0, xp, Pp, xf, Pf, gains, innov, innov_cov,
+        )
+    else:
+        noise = psd_factor(np.block([[model.R, model.S.T], [model.S, model.Q]]))
+        loglik, failed = _kernels.sqrt_kalman_loop(
+            model.A, model.B, model.C, model.D, noise, y, u, x0, psd_factor(P0),
+            xp, Pp, xf, Pf, gains, innov, innov_cov,
+        )
     if failed >= 0:
         raise NumericalError(
             f"innovation covariance C P C' + R at sample {failed} is not positive definite"

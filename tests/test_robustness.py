@@ -1,0 +1,106 @@
+"""Numerical robustness: square-root form, long runs, ill-conditioned problems, the DARE limit."""
+
+import numpy as np
+import pytest
+from systems import random_model, record
+
+import xhat
+
+FIELDS = ["predicted_means", "predicted_covariances", "filtered_means", "filtered_covariances",
+          "gains", "innovation_covariances"]
+
+
+def _assert_valid_covariances(P, rtol=1e-12):
+    np.testing.assert_array_equal(P, np.swapaxes(P, -1, -2))
+    eig = np.linalg.eigvalsh(P)
+    scale = np.max(np.abs(eig), axis=-1, keepdims=True)
+    assert np.all(eig >= -rtol * scale), eig.min()
+
+
+@pytest.mark.parametrize(("n", "p", "m", "missing"), [(1, 1, 1, 0.0), (3, 2, 2, 0.0),
+                                                     (4, 3, 1, 0.3), (5, 2, 0, 0.1)])
+def test_square_root_matches_standard(n, p, m, missing):
+    rng = np.random.default_rng(n)
+    model = random_model(rng, n, p, m, radius=1.1)
+    _, y, u = record(model, 80, seed=3, missing=missing)
+    a = xhat.kalman_filter(model, y, u, x0=np.zeros(n), P0=np.eye(n))
+    b = xhat.kalman_filter(model, y, u, x0=np.zeros(n), P0=np.eye(n), method="square_root")
+    for f in FIELDS:
+        ref = getattr(a, f)
+        np.testing.assert_allclose(getattr(b, f), ref, atol=1e-10 * max(1, np.abs(ref).max()),
+                                   err_msg=f)
+    np.testing.assert_array_equal(np.isnan(a.innovations), np.isnan(b.innovations))
+    assert b.log_likelihood == pytest.approx(a.log_likelihood, rel=1e-10)
+
+
+def _ill_conditioned():
+    # Q = 0, a prior of 1e12 and a sensor of variance 1e-12: the covariance collapses by 24
+    # orders of magnitude in the first steps, and the second output barely sees the last state.
+    A = [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 1.0]]
+    C = [[1.0, 0.0, 0.0], [0.0, 1.0, 1e-7]]
+    return xhat.LinearModel(A, None, C, Q=np.zeros((3, 3)), R=1e-12 * np.eye(2))
+
+
+def test_square_root_survives_where_the_standard_form_breaks_down():
+    model = _ill_conditioned()
+    data = xhat.simulate(model, 200, np.ones(3), seed=1)
+    with pytest.raises(xhat.NumericalError, match="innovation covariance"):
+        xhat.kalman_filter(model, data.y, x0=np.zeros(3), P0=1e12 * np.eye(3))
+    r = xhat.kalman_filter(model, data.y, x0=np.zeros(3), P0=1e12 * np.eye(3),
+                           method="square_root")
+    _assert_valid_covariances(r.predicted_covariances)
+    _assert_valid_covariances(r.filtered_covariances)
+    # and the estimates are right: noise-free dynamics, a nearly exact sensor
+    np.testing.assert_allclose(r.filtered_means[-1], data.x[-2], atol=1e-5)
+    assert np.all(np.isfinite(r.predicted_means))
+
+
+def test_huge_prior_with_precise_sensor_stays_positive_semidefinite():
+    model = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=np.zeros((2, 2)), R=1e-12)
+    data = xhat.simulate(model, 100, np.ones(2), seed=1)
+    for method in ("standard", "square_root"):
+        r = xhat.kalman_filter(model, data.y, x0=np.zeros(2), P0=1e12 * np.eye(2),
+                               method=method)
+        _assert_valid_covariances(r.predicted_covariances, rtol=1e-9)
+        np.testing.assert_allclose(r.filtered_means[-1], data.x[-2], atol=1e-4)
+
+
+def test_long_run_keeps_covariances_valid_and_lands_on_the_dare():
+    rng = np.random.default_rng(21)
+    model = random_model(rng, 3, 2, 1, radius=0.99)
+    u = np.zeros((1_000_000, 1))
+    data = xhat.simulate(model, u, np.zeros(3), seed=2)
+    r = xhat.kalman_filter(model, data.y, u, x0=np.zeros(3), P0=100 * np.eye(3))
+    _assert_valid_covariances(r.predicted_covariances[::997])
+    _assert_valid_covariances(r.filtered_covariances[::997])
+    ss = xhat.steady_state(model)
+    np.testing.assert_allclose(r.predicted_covariances[-1], ss.P, rtol=1e-12,
+                               atol=1e-12 * np.abs(ss.P).max())
+    np.testing.assert_allclose(r.gains[-1], ss.L, rtol=1e-11, atol=1e-12 * np.abs(ss.L).max())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_converged_runs_equal_the_dare_solution(seed):
+    rng = np.random.default_rng(seed)
+    n, p = int(rng.integers(1, 6)), int(rng.integers(1, 4))
+    model = random_model(rng, n, p, 1, radius=float(rng.uniform(0.3, 1.3)))
+    ss = xhat.steady_state(model)
+    if np.max(np.abs(ss.poles)) > 0.95:
+        pytest.skip("slow convergence: the comparison would need too many steps")
+    _, y, u = record(model, 1500, seed=seed)
+    r = xhat.kalman_filter(model, y, u, x0=np.zeros(n), P0=np.eye(n))
+    scale = np.abs(ss.P).max()
+    np.testing.assert_allclose(r.predicted_covariances[-1], ss.P, rtol=1e-12, atol=1e-12 * scale)
+    np.testing.assert_allclose(r.filtered_covariances[-1], ss.Z, rtol=1e-11, atol=1e-12 * scale)
+
+
+def test_random_walk_without_noise_is_refused_by_everything_that_needs_the_steady_state():
+    walk = xhat.LinearModel(1.0, None, 1.0, Q=0.0, R=1.0)
+    for call in (lambda: xhat.steady_state(walk), lambda: xhat.kalman(walk),
+                 lambda: xhat.steady_state_filter(walk, np.ones(3), x0=0.0),
+                 lambda: xhat.lmi_gain(walk)):
+        with pytest.raises(xhat.NotDetectableError, match="unit circle"):
+            call()
+    # the time-varying filter is fine: it needs no steady state
+    r = xhat.kalman_filter(walk, np.ones(3), x0=0.0, P0=1.0)
+    assert np.all(np.diff(r.predicted_covariances[:, 0, 0]) < 0)
