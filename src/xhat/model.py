@@ -143,9 +143,7 @@ class LinearModel:
         >>> round(float(m.A[0, 0]), 12), round(float(m.B[0, 0]), 12)
         (0.904837418036, 1.903251639281)
         """
-        Tf = as_real_array(T, "T")
-        if Tf.ndim != 0 or not Tf > 0:
-            raise ShapeError(f"T: expected a positive sample time, got {T!r}")
+        Tf = _positive_scalar(T, "T")
         Ac = as_matrix(A, "A", (None, None))
         n = Ac.shape[0]
         if Ac.shape != (n, n):
@@ -184,4 +182,15 @@ def tank(
     >>> round(float(m.A[0, 0]), 6), round(float(m.B[0, 0]), 6), float(m.C[0, 0])
     (0.904837, 1.903252, 0.1)
     """
-    return LinearModel.from_continuous(-kv, kb, kv, T=T, Q=Q, R=R)
+    kv_f = float(_positive_scalar(kv, "kv"))
+    kb_f = as_real_array(kb, "kb")
+    if kb_f.ndim != 0:
+        raise ShapeError(f"kb: expected a number, got an array of shape {kb_f.shape}")
+    return LinearModel.from_continuous(-kv_f, float(kb_f), kv_f, T=T, Q=Q, R=R)
+
+
+def _positive_scalar(value: Any, name: str) -> float:
+    arr = as_real_array(value, name)
+    if arr.ndim != 0 or not arr > 0:
+        raise ShapeError(f"{name}: expected a positive number, got {value!r}")
+    return float(arr)

@@ -86,6 +86,10 @@ def simulate(
     if u.ndim != 2:
         raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) but found {u.shape}")
     x0 = as_state(x0, "x0", n)
+    if not (seed is None or isinstance(seed, np.random.Generator)
+            or (isinstance(seed, int | np.integer) and not isinstance(seed, bool) and seed >= 0)):
+        raise ShapeError(f"seed: expected a non-negative integer, a numpy Generator or None, "
+                         f"got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
     # eigh rather than Cholesky: Q may be singular (noise-free states).

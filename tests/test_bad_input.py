@@ -1,0 +1,194 @@
+"""Bad input gets a clear error at every public entry: the type, and the argument's name."""
+
+import numpy as np
+import pytest
+
+import xhat
+
+A = np.array([[0.9, 0.1], [0.0, 0.8]])
+B = np.array([[1.0], [0.5]])
+C = np.eye(2)
+MODEL = xhat.LinearModel(A, B, C, Q=0.1 * np.eye(2), R=0.2 * np.eye(2))
+Y = np.ones((10, 2))
+U = np.ones((10, 1))
+X0 = np.zeros(2)
+P0 = np.eye(2)
+
+# Every public entry that takes a record, as f(model, y, u, x0, P0).
+ENTRIES = {
+    "kalman_filter": lambda m, y, u, x0, P0: xhat.kalman_filter(m, y, u, x0=x0, P0=P0),
+    "kalman_filter_sqrt": lambda m, y, u, x0, P0: xhat.kalman_filter(
+        m, y, u, x0=x0, P0=P0, method="square_root"),
+    "steady_state_filter": lambda m, y, u, x0, P0: xhat.steady_state_filter(m, y, u, x0=x0),
+    "estimator.simulate": lambda m, y, u, x0, P0: xhat.kalman(m).simulate(u, y, x0),
+    "rts_smoother": lambda m, y, u, x0, P0: xhat.rts_smoother(m, y, u, x0=x0, P0=P0),
+    "batch_estimate": lambda m, y, u, x0, P0: xhat.batch_estimate(m, y, u, x0=x0, P0=P0),
+    "batch_constrained": lambda m, y, u, x0, P0: xhat.batch_estimate(
+        m, y, u, x0=x0, P0=P0, constraints=xhat.Constraints(x_min=-100.0)),
+    "batch_problem": lambda m, y, u, x0, P0: xhat.batch_problem(m, y, u, x0=x0, P0=P0),
+    "mhe.run": lambda m, y, u, x0, P0: xhat.MovingHorizonEstimator(
+        m, 3, x0=x0, P0=P0).run(y, u),
+    "mhe.run_constrained": lambda m, y, u, x0, P0: xhat.MovingHorizonEstimator(
+        m, 3, x0=x0, P0=P0, constraints=xhat.Constraints(x_max=100.0)).run(y, u),
+}
+USES_P0 = [k for k in ENTRIES if k not in ("steady_state_filter", "estimator.simulate")]
+
+
+def _check(call, name, kind=xhat.XhatError):
+    with pytest.raises(kind, match=rf"(?<!\w){name}(?!\w)") as info:
+        call()
+    assert isinstance(info.value, xhat.XhatError)
+    assert isinstance(info.value, ValueError | np.linalg.LinAlgError | RuntimeError)
+    return info.value
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_good_input_works(entry):
+    ENTRIES[entry](MODEL, Y, U, X0, P0)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+@pytest.mark.parametrize(
+    ("change", "name"),
+    [
+        (dict(y=np.ones((10, 3))), "y"),
+        (dict(y=np.ones(10)), "y"),
+        (dict(y=np.ones((0, 2))), "y"),
+        (dict(y=np.ones((10, 2)) + 1j), "y"),
+        (dict(y=[["a", "b"]] * 10), "y"),
+        (dict(u=None), "u"),
+        (dict(u=np.ones((9, 1))), "u"),
+        (dict(u=np.ones((10, 2))), "u"),
+        (dict(u=np.ones((10, 1)) * 1j), "u"),
+        (dict(x0=np.zeros(3)), "x0"),
+        (dict(x0=[0.0, np.nan]), "x0"),
+        (dict(x0=[0.0, 1j]), "x0"),
+        (dict(x0=None), "x0"),
+    ],
+    ids=["y_p", "y_1d", "y_empty", "y_complex", "y_text", "u_missing", "u_length", "u_width",
+         "u_complex", "x0_size", "x0_nan", "x0_complex", "x0_none"],
+)
+def test_bad_record_arguments(entry, change, name):
+    args = dict(m=MODEL, y=Y, u=U, x0=X0, P0=P0) | change
+    _check(lambda: ENTRIES[entry](**args), name, ValueError)
+
+
+@pytest.mark.parametrize("entry", USES_P0)
+@pytest.mark.parametrize(
+    "bad",
+    [np.eye(3), [[1.0, 0.5], [0.0, 1.0]], [[1.0, 0.0], [0.0, -1.0]], [[1.0, 0.0], [0.0, np.inf]],
+     np.eye(2) * 1j, "eye"],
+    ids=["size", "asymmetric", "indefinite", "inf", "complex", "text"],
+)
+def test_bad_prior_covariance(entry, bad):
+    _check(lambda: ENTRIES[entry](MODEL, Y, U, X0, bad), "P0", ValueError)
+
+
+@pytest.mark.parametrize("entry", USES_P0)
+def test_round_off_asymmetry_in_P0_is_accepted(entry):
+    P0_round = np.array([[1.0, 0.3], [0.3 * (1 + 1e-13), 1.0]])
+    ENTRIES[entry](MODEL, Y, U, X0, P0_round)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(Q=[[0.1, 0.05], [0.0, 0.1]]), "Q"),
+        (dict(Q=[[0.1, 0.0], [0.0, -0.1]]), "Q"),
+        (dict(Q=[[0.1, 0.0], [0.0, np.nan]]), "Q"),
+        (dict(R=[[0.2, 0.1], [0.0, 0.2]]), "R"),
+        (dict(R=np.zeros((2, 2))), "R"),
+        (dict(R=[[1.0, 1.0], [1.0, 1.0]]), "R"),
+        (dict(R=np.eye(2) * 1j), "R"),
+        (dict(S=np.ones((2, 2)) * 10), "S"),
+        (dict(S=np.ones((3, 2))), "S"),
+        (dict(A=[[np.inf, 0.0], [0.0, 1.0]]), "A"),
+        (dict(B=[[np.nan], [0.0]]), "B"),
+        (dict(C=[[1.0, 0.0], [0.0, 1j]]), "C"),
+        (dict(D=np.ones((3, 1))), "D"),
+        (dict(A=np.ones((2, 3))), "A"),
+        (dict(C=np.ones((2, 3))), "C"),
+    ],
+)
+def test_bad_models(kwargs, name):
+    args = dict(A=A, B=B, C=C, D=None, Q=0.1 * np.eye(2), R=0.2 * np.eye(2), S=None) | kwargs
+    _check(lambda: xhat.LinearModel(args.pop("A"), args.pop("B"), args.pop("C"),
+                                    args.pop("D"), **args), name, ValueError)
+    args = dict(A=A, B=B, C=C, D=None, Q=0.1 * np.eye(2), R=0.2 * np.eye(2), S=None) | kwargs
+    _check(lambda: xhat.LinearModel.from_continuous(
+        args.pop("A"), args.pop("B"), args.pop("C"), args.pop("D"), T=0.5, **args), name,
+        ValueError)
+
+
+@pytest.mark.parametrize(("kwargs", "name"), [(dict(kv=np.nan), "kv"), (dict(kb=np.inf), "kb"),
+                                              (dict(T=0.0), "T"), (dict(T=-1.0), "T"),
+                                              (dict(Q=-0.1), "Q"), (dict(R=0.0), "R"),
+                                              (dict(kv=1j), "kv"), (dict(kv=-0.1), "kv")])
+def test_bad_tank(kwargs, name):
+    _check(lambda: xhat.tank(**kwargs), name, ValueError)
+
+
+UNDETECTABLE = xhat.LinearModel(np.diag([1.2, 0.5]), B, [[0.0, 1.0]], Q=np.eye(2), R=1.0)
+UNDRIVEN = xhat.LinearModel(np.diag([1.0, 0.5]), B, [[1.0, 1.0]], Q=np.diag([0.0, 1.0]), R=1.0)
+
+
+@pytest.mark.parametrize("model", [UNDETECTABLE, UNDRIVEN], ids=["undetectable", "undriven"])
+@pytest.mark.parametrize(
+    "call",
+    [lambda m: xhat.steady_state(m), lambda m: xhat.kalman(m),
+     lambda m: xhat.kalman(m, "current"),
+     lambda m: xhat.steady_state_filter(m, np.ones(5), np.ones(5), x0=np.zeros(2)),
+     lambda m: xhat.lmi_gain(m)],
+    ids=["steady_state", "kalman", "kalman_current", "steady_state_filter", "lmi_gain"],
+)
+def test_models_without_a_steady_state_are_refused(model, call):
+    err = _check(lambda: call(model), "model", np.linalg.LinAlgError)
+    assert isinstance(err, xhat.NotDetectableError)
+
+
+def test_mhe_with_steady_arrival_refuses_them_too():
+    err = _check(lambda: xhat.MovingHorizonEstimator(UNDETECTABLE, 3, x0=np.zeros(2),
+                                                     P0=np.eye(2), arrival="steady"),
+                 "model", np.linalg.LinAlgError)
+    assert isinstance(err, xhat.NotDetectableError)
+    # the undriven mode comes with a singular Q, which the window cost cannot weigh at all
+    _check(lambda: xhat.MovingHorizonEstimator(UNDRIVEN, 3, x0=np.zeros(2), P0=np.eye(2),
+                                               arrival="steady"), "Q", ValueError)
+
+
+def test_non_models_are_refused_everywhere():
+    for entry in ENTRIES.values():
+        _check(lambda e=entry: e(np.eye(2), Y, U, X0, P0), "model", ValueError)
+    for call in (xhat.steady_state, xhat.kalman, xhat.lmi_gain):
+        _check(lambda c=call: c("tank"), "model", ValueError)
+    _check(lambda: xhat.simulate(None, U, X0), "model", ValueError)
+    _check(lambda: xhat.robust_gain([MODEL, "tank"]), r"models\[1\]", ValueError)
+
+
+def test_options_are_checked():
+    _check(lambda: xhat.kalman_filter(MODEL, Y, U, x0=X0, P0=P0, method="fast"), "method",
+           ValueError)
+    _check(lambda: xhat.kalman(MODEL, form="now"), "form", ValueError)
+    _check(lambda: xhat.lmi_gain(MODEL, solver="NOPE"), "solver", ValueError)
+    _check(lambda: xhat.robust_gain([MODEL], radius=1.5), "radius", ValueError)
+    r = xhat.kalman_filter(MODEL, Y, U, x0=X0, P0=P0)
+    _check(lambda: r.interval(0.0), "level", ValueError)
+    _check(lambda: r.interval(0.95, which="both"), "which", ValueError)
+    s = xhat.rts_smoother(MODEL, Y, U, x0=X0, P0=P0)
+    _check(lambda: s.interval(2.0), "level", ValueError)
+    for horizon in (0, -3, 1.5, None):
+        _check(lambda h=horizon: xhat.MovingHorizonEstimator(MODEL, h, x0=X0, P0=P0), "horizon",
+               ValueError)
+    _check(lambda: xhat.simulate(MODEL, U, X0, seed="x"), "seed", ValueError)
+
+
+def test_infeasible_constraints_are_named():
+    infeasible = xhat.Constraints(x_min=1.0, G=[[1.0, 0.0]], h=[0.0])
+    err = _check(lambda: xhat.batch_estimate(MODEL, Y, U, x0=X0, P0=P0, constraints=infeasible),
+                 "constraints", RuntimeError)
+    assert isinstance(err, xhat.SolverError)
+    mhe = xhat.MovingHorizonEstimator(MODEL, 3, x0=X0, P0=P0, constraints=infeasible)
+    _check(lambda: mhe.update(Y[0], U[0]), "constraints", RuntimeError)
+    _check(lambda: xhat.Constraints(v_min=1.0, v_max=0.0), "v_min, v_max", ValueError)
+    _check(lambda: xhat.Constraints(w_min=[0.0, 1.0], w_max=[1.0, 0.5]), "w_min, w_max",
+           ValueError)
