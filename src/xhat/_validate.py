@@ -32,10 +32,11 @@ def describe(value: Any) -> str:
 
 
 def as_real_array(
-    value: Any, name: str, *, allow_nan: bool = False, allow_inf: bool = False
+    value: Any, name: str, *, allow_nan: bool = False, allow_inf: bool = False,
+    copy: bool = True,
 ) -> np.ndarray:
     """Convert to a float64 array; reject complex and non-numeric data, and NaN and infinity
-    unless allowed."""
+    unless allowed. With ``copy=False`` a float64 array is used as it is (long records)."""
     if value is None:
         raise ShapeError(f"{name}: expected a real array, got None")
     try:
@@ -48,7 +49,9 @@ def as_real_array(
         np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.bool_)
     ):
         raise ShapeError(f"{name}: expected a real array, got {describe(value)}")
-    arr = np.array(arr, dtype=np.float64)
+    arr = np.array(arr, dtype=np.float64, copy=copy or None)
+    if allow_nan and allow_inf:
+        return arr
     bad = (np.isnan(arr) & (not allow_nan)) | (np.isinf(arr) & (not allow_inf))
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -144,7 +147,7 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
 
     A 1-D array is a single series of a one-output model.
     """
-    arr = as_real_array(y, name, allow_nan=True, allow_inf=True)
+    arr = as_real_array(y, name, allow_nan=True, allow_inf=True, copy=False)
     if arr.ndim == 1 and p == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != p:
@@ -154,9 +157,8 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
         )
     if arr.shape[-2] == 0:
         raise ShapeError(f"{name}: expected at least one sample, got {arr.shape}")
-    bad = np.isinf(arr)
-    if bad.any():
-        idx = np.argwhere(bad)[0]
+    if not np.isfinite(arr.sum()) and np.isinf(arr).any():  # the sum is a cheap first test
+        idx = np.argwhere(np.isinf(arr))[0]
         raise DataError(f"{name}: infinite value at sample {int(idx[-2])} (component "
                         f"{int(idx[-1])}); use NaN for a missing measurement")
     return arr
@@ -169,15 +171,14 @@ def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.
             raise ShapeError(f"{name}: expected inputs of shape ({N}, {m}) since the model's B "
                              "or D is nonzero, got None")
         return np.zeros((N, m))
-    arr = as_real_array(u, name, allow_nan=True, allow_inf=True)
+    arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({N}, {m}) but found "
                          f"{arr.shape}")
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        idx = np.argwhere(bad)[0]
+    if not np.isfinite(arr.sum()):
+        idx = np.argwhere(~np.isfinite(arr))[0]
         raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample {int(idx[-2])} "
                         f"(component {int(idx[-1])}); inputs cannot be missing")
     return arr
@@ -272,3 +273,41 @@ def check_detectable(model: Any, name: str = "model", *, noise: bool = True) -> 
                 f"{name}: the mode {lam:.6g} of A lies on the unit circle and is not driven by "
                 "the process noise Q, so the Riccati equation has no stabilizing solution"
             )
+
+
+def as_batch(
+    model: Any, y: Any, u: Any
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Records with leading batch dimensions: ``y`` (..., N, p) and ``u`` (N, m) shared or
+    (..., N, m) per series. Returns ``y`` (S, N, p), ``u`` (1 or S, N, m), the batch shape."""
+    from .model import LinearModel
+
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    return as_batch_record(y, u, model.p, model.m, required=model.inputs_required)
+
+
+def as_batch_record(
+    y: Any, u: Any, p: int, m: int, *, required: bool
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """``as_batch`` for given sizes: ``y`` (S, N, p), ``u`` (1 or S, N, m), batch shape."""
+    y = as_outputs(y, p)
+    batch, N = y.shape[:-2], y.shape[-2]
+    u = as_inputs(u, m, N, required=required)
+    if u.ndim > 2 and u.shape[:-2] != batch:
+        raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) or "
+                         f"{(*batch, N, m)} to match y, but found {u.shape}")
+    y3 = np.ascontiguousarray(y.reshape(-1, N, p))
+    u3 = np.ascontiguousarray(u.reshape(int(np.prod(u.shape[:-2], dtype=int)), N, m))
+    return y3, u3, batch
+
+
+def as_batch_state(value: Any, name: str, n: int, batch: tuple[int, ...]) -> np.ndarray:
+    """An initial state shared (n,) or per series (..., n); returns (1 or S, n)."""
+    arr = as_real_array(value, name)
+    if arr.ndim <= 1 or (arr.ndim == 2 and not batch and 1 in arr.shape):
+        return as_state(arr, name, n).reshape(1, n)
+    if arr.shape != (*batch, n):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) or "
+                         f"{(*batch, n)} but found {arr.shape}")
+    return np.ascontiguousarray(arr.reshape(-1, n))

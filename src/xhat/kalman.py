@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import norm
 
-from . import _kernels
-from ._validate import as_choice, as_covariance, as_probability, as_state, model_and_data
-from .exceptions import NumericalError
+from . import _filter_kernels, _kernels
+from ._validate import as_batch, as_batch_state, as_choice, as_covariance, as_probability
+from .exceptions import NumericalError, ShapeError
 from .model import LinearModel
 
 __all__ = ["KalmanResult", "kalman_filter"]
@@ -34,18 +34,22 @@ class KalmanResult:
         ``y[k] - C x(k|k-1) - D u[k]``; NaN where ``y`` is missing.
     innovation_covariances : (N, p, p) array
         ``C P[k] C' + R``.
-    log_likelihood : float
-        Log density of the observed measurements under the model.
+    log_likelihood : float or array
+        Log density of the observed measurements under the model (one per series in a
+        batch).
+
+    Covariance, gain and innovation fields are None when the filter ran with
+    ``store="means"``.
     """
 
     predicted_means: np.ndarray
-    predicted_covariances: np.ndarray
+    predicted_covariances: np.ndarray | None
     filtered_means: np.ndarray
-    filtered_covariances: np.ndarray
-    gains: np.ndarray
-    innovations: np.ndarray
-    innovation_covariances: np.ndarray
-    log_likelihood: float
+    filtered_covariances: np.ndarray | None
+    gains: np.ndarray | None
+    innovations: np.ndarray | None
+    innovation_covariances: np.ndarray | None
+    log_likelihood: float | np.ndarray
 
     def interval(
         self, level: float = 0.95, which: str = "predicted"
@@ -75,9 +79,12 @@ class KalmanResult:
 
     def _moments(self, which: str) -> tuple[np.ndarray, np.ndarray]:
         which = as_choice(which, "which", ("predicted", "filtered"))
-        if which == "predicted":
-            return self.predicted_means, self.predicted_covariances
-        return self.filtered_means, self.filtered_covariances
+        means, cov = ((self.predicted_means, self.predicted_covariances) if which == "predicted"
+                      else (self.filtered_means, self.filtered_covariances))
+        if cov is None:
+            raise ShapeError("which: the covariances were not kept (the filter ran with "
+                             "store='means'); run it with store='all' for intervals")
+        return means, cov
 
 
 def confidence_bounds(
@@ -97,7 +104,8 @@ def psd_factor(M: np.ndarray) -> np.ndarray:
 
 
 def kalman_filter(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard"
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard",
+    store: str = "all",
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
 
@@ -110,15 +118,22 @@ def kalman_filter(
     under round-off. NaN in ``y`` marks a missing measurement: only the observed components of
     that sample are used.
 
+    The covariance recursion does not depend on the data, so it runs once, only until it has
+    converged (to a few ulps; later steps reuse the converged gains, which changes nothing
+    beyond round-off), and is shared by every series of a batch. The mean recursion of all
+    series then runs in one compiled loop.
+
     Parameters
     ----------
     model : LinearModel
-    y : (N, p) array_like
-        Measurements; a 1-D array for a single-output model.
-    u : (N, m) array_like, optional
-        Inputs; required when the model's B or D is nonzero.
-    x0 : (n,) array_like
-        Prior mean of ``x[0]``.
+    y : (..., N, p) array_like
+        Measurements; a 1-D array for a single-output model. Leading dimensions are independent
+        series of the same model (a batch).
+    u : (N, m) or (..., N, m) array_like, optional
+        Inputs, shared by every series or one per series; required when the model's B or D is
+        nonzero.
+    x0 : (n,) or (..., n) array_like
+        Prior mean of ``x[0]``, shared or per series.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``, positive semi-definite.
     method : {"standard", "square_root"}
@@ -126,11 +141,16 @@ def kalman_filter(
         ``P^1/2`` by QR (the array algorithm), so the covariance is never formed by subtraction
         and stays positive semi-definite even where round-off defeats the Joseph form (huge
         prior with an almost noise-free sensor, nearly unobservable modes, Q = 0); it costs
-        about twice as much.
+        more and does not use convergence.
+    store : {"all", "means"}
+        "means" keeps only ``predicted_means``, ``filtered_means`` and ``log_likelihood`` (the
+        other fields are None), so a record of 10^8 samples fits in memory.
 
     Returns
     -------
     KalmanResult
+        With a batch, means are ``(..., N+1, n)``, ``log_likelihood`` is an array of the batch
+        shape, and covariances shared by the series are read-only broadcast views.
 
     Examples
     --------
@@ -140,11 +160,128 @@ def kalman_filter(
     >>> round(float(r.gains[0, 0, 0]), 4), round(float(r.predicted_covariances[1, 0, 0]), 4)
     (0.1774, 0.2605)
     """
-    y, u = model_and_data(model, y, u)
+    y3, u3, batch = as_batch(model, y, u)
+    n = model.n
+    x03 = as_batch_state(x0, "x0", n, batch)
+    P0 = as_covariance(P0, "P0", n)
+    method = as_choice(method, "method", ("standard", "square_root"))
+    store = as_choice(store, "store", ("all", "means"))
+    nser, N, p = y3.shape
+    missing = not np.isfinite(y3.sum())  # infinities were refused: NaN marks a gap
+    if method == "standard" and not (missing and nser > 1):
+        observed = ~np.isnan(y3[0]) if missing else np.ones((0, p), dtype=bool)
+        cov = covariance_sequence(model, P0, observed, N)
+        return _assemble(_means(model, cov, y3, u3, x03, store), cov, batch, N, store)
+    # Series with different gaps have different covariances: one run each.
+    runs = []
+    for i in range(nser):
+        yi, ui, xi = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3, x03[min(i, len(x03) - 1)]
+        if method == "standard":
+            cov = covariance_sequence(model, P0, ~np.isnan(yi[0]), N)
+            runs.append(_assemble(_means(model, cov, yi, ui, xi[None], store), cov, (), N,
+                                  store))
+        else:
+            runs.append(_square_root_run(model, yi[0], ui[0], xi, P0))
+    return _stack(runs, batch)
+
+
+@dataclass(frozen=True, eq=False)
+class _Covariances:
+    """The covariance recursion up to convergence: step ``k >= K`` equals step ``K - 1``."""
+
+    K: int
+    Pp: np.ndarray  # (K+1, n, n)
+    Pf: np.ndarray  # (K, n, n)
+    G: np.ndarray  # (K, n, p)
+    M: np.ndarray  # (K, n, p)
+    Re: np.ndarray  # (K, p, p)
+    W: np.ndarray  # (K, p, p)
+    logdet: np.ndarray  # (K,)
+
+
+def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray,
+                        N: int) -> _Covariances:
+    """Run the data-independent covariance recursion once, as far as it has to go."""
+    n, p = model.n, model.p
+    last = int(np.flatnonzero(~observed.all(axis=1))[-1]) if observed.size and not \
+        observed.all() else -1
+    cap = N if observed.size else min(N, 512)
+    while True:
+        Pp = np.empty((cap + 1, n, n))
+        Pf = np.empty((cap, n, n))
+        G = np.empty((cap, n, p))
+        M = np.empty((cap, n, p))
+        Re = np.empty((cap, p, p))
+        W = np.empty((cap, p, p))
+        logdet = np.empty(cap)
+        K, failed = _filter_kernels.covariance_pass(
+            model.A, model.C, model.Q, model.R, model.S, P0, observed, last, N,
+            Pp, Pf, G, M, Re, W, logdet)
+        if failed >= 0:
+            raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
+                                 "positive definite; try method='square_root'")
+        if K > 0:
+            return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
+        cap = min(N, 8 * cap)
+
+
+def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray,
+           x03: np.ndarray, store: str) -> dict[str, np.ndarray]:
+    nser, N, p = y3.shape
+    n = model.n
+    xp = np.empty((nser, N + 1, n))
+    xf = np.empty((nser, N, n))
+    innov = np.empty((nser, N if store == "all" else 0, p))
+    loglik = np.empty(nser)
+    scalar = model.n == 1 and model.p == 1 and model.m <= 1
+    kernel = _filter_kernels.means_pass_scalar if scalar else _filter_kernels.means_pass
+    kernel(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W, cov.logdet, cov.K,
+           y3, u3, x03, xp, xf, innov, loglik, True)
+    return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
+
+
+def expand(compact: np.ndarray, total: int) -> np.ndarray:
+    """The full sequence of a converged recursion: ``compact``, then its last entry repeated."""
+    out = np.empty((total, *compact.shape[1:]))
+    K = min(len(compact), total)
+    out[:K] = compact[:K]
+    out[K:] = compact[-1]
+    return out
+
+
+def _assemble(means: dict[str, np.ndarray], cov: _Covariances, batch: tuple[int, ...],
+              N: int, store: str, *, views: bool = False) -> KalmanResult:
+    """The result; with ``views`` a constant covariance sequence is a read-only broadcast."""
+
+    def shaped(arr: np.ndarray) -> np.ndarray:
+        return arr.reshape(*batch, *arr.shape[1:])
+
+    def shared(arr: np.ndarray) -> np.ndarray:
+        return arr if not batch else np.broadcast_to(arr, (*batch, *arr.shape))
+
+    def _expand(compact: np.ndarray, total: int) -> np.ndarray:
+        if views:
+            return np.broadcast_to(compact[-1], (total, *compact.shape[1:]))
+        return expand(compact, total)
+
+    loglik = means["loglik"]
+    keep = store == "all"
+    return KalmanResult(
+        predicted_means=shaped(means["xp"]),
+        predicted_covariances=shared(_expand(cov.Pp, N + 1)) if keep else None,
+        filtered_means=shaped(means["xf"]),
+        filtered_covariances=shared(_expand(cov.Pf, N)) if keep else None,
+        gains=shared(_expand(cov.G, N)) if keep else None,
+        innovations=shaped(means["innov"]) if keep else None,
+        innovation_covariances=shared(_expand(cov.Re, N)) if keep else None,
+        log_likelihood=float(loglik[0]) if not batch else loglik.reshape(batch),
+    )
+
+
+def _square_root_run(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                     P0: np.ndarray) -> KalmanResult:
     n, p = model.n, model.p
     N = y.shape[0]
-    x0 = as_state(x0, "x0", n)
-    P0 = as_covariance(P0, "P0", n)
     xp = np.empty((N + 1, n))
     Pp = np.empty((N + 1, n, n))
     xf = np.empty((N, n))
@@ -152,20 +289,27 @@ def kalman_filter(
     gains = np.empty((N, n, p))
     innov = np.empty((N, p))
     innov_cov = np.empty((N, p, p))
-    method = as_choice(method, "method", ("standard", "square_root"))
-    if method == "standard":
-        loglik, failed = _kernels.kalman_step_loop(
-            model.A, model.B, model.C, model.D, model.Q, model.R, model.S,
-            y, u, x0, P0, xp, Pp, xf, Pf, gains, innov, innov_cov,
-        )
-    else:
-        noise = psd_factor(np.block([[model.R, model.S.T], [model.S, model.Q]]))
-        loglik, failed = _kernels.sqrt_kalman_loop(
-            model.A, model.B, model.C, model.D, noise, y, u, x0, psd_factor(P0),
-            xp, Pp, xf, Pf, gains, innov, innov_cov,
-        )
+    noise = psd_factor(np.block([[model.R, model.S.T], [model.S, model.Q]]))
+    loglik, failed = _kernels.sqrt_kalman_loop(
+        model.A, model.B, model.C, model.D, noise, y, np.ascontiguousarray(u), x0,
+        psd_factor(P0), xp, Pp, xf, Pf, gains, innov, innov_cov,
+    )
     if failed >= 0:
-        raise NumericalError(
-            f"innovation covariance C P C' + R at sample {failed} is not positive definite"
-        )
+        raise NumericalError(f"innovation covariance at sample {failed} is numerically "
+                             "singular even in square-root form")
     return KalmanResult(xp, Pp, xf, Pf, gains, innov, innov_cov, float(loglik))
+
+
+def _stack(runs: list[KalmanResult], batch: tuple[int, ...]) -> KalmanResult:
+    if not batch:
+        return runs[0]
+
+    def join(name: str) -> np.ndarray | None:
+        parts = [getattr(r, name) for r in runs]
+        if parts[0] is None:
+            return None
+        return np.stack(parts).reshape(*batch, *parts[0].shape)
+
+    fields = [f for f in KalmanResult.__dataclass_fields__ if f != "log_likelihood"]
+    loglik = np.array([r.log_likelihood for r in runs]).reshape(batch)
+    return KalmanResult(**{f: join(f) for f in fields}, log_likelihood=loglik)

@@ -8,17 +8,17 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from . import _kernels
+from . import _filter_kernels
 from ._validate import (
     UNIT_CIRCLE_TOL,
+    as_batch,
+    as_batch_record,
+    as_batch_state,
     as_choice,
-    as_record,
-    as_state,
     check_detectable,
-    model_and_data,
 )
 from .exceptions import DataError, NotDetectableError, NumericalError, ShapeError
-from .kalman import KalmanResult
+from .kalman import KalmanResult, _assemble, _Covariances, _means
 from .model import LinearModel
 
 __all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
@@ -168,19 +168,20 @@ class Estimator:
         n = self.A.shape[0]
         m = self.n_inputs
         p = self.D.shape[1] - m
-        yv, uv = as_record(y, u, p, m, required=self.inputs_required)
-        _refuse_missing(yv)
-        x0 = as_state(x0, "x0", n)
-        w = np.ascontiguousarray(np.hstack([uv, yv]))
-        states = np.empty((w.shape[0] + 1, n))
-        out = np.empty((w.shape[0], self.C.shape[0]))
-        _kernels.lti_simulate(self.A, self.B, self.C, self.D, w, x0, states, out)
-        return out
+        y3, u3, batch = as_batch_record(y, u, p, m, required=self.inputs_required)
+        _refuse_missing(y3)
+        x03 = as_batch_state(x0, "x0", n, batch)
+        out = np.empty((*y3.shape[:2], self.C.shape[0]))
+        B, D = np.ascontiguousarray(self.B), np.ascontiguousarray(self.D)
+        _filter_kernels.estimator_pass(
+            self.A, np.ascontiguousarray(B[:, :m]), np.ascontiguousarray(B[:, m:]), self.C,
+            np.ascontiguousarray(D[:, :m]), np.ascontiguousarray(D[:, m:]), u3, y3, x03, out)
+        return out.reshape(*batch, *out.shape[1:])
 
 
 def _refuse_missing(y: np.ndarray) -> None:
-    if np.isnan(y).any():
-        k = int(np.argwhere(np.isnan(y))[0, 0])
+    if not np.isfinite(y.sum()):
+        k = int(np.argwhere(np.isnan(y))[0, -2])
         raise DataError(f"y: missing measurement (NaN) at sample {k}; the steady-state "
                         "estimator has a fixed gain, use kalman_filter for records with gaps")
 
@@ -272,29 +273,16 @@ def steady_state_filter(
     >>> round(float(r.gains[0, 0, 0]), 4)
     0.3981
     """
-    est = kalman(model, "current")
-    y, u = model_and_data(model, y, u)
-    _refuse_missing(y)
-    n, p = model.n, model.p
-    N = y.shape[0]
-    x0 = as_state(x0, "x0", n)
-    # One pass of the estimator system gives x(k|k-1) as its state and x(k|k) as its output.
-    states = np.empty((N + 1, n))
-    out = np.empty((N, p + n))
-    _kernels.lti_simulate(est.A, est.B, est.C, est.D, np.hstack([u, y]), x0, states, out)
-    innov = y - states[:N] @ model.C.T - u @ model.D.T
-    Re = model.C @ est.P @ model.C.T + model.R
+    ss = steady_state(model)
+    y3, u3, batch = as_batch(model, y, u)
+    _refuse_missing(y3)
+    x03 = as_batch_state(x0, "x0", model.n, batch)
+    Re = model.C @ ss.P @ model.C.T + model.R
     chol = np.linalg.cholesky(Re)
-    white = scipy.linalg.solve_triangular(chol, innov.T, lower=True)
-    loglik = -0.5 * (N * (p * np.log(2 * np.pi) + 2 * np.sum(np.log(np.diag(chol))))
-                     + float(np.sum(white * white)))
-    return KalmanResult(
-        predicted_means=states,
-        predicted_covariances=np.broadcast_to(est.P, (N + 1, n, n)),
-        filtered_means=out[:, p:],
-        filtered_covariances=np.broadcast_to(est.Z, (N, n, n)),
-        gains=np.broadcast_to(est.L, (N, n, p)),
-        innovations=innov,
-        innovation_covariances=np.broadcast_to(Re, (N, p, p)),
-        log_likelihood=float(loglik),
-    )
+    W = scipy.linalg.cho_solve((chol, True), np.eye(model.p))
+    one = np.ones((1, 1, 1))
+    cov = _Covariances(K=1, Pp=ss.P * np.ones((2, 1, 1)), Pf=ss.Z * one, G=ss.L * one,
+                       M=ss.M * one, Re=Re * one, W=W * one,
+                       logdet=np.array([2.0 * np.sum(np.log(np.diag(chol)))]))
+    return _assemble(_means(model, cov, y3, u3, x03, "all"), cov, batch, y3.shape[1], "all",
+                     views=True)

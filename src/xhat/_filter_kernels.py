@@ -1,0 +1,374 @@
+"""Compiled Kalman recursions that exploit time invariance.
+
+The covariance recursion of a time-invariant model does not depend on the data, only on which
+measurements are missing. ``covariance_pass`` therefore runs it once, without any data, and
+stops as soon as it has converged (the predicted covariance repeats to within a few ulps and no
+measurement is missing later on); every later step uses the converged gains. ``means_pass``
+then runs only the mean recursion, for any number of series at once, reading the gains of step
+``min(k, K - 1)``. Small dense algebra is written out as loops over preallocated buffers: no
+allocation and no LAPACK call per step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+
+LOG_2PI = math.log(2.0 * math.pi)
+# Relative change of the predicted covariance below which the recursion counts as converged.
+CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
+
+
+@_jit
+def _chol_inverse(S, no, L, out):
+    """inv(S[:no, :no]) into out[:no, :no] through the Cholesky factor L; log det or NaN."""
+    logdet = 0.0
+    for j in range(no):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return math.nan
+        d = math.sqrt(d)
+        L[j, j] = d
+        logdet += 2.0 * math.log(d)
+        for i in range(j + 1, no):
+            s = S[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    # out = inv(L)' inv(L); first inv(L) into the strict upper part-free buffer out (lower)
+    for j in range(no):
+        out[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, no):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * out[k, j]
+            out[i, j] = s / L[i, i]
+    for i in range(no):
+        for j in range(i, no):
+            s = 0.0
+            for k in range(j, no):
+                s += out[k, i] * out[k, j]
+            L[i, j] = s  # reuse the upper triangle of L as scratch for the product
+    for i in range(no):
+        for j in range(i, no):
+            out[i, j] = L[i, j]
+            out[j, i] = L[i, j]
+    return logdet
+
+
+@_jit
+def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
+                    Pp, Pf, G, M, Re, W, logdet):
+    """The covariance recursion, stopping at convergence. Returns ``(K, failed)``.
+
+    Writes step j's prior ``Pp[j]``, posterior ``Pf[j]``, predictor gain ``G[j]``, filter
+    gain ``M[j]`` (zero columns for missing outputs), innovation covariance ``Re[j]`` (all
+    outputs), ``W[j] = Re_o^-1`` (zero-padded) and ``logdet[j] = log det Re_o`` for
+    ``j < K``, and ``Pp[K]``. Steps ``k >= K`` equal step ``K - 1``. The arrays have room for
+    ``cap = len(logdet) <= N`` steps; ``K = -1`` means convergence was not reached within
+    ``cap`` (call again with more room). ``observed`` is (N, p) bool, or (0, p) when nothing is
+    missing; ``failed`` is the sample whose innovation covariance is not positive definite,
+    or -1.
+    """
+    n = A.shape[0]
+    p = C.shape[0]
+    cap = logdet.shape[0]
+    all_observed = observed.shape[0] == 0
+    P = P0.copy()
+    PCt = np.empty((n, p))
+    obs = np.empty(p, np.int64)
+    Reo = np.empty((p, p))
+    Lw = np.empty((p, p))
+    Rinv = np.empty((p, p))
+    Mo = np.empty((n, p))
+    Go = np.empty((n, p))
+    F = np.empty((n, n))
+    T = np.empty((n, n))
+    Pn = np.empty((n, n))
+    for k in range(cap):
+        for i in range(n):
+            for j in range(n):
+                Pp[k, i, j] = P[i, j]
+        no = 0
+        for r in range(p):
+            if all_observed or observed[k, r]:
+                obs[no] = r
+                no += 1
+        for i in range(n):
+            for r in range(p):
+                s = 0.0
+                for j in range(n):
+                    s += P[i, j] * C[r, j]
+                PCt[i, r] = s
+        for r in range(p):
+            for c in range(p):
+                s = R[r, c]
+                for j in range(n):
+                    s += C[r, j] * PCt[j, c]
+                Re[k, r, c] = s
+        for a in range(no):
+            for b in range(no):
+                Reo[a, b] = Re[k, obs[a], obs[b]]
+        ld = _chol_inverse(Reo, no, Lw, Rinv)
+        if math.isnan(ld):
+            return k, k
+        logdet[k] = ld
+        for r in range(p):
+            for c in range(p):
+                W[k, r, c] = 0.0
+        for a in range(no):
+            for b in range(no):
+                W[k, obs[a], obs[b]] = Rinv[a, b]
+        # M_o = P C_o' Re_o^-1, G_o = (A P C_o' + S_o) Re_o^-1
+        for i in range(n):
+            for b in range(no):
+                s = 0.0
+                for a in range(no):
+                    s += PCt[i, obs[a]] * Rinv[a, b]
+                Mo[i, b] = s
+        for i in range(n):
+            for b in range(no):
+                s = 0.0
+                for j in range(n):
+                    s += A[i, j] * Mo[j, b]
+                for a in range(no):
+                    s += S[i, obs[a]] * Rinv[a, b]
+                Go[i, b] = s
+        for i in range(n):
+            for r in range(p):
+                G[k, i, r] = 0.0
+                M[k, i, r] = 0.0
+            for b in range(no):
+                G[k, i, obs[b]] = Go[i, b]
+                M[k, i, obs[b]] = Mo[i, b]
+        # Joseph forms: Pf = (I - M C) P (I - M C)' + M R M',
+        # P+ = (A - G C) P (A - G C)' + Q - S G' - G S' + G R G'
+        for i in range(n):
+            for j in range(n):
+                s = 1.0 if i == j else 0.0
+                for b in range(no):
+                    s -= Mo[i, b] * C[obs[b], j]
+                F[i, j] = s
+        _sandwich(F, P, T, Pn)
+        for i in range(n):
+            for j in range(n):
+                s = Pn[i, j]
+                for a in range(no):
+                    for b in range(no):
+                        s += Mo[i, a] * R[obs[a], obs[b]] * Mo[j, b]
+                T[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                Pf[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+        for i in range(n):
+            for j in range(n):
+                s = A[i, j]
+                for b in range(no):
+                    s -= Go[i, b] * C[obs[b], j]
+                F[i, j] = s
+        _sandwich(F, P, T, Pn)
+        change = 0.0
+        scale = 0.0
+        for i in range(n):
+            for j in range(n):
+                s = Pn[i, j] + Q[i, j]
+                for a in range(no):
+                    s -= S[i, obs[a]] * Go[j, a] + Go[i, a] * S[j, obs[a]]
+                    for b in range(no):
+                        s += Go[i, a] * R[obs[a], obs[b]] * Go[j, b]
+                T[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                s = 0.5 * (T[i, j] + T[j, i])
+                change = max(change, abs(s - P[i, j]))
+                scale = max(scale, abs(s))
+                P[i, j] = s
+        if k > last_missing and change <= CONVERGED_RTOL * scale:
+            for i in range(n):
+                for j in range(n):
+                    Pp[k + 1, i, j] = Pp[k, i, j]
+            return k + 1, -1
+        if k + 1 == N:
+            for i in range(n):
+                for j in range(n):
+                    Pp[k + 1, i, j] = P[i, j]
+            return k + 1, -1
+    return -1, -1
+
+
+@_jit
+def _sandwich(F, P, T, out):
+    """out = F P F' (T scratch)."""
+    n = F.shape[0]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(n):
+                s += F[i, a] * P[a, j]
+            T[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(n):
+                s += T[i, a] * F[j, a]
+            out[i, j] = s
+
+
+@_jit
+def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, keep_filtered):
+    """The mean recursion of many series with gains from ``covariance_pass``.
+
+    ``y`` (S, N, p), ``u`` (S or 1, N, m), ``x0`` (S or 1, n); outputs ``xp`` (S, N+1, n),
+    ``xf`` (S, N, n) when ``keep_filtered``, ``innov`` (S, N, p) (or (S, 0, p) to skip),
+    ``loglik`` (S,). Step k uses the gains of step ``min(k, K - 1)``; NaN in y is missing.
+    """
+    nser, N, p = y.shape
+    n = A.shape[0]
+    m = B.shape[1]
+    keep_innov = innov.shape[1] > 0
+    e = np.empty(p)
+    x = np.empty(n)
+    xn = np.empty(n)
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    for s_ in range(nser):
+        us = s_ if su else 0
+        for i in range(n):
+            x[i] = x0[s_ if sx else 0, i]
+        ll = 0.0
+        for k in range(N):
+            j = k if k < K else K - 1
+            for i in range(n):
+                xp[s_, k, i] = x[i]
+            nobs = 0
+            for r in range(p):
+                yr = y[s_, k, r]
+                v = yr
+                for c in range(m):
+                    v -= D[r, c] * u[us, k, c]
+                for c in range(n):
+                    v -= C[r, c] * x[c]
+                if keep_innov:
+                    innov[s_, k, r] = v
+                if math.isnan(yr):
+                    e[r] = 0.0
+                else:
+                    e[r] = v
+                    nobs += 1
+            quad = 0.0
+            for r in range(p):
+                for c in range(p):
+                    quad += e[r] * W[j, r, c] * e[c]
+            if nobs > 0:
+                ll -= 0.5 * (nobs * LOG_2PI + logdet[j] + quad)
+            for i in range(n):
+                s = 0.0
+                f = x[i]
+                for c in range(n):
+                    s += A[i, c] * x[c]
+                for c in range(m):
+                    s += B[i, c] * u[us, k, c]
+                for r in range(p):
+                    s += G[j, i, r] * e[r]
+                    f += M[j, i, r] * e[r]
+                xn[i] = s
+                if keep_filtered:
+                    xf[s_, k, i] = f
+            for i in range(n):
+                x[i] = xn[i]
+        for i in range(n):
+            xp[s_, N, i] = x[i]
+        loglik[s_] = ll
+
+
+@_jit
+def estimator_pass(A, Bu, By, C, Du, Dy, u, y, x0, out):
+    """An LTI system driven by two inputs: ``x+ = A x + Bu u + By y``,
+    ``z = C x + Du u + Dy y``, for many series: ``u`` (S or 1, N, m), ``y`` (S, N, p),
+    ``x0`` (S or 1, n), ``out`` (S, N, q)."""
+    nser, N, p = y.shape
+    n = A.shape[0]
+    m = Bu.shape[1]
+    q = C.shape[0]
+    x = np.empty(n)
+    xn = np.empty(n)
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    for s_ in range(nser):
+        us = s_ if su else 0
+        for i in range(n):
+            x[i] = x0[s_ if sx else 0, i]
+        for k in range(N):
+            for i in range(q):
+                s = 0.0
+                for c in range(n):
+                    s += C[i, c] * x[c]
+                for c in range(m):
+                    s += Du[i, c] * u[us, k, c]
+                for c in range(p):
+                    s += Dy[i, c] * y[s_, k, c]
+                out[s_, k, i] = s
+            for i in range(n):
+                s = 0.0
+                for c in range(n):
+                    s += A[i, c] * x[c]
+                for c in range(m):
+                    s += Bu[i, c] * u[us, k, c]
+                for c in range(p):
+                    s += By[i, c] * y[s_, k, c]
+                xn[i] = s
+            for i in range(n):
+                x[i] = xn[i]
+
+
+@_jit
+def means_pass_scalar(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik,
+                      keep_filtered):
+    """``means_pass`` written out for one state, one output and at most one input.
+
+    The tank is the lab's system and the commonest long record; without the inner loops the
+    recursion is a handful of fused multiply-adds a step.
+    """
+    nser, N, _ = y.shape
+    a = A[0, 0]
+    c = C[0, 0]
+    has_u = B.shape[1] == 1
+    b = B[0, 0] if has_u else 0.0
+    d = D[0, 0] if has_u else 0.0
+    keep_innov = innov.shape[1] > 0
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    Kc = min(K, N)
+    for s_ in range(nser):
+        us = s_ if su else 0
+        x = x0[s_ if sx else 0, 0]
+        ll = 0.0
+        quad = 0.0
+        nobs = 0
+        for k in range(N):
+            j = k if k < Kc else Kc - 1
+            uk = u[us, k, 0] if has_u else 0.0
+            yk = y[s_, k, 0]
+            xp[s_, k, 0] = x
+            v = yk - c * x - d * uk
+            if keep_innov:
+                innov[s_, k, 0] = v
+            if math.isnan(yk):
+                if keep_filtered:
+                    xf[s_, k, 0] = x
+                x = a * x + b * uk
+            else:
+                if keep_filtered:
+                    xf[s_, k, 0] = x + M[j, 0, 0] * v
+                quad += v * v * W[j, 0, 0]
+                ll += logdet[j]
+                nobs += 1
+                x = a * x + b * uk + G[j, 0, 0] * v
+        xp[s_, N, 0] = x
+        loglik[s_] = -0.5 * (nobs * LOG_2PI + ll + quad)
