@@ -1,5 +1,6 @@
 """xhat: optimal state estimation for discrete-time linear systems."""
 
+from . import diagnostics
 from .batch import BatchResult, batch_estimate, batch_problem
 from .constraints import Constraints
 from .exceptions import (
@@ -40,6 +41,7 @@ __all__ = [
     "XhatError",
     "batch_estimate",
     "batch_problem",
+    "diagnostics",
     "kalman",
     "kalman_filter",
     "lmi_gain",

@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import diagnostics
 from .batch import batch_estimate
 from .constraints import Constraints
+from .diagnostics import ConsistencyTest
 from .io import Record, atomic_write, write_json, write_record
 from .kalman import KalmanResult, confidence_bounds, kalman_filter
 from .mhe import MovingHorizonEstimator
@@ -31,22 +33,54 @@ HORIZON = 10  # the lab's MHE window Nw
 
 @dataclass(frozen=True, eq=False)
 class MethodResult:
-    """One estimator's estimates of ``x[0..N-1]`` and its confidence bounds."""
+    """One estimator's estimates of ``x[0..N-1]``, their covariances and its diagnostics.
+
+    ``covariances`` is None for an estimator that reports none (the constrained ones);
+    ``predictor`` says whether ``means[k]`` uses only ``y[0..k-1]``, so that
+    ``y[k] - C means[k]`` is an innovation and NIS applies.
+    """
 
     name: str
     description: str
     means: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
+    covariances: np.ndarray | None
+    predictor: bool
     seconds: float
+    level: float
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ``level`` confidence bounds (NaN when there are no covariances)."""
+        if self.covariances is None:
+            nan = np.full_like(self.means, np.nan)
+            return nan, nan
+        return confidence_bounds(self.means, self.covariances, self.level)
 
     def rmse(self, truth: np.ndarray) -> float:
         """Root-mean-square error against the true states."""
         return float(np.sqrt(np.mean((self.means - truth) ** 2)))
 
-    def coverage(self, truth: np.ndarray) -> float:
-        """Fraction of true state components inside the bounds."""
-        return float(np.mean((truth >= self.lower) & (truth <= self.upper)))
+    def coverage(self, truth: np.ndarray) -> ConsistencyTest | None:
+        """Fraction of true states inside the bounds, with its binomial acceptance region."""
+        if self.covariances is None:
+            return None
+        lo, hi = self.bounds()
+        return diagnostics.coverage(truth, lo, hi, level=self.level, axis=None,
+                                    confidence=0.99)
+
+    def nees(self, truth: np.ndarray) -> ConsistencyTest | None:
+        """Time-averaged NEES of this run (chi-square bounds that assume independent times)."""
+        if self.covariances is None:
+            return None
+        return diagnostics.nees(truth - self.means, self.covariances, axis=None,
+                                confidence=0.99)
+
+    def nis(self, model: LinearModel, data: Trajectory) -> ConsistencyTest | None:
+        """Time-averaged NIS of a predictor's innovations ``y - C xhat - D u``."""
+        if self.covariances is None or not self.predictor:
+            return None
+        e = data.y - self.means @ model.C.T - data.u @ model.D.T
+        S = model.C @ self.covariances @ model.C.T + model.R
+        return diagnostics.nis(e, S, axis=None, confidence=0.99)
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +96,7 @@ class LabReport:
     seed: int
     drain_truth: np.ndarray
     drain_methods: list[MethodResult]
+    monte_carlo: dict[str, ConsistencyTest]
 
     @property
     def truth(self) -> np.ndarray:
@@ -69,63 +104,84 @@ class LabReport:
         return self.data.x[:-1]
 
 
-Method = Callable[[LinearModel, Trajectory, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
+# A method maps (model, data) to estimates of x[0..N-1] and their covariances (or None).
+Method = Callable[[LinearModel, Trajectory], tuple[np.ndarray, np.ndarray | None]]
 
 
-def _kalman(model: LinearModel, data: Trajectory, level: float):
+def _kalman(model: LinearModel, data: Trajectory):
     r = kalman_filter(model, data.y, data.u, x0=X1, P0=P1)
-    lo, hi = r.interval(level)
-    return r.predicted_means[:-1], lo[:-1], hi[:-1]
+    return r.predicted_means[:-1], r.predicted_covariances[:-1]
 
 
-def _steady(model: LinearModel, data: Trajectory, level: float):
+def _steady(model: LinearModel, data: Trajectory):
     r = steady_state_filter(model, data.y, data.u, x0=X1)
-    lo, hi = r.interval(level)
-    return r.predicted_means[:-1], lo[:-1], hi[:-1]
+    return r.predicted_means[:-1], r.predicted_covariances[:-1]
 
 
-def _estimator(model: LinearModel, data: Trajectory, level: float):
-    est = kalman(model, "delayed")
+def _fixed_gain(est, model: LinearModel, data: Trajectory):
     means = est.simulate(data.u, data.y, X1)[:, model.p:]
-    return (means, *_fixed_gain_bounds(est, means, model.n, level))
+    return means, np.broadcast_to(est.P, (len(means), model.n, model.n))
 
 
-def _fixed_gain_bounds(est, means: np.ndarray, n: int, level: float):
-    return confidence_bounds(means, np.broadcast_to(est.P, (len(means), n, n)), level)
+def _estimator(model: LinearModel, data: Trajectory):
+    return _fixed_gain(kalman(model, "delayed"), model, data)
 
 
-def _batch(model: LinearModel, data: Trajectory, level: float):
+def _batch(model: LinearModel, data: Trajectory):
     b = batch_estimate(model, data.y, data.u, x0=X1, P0=P1)
-    lo, hi = confidence_bounds(b.means, b.covariances, level)
-    return b.means[:-1], lo[:-1], hi[:-1]
+    return b.means[:-1], b.covariances[:-1]
 
 
-def _lmi(model: LinearModel, data: Trajectory, level: float):
+def _lmi(model: LinearModel, data: Trajectory):
     from .lmi import lmi_gain
 
     design = lmi_gain(model)
-    est = estimator_from_gain(model, design.L, design.P)
-    means = est.simulate(data.u, data.y, X1)[:, model.p:]
-    return (means, *_fixed_gain_bounds(est, means, model.n, level))
+    return _fixed_gain(estimator_from_gain(model, design.L, design.P), model, data)
 
 
-def _mhe(model: LinearModel, data: Trajectory, level: float):
+def _mhe(model: LinearModel, data: Trajectory):
     r = MovingHorizonEstimator(model, HORIZON, x0=X1, P0=P1).run(data.y, data.u)
     # Unconstrained with the Kalman arrival cost, MHE's error covariance is the filter's.
     P = kalman_filter(model, data.y, data.u, x0=X1, P0=P1).predicted_covariances
-    lo, hi = confidence_bounds(r.means, P, level)
-    return r.means[:-1], lo[:-1], hi[:-1]
+    return r.means[:-1], P[:-1]
 
 
-# name, description, function; later sections append here and nowhere else.
-METHODS: list[tuple[str, str, Method]] = [
-    ("kalman", "time-varying Kalman filter, x(k|k-1) (section 4)", _kalman),
-    ("steady", "steady-state Kalman filter, L_ss and P_ss (section 5)", _steady),
-    ("estimator", "estimator system kalman(sys), lsim (section 6)", _estimator),
-    ("batch", "full-information estimate, smoothed x(k|N) (section 3)", _batch),
-    ("lmi", "steady-state gain designed by LMIs (section 7)", _lmi),
-    ("mhe", f"moving horizon estimation, Nw = {HORIZON} (section 8)", _mhe),
+# name, description, predictor?, function; later sections append here and nowhere else.
+METHODS: list[tuple[str, str, bool, Method]] = [
+    ("kalman", "time-varying Kalman filter, x(k|k-1) (section 4)", True, _kalman),
+    ("steady", "steady-state Kalman filter, L_ss and P_ss (section 5)", True, _steady),
+    ("estimator", "estimator system kalman(sys), lsim (section 6)", True, _estimator),
+    ("batch", "full-information estimate, smoothed x(k|N) (section 3)", False, _batch),
+    ("lmi", "steady-state gain designed by LMIs (section 7)", True, _lmi),
+    ("mhe", f"moving horizon estimation, Nw = {HORIZON} (section 8)", True, _mhe),
 ]
+
+
+def monte_carlo(model: LinearModel, samples: int, level: float, runs: int = 200,
+                seed: int = 0) -> dict[str, ConsistencyTest]:
+    """NEES, NIS and coverage of the Kalman filter over independent runs, by one batched call.
+
+    The true ``x[0]`` is drawn from the prior N(X1, P1), so that the filter's claim holds from
+    the first sample; the bounds are at 99 % (replicates for the time-averages).
+    """
+    rng = np.random.default_rng(seed)
+    x = np.empty((runs, samples + 1, 1))
+    y = np.empty((runs, samples, 1))
+    for i in range(runs):
+        t = simulate(model, np.ones(samples), X1 + np.sqrt(P1) * rng.standard_normal(), seed=rng)
+        x[i], y[i] = t.x, t.y
+    r = kalman_filter(model, y, np.ones(samples), x0=X1, P0=P1)
+    lo, hi = r.interval(level)
+    return {
+        "nees": diagnostics.nees(x - r.predicted_means, r.predicted_covariances,
+                                 axis=(0, 1), method="replicates", confidence=0.99),
+        "nis": diagnostics.nis(r.innovations, r.innovation_covariances, axis=(0, 1),
+                               confidence=0.99),
+        "coverage": diagnostics.coverage(x, lo, hi, level=level, axis=None,
+                                         method="replicates", confidence=0.99),
+        "whiteness": diagnostics.whiteness(r.innovations, r.innovation_covariances,
+                                           lags=min(20, samples - 1), confidence=0.99),
+    }
 
 
 def drain_scenario(seed: int = 1, samples: int = 100
@@ -149,25 +205,22 @@ def _drain_methods(level: float) -> tuple[np.ndarray, list[MethodResult]]:
 
     def kalman_run():
         r = kalman_filter(model, y, u, x0=x0, P0=P0)
-        return (r.predicted_means[:-1], *[b[:-1] for b in r.interval(level)])
+        return r.predicted_means[:-1], r.predicted_covariances[:-1]
 
     def mhe_run():
         r = MovingHorizonEstimator(model, HORIZON, x0=x0, P0=P0, constraints=volume).run(y, u)
-        return r.means[:-1], np.full_like(r.means[:-1], np.nan), np.full_like(r.means[:-1],
-                                                                            np.nan)
+        return r.means[:-1], None
 
     def batch_run():
-        b = batch_estimate(model, y, u, x0=x0, P0=P0, constraints=volume)
-        return b.means[:-1], np.full_like(b.means[:-1], np.nan), np.full_like(b.means[:-1],
-                                                                            np.nan)
+        return batch_estimate(model, y, u, x0=x0, P0=P0, constraints=volume).means[:-1], None
 
-    runs = [("kalman", "unconstrained Kalman filter", kalman_run),
-            ("mhe", f"MHE, Nw = {HORIZON}, x >= 0 (DAQP)", mhe_run),
-            ("batch", "full information, x >= 0 (Clarabel)", batch_run)]
+    runs = [("kalman", "unconstrained Kalman filter", True, kalman_run),
+            ("mhe", f"MHE, Nw = {HORIZON}, x >= 0 (DAQP)", True, mhe_run),
+            ("batch", "full information, x >= 0 (Clarabel)", False, batch_run)]
     out = []
-    for name, description, fn in runs:
-        (means, lo, hi), seconds = _timed(fn, repeats=3)
-        out.append(MethodResult(name, description, means, lo, hi, seconds))
+    for name, description, predictor, fn in runs:
+        (means, cov), seconds = _timed(fn, repeats=3)
+        out.append(MethodResult(name, description, means, cov, predictor, seconds, level))
     return x[:-1, None], out
 
 
@@ -204,12 +257,12 @@ def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabRep
     data = simulate(model, np.ones(samples), X1, seed=seed)
     filt = kalman_filter(model, data.y, data.u, x0=X1, P0=P1)
     methods = []
-    for name, description, fn in METHODS:
-        (means, lo, hi), seconds = _timed(lambda fn=fn: fn(model, data, level))
-        methods.append(MethodResult(name, description, means, lo, hi, seconds))
+    for name, description, predictor, fn in METHODS:
+        (means, cov), seconds = _timed(lambda fn=fn: fn(model, data))
+        methods.append(MethodResult(name, description, means, cov, predictor, seconds, level))
     drain_truth, drain = _drain_methods(level)
     return LabReport(model, data, filt, steady_state(model), methods, level, seed, drain_truth,
-                     drain)
+                     drain, monte_carlo(model, samples, level))
 
 
 def riccati_rows(report: LabReport, digits: int = 4, max_rows: int = 40) -> list[list[float]]:
@@ -234,17 +287,43 @@ def format_report(report: LabReport) -> str:
                f"  pole of A - L C = {report.steady.poles[0].real:.4f}")
     out.append("")
     pct = f"{100 * report.level:g} %"
-    out.append(f"{'method':<11}{'rmse':>9}{'coverage':>10}{'seconds':>11}  ({pct} bounds)")
+    out.append(f"{'method':<11}{'rmse':>8}{'coverage':>10}{'NEES':>8}{'NIS':>8}{'seconds':>11}"
+               f"  (coverage of the {pct} bounds; NEES, NIS time-averages, expected 1)")
     truth = report.truth
     for m in report.methods:
-        out.append(f"{m.name:<11}{m.rmse(truth):9.4f}{m.coverage(truth):10.3f}"
+        out.append(f"{m.name:<11}{m.rmse(truth):8.4f}{_stat(m.coverage(truth), 10, 3)}"
+                   f"{_stat(m.nees(truth), 8, 3)}{_stat(m.nis(report.model, report.data), 8, 3)}"
                    f"{m.seconds:11.2e}  {m.description}")
+    mc = report.monte_carlo
+    out += ["", "Consistency of the Kalman filter over 200 runs (one batched call), 99 % bounds:"]
+    for key, test in mc.items():
+        if key == "whiteness":
+            out.append(f"  {'whiteness':<10} {test.outside} of {np.size(test.statistic)} lags "
+                       f"outside +-{float(np.max(test.upper)):.3f} (allowed {test.allowed})  "
+                       f"{'pass' if test.passed else 'FAIL'}")
+        else:
+            out.append(f"  {key:<10} {float(test.statistic):.4f} in [{float(test.lower):.4f}, "
+                       f"{float(test.upper):.4f}]  {'pass' if test.passed else 'FAIL'}")
     out += ["", "Constraints: the tank draining to empty (true volume >= 0)",
             f"{'method':<11}{'rmse':>9}{'min est':>10}{'seconds':>11}"]
     for m in report.drain_methods:
         out.append(f"{m.name:<11}{m.rmse(report.drain_truth):9.4f}{m.means.min():10.4f}"
                    f"{m.seconds:11.2e}  {m.description}")
     return "\n".join(out)
+
+
+def _stat(test: ConsistencyTest | None, width: int, digits: int) -> str:
+    if test is None:
+        return f"{'-':>{width}}"
+    return f"{float(test.statistic):{width}.{digits}f}"
+
+
+def _test_json(test: ConsistencyTest | None) -> dict | None:
+    if test is None:
+        return None
+    return {"statistic": np.asarray(test.statistic).tolist(),
+            "lower": np.asarray(test.lower).tolist(), "upper": np.asarray(test.upper).tolist(),
+            "passed": bool(test.passed)}
 
 
 def summary(report: LabReport) -> dict:
@@ -260,9 +339,14 @@ def summary(report: LabReport) -> dict:
         "riccati": riccati_rows(report),
         "steady_state": {"L": report.steady.L.tolist(), "P": report.steady.P.tolist()},
         "methods": {
-            m.name: {"rmse": m.rmse(truth), "coverage": m.coverage(truth), "seconds": m.seconds}
+            m.name: {"rmse": m.rmse(truth),
+                     "coverage": float(m.coverage(truth).statistic),
+                     "seconds": m.seconds,
+                     "nees": _test_json(m.nees(truth)),
+                     "nis": _test_json(m.nis(report.model, report.data))}
             for m in report.methods
         },
+        "monte_carlo": {k: _test_json(v) for k, v in report.monte_carlo.items()},
         "drain": {
             m.name: {"rmse": m.rmse(report.drain_truth), "min_estimate": float(m.means.min()),
                      "seconds": m.seconds}
@@ -305,8 +389,7 @@ def write_lab(report: LabReport, out: str | os.PathLike[str], *, plots: bool = T
     bound_panels = [
         Panel(f"{name}: estimate and {pct} bounds",
               [true_line, Line("estimate", by_name[name].means[:, 0], "tab:red")],
-              [Band(f"{pct} bounds", by_name[name].lower[:, 0], by_name[name].upper[:, 0],
-                    "tab:red")])
+              [Band(f"{pct} bounds", *(b[:, 0] for b in by_name[name].bounds()), "tab:red")])
         for name in ("kalman", "steady") if name in by_name
     ]
     written.append(save_figure(out / "bounds.png", bound_panels))

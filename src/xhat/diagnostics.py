@@ -1,0 +1,581 @@
+"""Is the filter consistent? NEES, NIS, innovation whiteness and interval coverage.
+
+A Kalman filter claims that its errors are zero-mean with the covariances it reports, that its
+innovations are white with covariance ``C P C' + R``, and that its intervals cover at their
+nominal level. Each function here measures one of these claims and returns the statistic with its
+two-sided acceptance bounds at a given ``confidence``: chi-square bounds for NEES and NIS, normal
+bounds for the autocorrelation of the innovations, binomial bounds for coverage.
+
+Independence matters. The chi-square and binomial bounds (``method="exact"``) are exact when the
+pooled samples are independent: the runs of a Monte Carlo study, or the innovations of one run at
+different times (white under the model). The estimation errors of one run are *not* independent
+in time (``e[k+1] = (A - L C) e[k] + ...``), so a time-average of NEES or of coverage keeps its
+expected value but spreads far wider than chi-square or binomial bounds allow. For those
+averages use ``method="replicates"``, which treats axis 0 as independent runs and takes the
+bounds from the spread between runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import binom, chi2, norm
+from scipy.stats import t as student_t
+
+from ._validate import (
+    SYMMETRY_RTOL,
+    as_choice,
+    as_positive_int,
+    as_probability,
+    as_real_array,
+    describe,
+)
+from .exceptions import DataError, ShapeError
+
+__all__ = ["ConsistencyTest", "coverage", "nees", "nis", "whiteness"]
+
+_METHODS = ("exact", "replicates")
+
+
+@dataclass(frozen=True, eq=False)
+class ConsistencyTest:
+    """A consistency statistic with its acceptance bounds.
+
+    Array fields have the shape of the statistic; a scalar statistic has float (or int) fields.
+    Entries with no data behind them are NaN and take no part in the decision.
+
+    Attributes
+    ----------
+    name : str
+        ``"NEES"``, ``"NIS"``, ``"whiteness"`` or ``"coverage"``.
+    statistic : float or array
+        Average NEES or NIS, autocorrelation per lag, or fraction covered.
+    lower, upper : float or array
+        Two-sided acceptance bounds: under the filter's model each statistic falls outside
+        ``[lower, upper]`` with probability at most ``1 - confidence`` (exactly, for NEES and
+        NIS with ``method="exact"``).
+    expected : float or array
+        The statistic's value under the model: the average number of components for NEES and NIS
+        (``n`` without missing values), 0 for whiteness, the nominal level for coverage.
+    dof : int or array
+        Size of the reference distribution: chi-square degrees of freedom (NEES, NIS), number of
+        lagged products (whiteness), number of binomial trials (coverage).
+    confidence : float
+    outside : int
+        How many statistics fall outside their bounds.
+    allowed : int
+        The most statistics that may fall outside while the whole set stays consistent: the
+        ``confidence`` quantile of Binomial(number tested, 1 - confidence). Zero for a scalar.
+    passed : bool
+        ``outside <= allowed``. For a scalar statistic, simply whether it is inside its bounds.
+        The count is binomial when the statistics are independent (lags of a white sequence,
+        independent components); per-time statistics from the same runs are correlated in time,
+        which makes the decision somewhat stricter than ``confidence`` says.
+    """
+
+    name: str
+    statistic: float | np.ndarray
+    lower: float | np.ndarray
+    upper: float | np.ndarray
+    expected: float | np.ndarray
+    dof: int | np.ndarray
+    confidence: float
+    outside: int
+    allowed: int
+    passed: bool
+
+
+def nees(
+    errors: Any,
+    covariances: Any,
+    *,
+    axis: int | tuple[int, ...] | None = 0,
+    method: str = "exact",
+    confidence: float = 0.95,
+) -> ConsistencyTest:
+    """Normalized estimation error squared, averaged over runs and/or time.
+
+    Each sample gives ``e' P^-1 e`` (by a Cholesky solve, never an inverse), distributed
+    chi-square with ``n`` degrees of freedom when the filter is consistent. The statistic is the
+    average over ``axis``; for ``K`` independent samples ``K * average ~ chi2(K n)``, so the
+    bounds are ``chi2.ppf([a/2, 1 - a/2], K n) / K`` with ``a = 1 - confidence``.
+
+    NaN in ``errors`` marks an unknown component: a sample counts with its known components only
+    (the sub-vector and the sub-matrix of its covariance, so fewer degrees of freedom), and a
+    sample with none is skipped.
+
+    Parameters
+    ----------
+    errors : (..., n) array_like
+        True minus estimated state, for example ``data.x - result.predicted_means`` (N+1, n), or
+        a Monte Carlo stack (runs, N+1, n). With ``n = 1`` the last axis may be left out.
+    covariances : (..., n, n) array_like
+        The filter's error covariances; their leading shape must broadcast to that of
+        ``errors`` (one (N+1, n, n) stack serves all runs). Positive definite. With ``n = 1``,
+        variances of shape (...) will do.
+    axis : int, tuple of int or None
+        The leading (sample) axes of ``errors`` to average over; ``None`` averages over all. The
+        default 0 gives, for (runs, time, n), one statistic per time averaged over runs, and for
+        (time, n), the time-average of one run.
+    method : {"exact", "replicates"}
+        ``"exact"``: chi-square bounds, exact when the averaged samples are independent (runs;
+        not the times of one run, whose errors are correlated, see the module notes).
+        ``"replicates"``: axis 0 (which ``axis`` must include) holds independent runs; the
+        bounds are ``expected -+ t_{1-a/2} * sd / sqrt(runs)`` from the spread of the per-run
+        sums, valid however the samples within a run are correlated. Use it for time-averages.
+    confidence : float
+        Probability, in (0, 1), that a consistent filter's statistic lands inside the bounds.
+
+    Returns
+    -------
+    ConsistencyTest
+        ``statistic`` has the shape of the leading axes of ``errors`` without ``axis``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from xhat.diagnostics import nees
+    >>> e = np.array([[1.0, 0.0], [0.0, 2.0]])          # two samples of a two-state error
+    >>> t = nees(e, np.eye(2))                           # NEES 1 and 4: average 2.5, 4 dof
+    >>> t.statistic, round(t.lower, 4), round(t.upper, 4), t.dof, t.passed
+    (2.5, 0.2422, 5.5716, 4, True)
+    """
+    z, _ = _whiten(errors, covariances, "errors", "covariances")
+    return _quadratic_test("NEES", z, "errors", axis, method, confidence)
+
+
+def nis(
+    innovations: Any,
+    innovation_covariances: Any,
+    *,
+    axis: int | tuple[int, ...] | None = 0,
+    method: str = "exact",
+    confidence: float = 0.95,
+) -> ConsistencyTest:
+    """Normalized innovation squared, averaged over runs and/or time.
+
+    Each sample gives ``e' S^-1 e`` with ``S = C P C' + R``; under the model the innovations
+    are independent in time as well as between runs, so the chi-square bounds of
+    ``method="exact"`` hold for time-averages too. NaN marks a missing measurement component:
+    the sample counts with its observed sub-vector and sub-matrix (its chi-square degrees of
+    freedom are the number observed), so ``expected`` is the average number of observed
+    components; a sample with nothing observed is skipped.
+
+    Parameters
+    ----------
+    innovations : (..., p) array_like
+        For example ``result.innovations`` (N, p), or a stack (runs, N, p).
+    innovation_covariances : (..., p, p) array_like
+        ``result.innovation_covariances``; the leading shape must broadcast to that of
+        ``innovations``. Positive definite.
+    axis : int, tuple of int or None
+        Leading axes of ``innovations`` to average over (``None``: all). As for :func:`nees`.
+    method : {"exact", "replicates"}
+        As for :func:`nees`.
+    confidence : float
+        In (0, 1).
+
+    Returns
+    -------
+    ConsistencyTest
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> from xhat.diagnostics import nis
+    >>> model = xhat.tank()
+    >>> data = xhat.simulate(model, np.ones(100), 10.0, seed=3)
+    >>> r = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
+    >>> t = nis(r.innovations, r.innovation_covariances, confidence=0.99)
+    >>> t.dof, round(t.lower, 3), round(t.upper, 3), bool(t.passed)
+    (100, 0.673, 1.402, True)
+    """
+    z, _ = _whiten(innovations, innovation_covariances, "innovations", "innovation_covariances")
+    return _quadratic_test("NIS", z, "innovations", axis, method, confidence)
+
+
+def whiteness(
+    innovations: Any,
+    innovation_covariances: Any = None,
+    *,
+    lags: int = 20,
+    confidence: float = 0.95,
+) -> ConsistencyTest:
+    """Normalized autocorrelation of the innovations at lags 1..``lags``, per component.
+
+    ``rho[l] = sum_k e[k] e[k+l] / sum_k e[k]^2``, summed over time and over runs, with only the
+    pairs where both values are observed (NaN is missing). The mean is *not* removed: under the
+    model the innovations have mean zero, and subtracting the sample mean would bias every
+    ``rho`` by about ``-1/N``, which dominates once many runs are pooled. For an independent
+    Gaussian sequence of constant variance, ``rho[l]`` has mean 0 and variance
+    ``n_l / (n_0 (n_0 + 2))`` exactly (``n_l`` pairs, ``n_0`` squares; about ``1/N`` for one
+    run, ``1/(runs N)`` pooled); the bounds are ``-+ z_{1-a/2}`` times its square root.
+
+    With ``innovation_covariances`` each innovation is first whitened by its Cholesky factor, so
+    the sequence is standard normal and independent under the model, even while the filter's
+    covariance is still converging; component ``j`` is then the ``j``-th output standardized
+    given the earlier outputs of the same sample. Without them the raw components are used, which
+    assumes a steady state.
+
+    The lags of a white sequence give nearly independent statistics, so ``passed`` (no more lags
+    outside than a binomial count allows) is a test of whiteness at level ``confidence``.
+
+    Parameters
+    ----------
+    innovations : (N, p), (runs, N, p) or (N,) array_like
+        Time is the second-to-last axis; all axes before it are pooled runs.
+    innovation_covariances : (..., N, p, p) array_like, optional
+        Must broadcast to the samples of ``innovations``; positive definite.
+    lags : int
+        Largest lag, from 1 up to ``N - 1``.
+    confidence : float
+        In (0, 1).
+
+    Returns
+    -------
+    ConsistencyTest
+        ``statistic[l - 1, j]`` is the autocorrelation of component ``j`` at lag ``l``, shape
+        (lags, p); ``dof`` is the number of products behind it.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from xhat.diagnostics import whiteness
+    >>> e = np.random.default_rng(0).standard_normal((500, 2))
+    >>> t = whiteness(e, lags=10)
+    >>> t.statistic.shape, round(float(t.upper[0, 0]), 4), bool(t.passed)
+    ((10, 2), 0.0874, True)
+    """
+    confidence = as_probability(confidence, "confidence")
+    if innovation_covariances is None:
+        e = as_real_array(innovations, "innovations", allow_nan=True)
+        if e.ndim == 1:
+            e = e.reshape(-1, 1)
+    else:
+        e, _ = _whiten(innovations, innovation_covariances, "innovations",
+                       "innovation_covariances")
+    if e.ndim < 2:
+        raise ShapeError(f"Incompatible dimensions of innovations: expected (N, p) or "
+                         f"(runs, N, p) but found {e.shape}")
+    N, p = e.shape[-2], e.shape[-1]
+    if N < 2:
+        raise ShapeError(f"innovations: expected at least 2 samples in time (axis -2), got "
+                         f"shape {e.shape}")
+    lags = as_positive_int(lags, "lags")
+    if lags >= N:
+        raise ShapeError(f"lags: expected an integer smaller than the number of samples "
+                         f"N = {N}, got {lags}")
+    e = e.reshape(-1, N, p)
+    observed = ~np.isnan(e)
+    e0 = np.where(observed, e, 0.0)
+    n0 = observed.sum(axis=(0, 1))
+    den = np.sum(e0 * e0, axis=(0, 1))
+    num = np.empty((lags, p))
+    pairs = np.empty((lags, p), dtype=np.int64)
+    for lag in range(1, lags + 1):
+        num[lag - 1] = np.sum(e0[:, :-lag] * e0[:, lag:], axis=(0, 1))
+        pairs[lag - 1] = np.sum(observed[:, :-lag] & observed[:, lag:], axis=(0, 1))
+    ok = (pairs > 0) & (den > 0)
+    rho = np.full((lags, p), np.nan)
+    np.divide(num, den, out=rho, where=ok)
+    sd = np.full((lags, p), np.nan)
+    np.sqrt(pairs / np.maximum(n0 * (n0 + 2.0), 1.0), out=sd, where=ok)
+    if not ok.any():
+        raise DataError("innovations: no component has observed, nonzero values to correlate")
+    z = float(norm.isf(0.5 * (1.0 - confidence)))
+    return _result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs, confidence)
+
+
+def coverage(
+    truth: Any,
+    lower: Any,
+    upper: Any,
+    *,
+    level: float = 0.95,
+    axis: int | tuple[int, ...] | None = 0,
+    method: str = "exact",
+    confidence: float = 0.95,
+) -> ConsistencyTest:
+    """Fraction of true values inside their intervals ``[lower, upper]``, with binomial bounds.
+
+    Every element is one trial (inside or not, bounds included); the statistic is the fraction
+    inside over ``axis``. Under the claim that each interval covers with probability ``level``,
+    ``K`` independent trials give a Binomial(K, level) count, and the bounds are its two-sided
+    acceptance region at ``confidence``: ``binom.ppf(a/2, K, level) / K`` and
+    ``binom.isf(a/2, K, level) / K``. NaN in any of the three arrays drops that trial.
+
+    Parameters
+    ----------
+    truth : array_like
+        True values, for example ``data.x`` (N+1, n), or a stack (runs, N+1, n).
+    lower, upper : array_like
+        The interval ends, same shape as ``truth`` (``result.interval(level)``); infinite ends
+        are allowed, ``lower <= upper``.
+    level : float
+        Nominal coverage of the intervals, in (0, 1).
+    axis : int, tuple of int or None
+        Axes of ``truth`` to pool (``None``: all). The default 0 gives, for (runs, N+1, n), the
+        coverage of each time and component over the runs, and for (N, n) the coverage of each
+        component over time.
+    method : {"exact", "replicates"}
+        ``"exact"``: binomial bounds, exact for independent trials (runs; the times of one run
+        are correlated, see the module notes). ``"replicates"``: axis 0 (which ``axis`` must
+        include) holds independent runs; the bounds come from the spread of the per-run counts,
+        as for :func:`nees`.
+    confidence : float
+        In (0, 1).
+
+    Returns
+    -------
+    ConsistencyTest
+        ``dof`` is the number of trials behind each fraction.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from xhat.diagnostics import coverage
+    >>> x = np.random.default_rng(1).standard_normal(400)
+    >>> t = coverage(x, np.full(400, -1.96), np.full(400, 1.96), level=0.95)
+    >>> t.dof, t.lower, t.upper, bool(t.passed)
+    (400, 0.9275, 0.97, True)
+    """
+    level = as_probability(level, "level")
+    confidence = as_probability(confidence, "confidence")
+    method = as_choice(method, "method", _METHODS)
+    x = as_real_array(truth, "truth", allow_nan=True)
+    lo = as_real_array(lower, "lower", allow_nan=True, allow_inf=True)
+    hi = as_real_array(upper, "upper", allow_nan=True, allow_inf=True)
+    if x.ndim == 0:
+        raise ShapeError(f"truth: expected an array of trials, got {describe(truth)}")
+    for name, arr in (("lower", lo), ("upper", hi)):
+        if arr.shape != x.shape:
+            raise ShapeError(f"Incompatible dimensions of {name}: expected {x.shape} (the shape "
+                             f"of truth) but found {arr.shape}")
+    used = ~(np.isnan(x) | np.isnan(lo) | np.isnan(hi))
+    crossed = used & (lo > hi)
+    if crossed.any():
+        where = tuple(int(i) for i in np.argwhere(crossed)[0])
+        raise DataError(f"lower: expected lower <= upper, got lower {lo[where]} > upper "
+                        f"{hi[where]} at index {where}")
+    inside = used & (lo <= x) & (x <= hi)
+    axes = _axes(axis, x.ndim, "truth")
+    counts = used.astype(np.float64)
+
+    def exact(trials: np.ndarray, _mean: np.ndarray, a: float) -> tuple[np.ndarray, np.ndarray]:
+        return (binom.ppf(a / 2, trials, level) / trials,
+                binom.isf(a / 2, trials, level) / trials)
+
+    return _pooled("coverage", "truth", inside.astype(np.float64), level * counts, counts,
+                   axes, method, confidence, exact, trials_as_dof=True, clip=(0.0, 1.0))
+
+
+# -- internals ---------------------------------------------------------------------------------
+
+
+def _whiten(values: Any, covariances: Any, vname: str, cname: str) -> tuple[np.ndarray, int]:
+    """``L^-1 e`` per sample with ``L L' = P`` on the observed components; NaN stays NaN.
+
+    Returns the whitened array, shape (..., n), and n.
+    """
+    v = as_real_array(values, vname, allow_nan=True)
+    S = as_real_array(covariances, cname)
+    if S.ndim < 2:  # variances of a scalar state
+        S = S.reshape((*S.shape, 1, 1))
+    n = S.shape[-1]
+    if S.shape[-2] != n or n == 0:
+        raise ShapeError(f"Incompatible dimensions of {cname}: expected (..., n, n) but found "
+                         f"{S.shape}")
+    if n == 1 and (v.ndim == 0 or v.shape[-1] != 1):
+        v = v[..., None]
+    if v.ndim < 2 or v.shape[-1] != n:
+        raise ShapeError(f"Incompatible dimensions of {vname}: expected (N, {n}) or "
+                         f"(..., N, {n}) to match {cname} of shape {S.shape} but found "
+                         f"{np.shape(values)}")
+    lead = v.shape[:-1]
+    try:
+        fits = np.broadcast_shapes(S.shape[:-2], lead) == lead
+    except ValueError:
+        fits = False
+    if not fits:
+        raise ShapeError(f"Incompatible dimensions of {cname}: its leading shape "
+                         f"{S.shape[:-2]} does not broadcast to the samples {lead} of {vname}")
+    chol = _cholesky(S, cname)
+    flat_v = v.reshape(-1, n)
+    flat_S = np.broadcast_to(S, (*lead, n, n)).reshape(-1, n, n)
+    flat_L = np.broadcast_to(chol, (*lead, n, n)).reshape(-1, n, n)
+    observed = ~np.isnan(flat_v)
+    z = np.full(flat_v.shape, np.nan)
+    full = observed.all(axis=1)
+    if full.any():
+        z[full] = np.linalg.solve(flat_L[full], flat_v[full][..., None])[..., 0]
+    partial = observed.any(axis=1) & ~full
+    if partial.any():
+        rows = np.flatnonzero(partial)
+        patterns, which = np.unique(observed[rows], axis=0, return_inverse=True)
+        which = which.reshape(-1)
+        for j, pattern in enumerate(patterns):
+            r = rows[which == j]
+            k = np.flatnonzero(pattern)
+            sub = flat_S[r][:, k][:, :, k]
+            sub_L = np.linalg.cholesky(sub)  # a principal sub-matrix of a definite matrix
+            z[np.ix_(r, k)] = np.linalg.solve(sub_L, flat_v[np.ix_(r, k)][..., None])[..., 0]
+    return z.reshape(v.shape), n
+
+
+def _cholesky(S: np.ndarray, name: str) -> np.ndarray:
+    """Cholesky factors of a stack of symmetric matrices, naming the first bad one."""
+    scale = np.max(np.abs(S), axis=(-2, -1))
+    asym = np.max(np.abs(S - np.swapaxes(S, -1, -2)), axis=(-2, -1))
+    bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ShapeError(f"{name}{_index(idx)}: expected a symmetric matrix, got one with "
+                         f"asymmetry {asym[idx]:.3g} (largest entry {scale[idx]:.3g})")
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        pass
+    for idx in np.ndindex(S.shape[:-2]):
+        try:
+            np.linalg.cholesky(S[idx])
+        except np.linalg.LinAlgError:
+            eig = float(np.linalg.eigvalsh(S[idx])[0])
+            raise ShapeError(f"{name}{_index(idx)}: expected a positive definite matrix, got "
+                             f"smallest eigenvalue {eig:.3g}") from None
+    raise ShapeError(f"{name}: expected positive definite matrices")  # pragma: no cover
+
+
+def _index(idx: tuple[int, ...]) -> str:
+    return "[" + ", ".join(map(str, idx)) + "]" if idx else ""
+
+
+def _axes(axis: Any, ndim: int, name: str) -> tuple[int, ...]:
+    """Normalize ``axis`` (int, tuple or None) over the ``ndim`` sample axes of ``name``."""
+    if axis is None:
+        return tuple(range(ndim))
+    items = axis if isinstance(axis, tuple | list) else (axis,)
+    out: list[int] = []
+    for a in items:
+        if isinstance(a, bool) or not isinstance(a, int | np.integer) or not -ndim <= a < ndim:
+            raise ShapeError(f"axis: expected None or integers in [{-ndim}, {ndim}) ({name} has "
+                             f"{ndim} sample axes), got {axis!r}")
+        a = int(a) % ndim
+        if a in out:
+            raise ShapeError(f"axis: repeated axis {a} in {axis!r}")
+        out.append(a)
+    return tuple(sorted(out))
+
+
+def _quadratic_test(name: str, z: np.ndarray, vname: str, axis: Any, method: str,
+                    confidence: float) -> ConsistencyTest:
+    confidence = as_probability(confidence, "confidence")
+    method = as_choice(method, "method", _METHODS)
+    observed = ~np.isnan(z)
+    values = np.sum(np.where(observed, z * z, 0.0), axis=-1)
+    dof = observed.sum(axis=-1).astype(np.float64)
+    counts = (dof > 0).astype(np.float64)
+    axes = _axes(axis, values.ndim, vname)
+
+    def exact(_c: np.ndarray, total_dof: np.ndarray, a: float) -> tuple[np.ndarray, np.ndarray]:
+        return chi2.ppf(a / 2, total_dof) / _c, chi2.isf(a / 2, total_dof) / _c
+
+    return _pooled(name, vname, values, dof, counts, axes, method, confidence, exact,
+                   trials_as_dof=False, clip=(0.0, np.inf))
+
+
+def _pooled(
+    name: str,
+    vname: str,
+    values: np.ndarray,
+    means: np.ndarray,
+    counts: np.ndarray,
+    axes: tuple[int, ...],
+    method: str,
+    confidence: float,
+    exact: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray]],
+    *,
+    trials_as_dof: bool,
+    clip: tuple[float, float],
+) -> ConsistencyTest:
+    """Average ``values`` over ``axes`` and bound the average.
+
+    Per sample: ``values`` (0 where unused), ``means`` its expectation under the model, and
+    ``counts`` 1 when used. ``exact(count, mean, a)`` gives the bounds for independent samples.
+    """
+    a = 1.0 - confidence
+    total = np.asarray(np.sum(values, axis=axes))
+    mean = np.asarray(np.sum(means, axis=axes))
+    count = np.asarray(np.sum(counts, axis=axes))
+    ok = count > 0
+    safe = np.where(ok, count, 1.0)
+    statistic = np.where(ok, total / safe, np.nan)
+    expected = np.where(ok, mean / safe, np.nan)
+    if method == "exact":
+        lo, hi = exact(safe, np.where(ok, mean, 1.0), a)
+    else:
+        if 0 not in axes:
+            raise ShapeError(f"method: 'replicates' takes axis 0 of {vname} as the independent "
+                             f"runs, so axis must include 0; got axis {axes}")
+        within = tuple(ax for ax in axes if ax != 0)
+        dev = np.sum(values - means, axis=within)  # (runs, ...): deviation of each run's sum
+        used = np.sum(counts, axis=within) > 0
+        runs = used.sum(axis=0)
+        if not (runs >= 2).any():
+            raise ShapeError(f"method: 'replicates' needs at least 2 runs with data along axis "
+                             f"0 of {vname}, got shape {values.shape}")
+        n_runs = np.maximum(runs, 2)
+        centre = np.sum(np.where(used, dev, 0.0), axis=0) / np.maximum(runs, 1)
+        spread = np.sum(np.where(used, (dev - centre) ** 2, 0.0), axis=0) / (n_runs - 1)
+        half = student_t.isf(a / 2, n_runs - 1) * np.sqrt(n_runs * spread)
+        lo, hi = (mean - half) / safe, (mean + half) / safe
+        ok = ok & (runs >= 2)
+    lo = np.where(ok, np.clip(lo, *clip), np.nan)
+    hi = np.where(ok, np.clip(hi, *clip), np.nan)
+    statistic = np.where(ok, statistic, np.nan)
+    if not ok.any():
+        raise DataError(f"{vname}: no observed samples to test")
+    dof = np.rint(count if trials_as_dof else mean * ok).astype(np.int64)
+    return _result(name, statistic, lo, hi, expected, dof, confidence)
+
+
+def _result(name: str, statistic: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+            expected: np.ndarray, dof: np.ndarray, confidence: float) -> ConsistencyTest:
+    tested = ~(np.isnan(statistic) | np.isnan(lower) | np.isnan(upper))
+    outside = int(np.sum(tested & ((statistic < lower) | (statistic > upper))))
+    allowed = _allowed(int(tested.sum()), confidence)
+
+    def out(arr: np.ndarray, kind: type) -> Any:
+        arr = np.asarray(arr)
+        if arr.ndim == 0:
+            return kind(arr)
+        arr = np.array(arr)
+        arr.setflags(write=False)
+        return arr
+
+    return ConsistencyTest(
+        name=name,
+        statistic=out(statistic, float),
+        lower=out(lower, float),
+        upper=out(upper, float),
+        expected=out(expected, float),
+        dof=out(dof, int),
+        confidence=confidence,
+        outside=outside,
+        allowed=allowed,
+        passed=outside <= allowed,
+    )
+
+
+def _allowed(tested: int, confidence: float) -> int:
+    """Smallest k with P(Binomial(tested, 1 - confidence) <= k) >= confidence."""
+    if tested <= 1:
+        return 0
+    a = 1.0 - confidence
+    k = int(binom.ppf(confidence, tested, a))
+    # ppf can land one too high when the cdf equals the target up to round-off
+    while k > 0 and binom.cdf(k - 1, tested, a) >= confidence * (1.0 - 1e-12):
+        k -= 1
+    return k
