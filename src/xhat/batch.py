@@ -9,14 +9,15 @@ convex terms (the YALMIP route of the lab).
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from . import _kernels
-from ._validate import as_covariance, as_state, model_and_data
+from . import _batch_kernels, _kernels
+from ._validate import as_batch, as_batch_state, as_covariance, as_state, model_and_data
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError, SolverError
 from .model import LinearModel
@@ -68,8 +69,25 @@ class InformationForm:
     weights: list[np.ndarray]
 
 
+_WEIGHTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndarray]:
-    """Normal-equation blocks of one step whose observed outputs are ``observed`` (p,) bool."""
+    """Normal-equation blocks of one step whose observed outputs are ``observed`` (p,) bool.
+
+    Models are immutable, so the blocks are computed once per model and pattern.
+    """
+    cache = _WEIGHTS.setdefault(model, {})
+    key = np.asarray(observed, dtype=bool).tobytes()
+    if key not in cache:
+        blocks = _step_weights(model, np.asarray(observed, dtype=bool))
+        for arr in blocks.values():
+            arr.setflags(write=False)
+        cache[key] = blocks
+    return cache[key]
+
+
+def _step_weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndarray]:
     n, p = model.n, model.p
     o = np.flatnonzero(observed)
     joint = np.block([[model.Q, model.S[:, o]], [model.S[:, o].T, model.R[np.ix_(o, o)]]])
@@ -217,10 +235,11 @@ def batch_estimate(
     ----------
     model : LinearModel
         Q and P0 must be positive definite (the cost weighs their inverses).
-    y : (N, p) array_like
-    u : (N, m) array_like, optional
-    x0 : (n,) array_like
-        Prior mean of ``x[0]`` (the lab's x1).
+    y : (..., N, p) array_like
+        Leading dimensions are independent series (one factorization serves them all).
+    u : (N, m) or (..., N, m) array_like, optional
+    x0 : (n,) or (..., n) array_like
+        Prior mean of ``x[0]`` (the lab's x1), shared or per series.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]`` (the lab's P1).
     constraints : Constraints, optional
@@ -240,31 +259,98 @@ def batch_estimate(
     >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
     True
     """
-    y, u = model_and_data(model, y, u)
-    x0 = as_state(x0, "x0", model.n)
+    y3, u3, batch = as_batch(model, y, u)
+    x03 = as_batch_state(x0, "x0", model.n, batch)
     P0inv = _prior_information(as_covariance(P0, "P0", model.n))
     if constraints is not None and not isinstance(constraints, Constraints):
         raise ShapeError(f"constraints: expected xhat.Constraints, got "
                          f"{type(constraints).__name__}")
+    constrained = constraints is not None and not constraints.is_empty
+    missing = not np.isfinite(y3.sum())
+    if not constrained and not (missing and len(y3) > 1):
+        return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
+    runs = []
+    for i in range(len(y3)):
+        yi, ui = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3
+        xi = x03[i:i + 1] if len(x03) > 1 else x03
+        runs.append(_constrained(model, yi[0], ui[0], xi[0], P0inv, constraints) if constrained
+                    else _unconstrained(model, yi, ui, xi, P0inv))
+    return _reshape(_stack(runs), batch)
+
+
+def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray,
+                   P0inv: np.ndarray) -> BatchResult:
+    """Series (S, N, p) sharing one observation pattern: one factorization, S solves."""
+    nser, N, p = y3.shape
+    n = model.n
+    observed, pattern = observation_patterns(~np.isnan(y3[0]))
+    blocks = [_weights(model, obs) for obs in observed]
+    stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks])) for k in blocks[0]
+             if k != "W"}
+    W = np.zeros((len(blocks), n + p, n + p))
+    for c, (obs, b) in enumerate(zip(observed, blocks, strict=True)):
+        idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
+        W[c][np.ix_(idx, idx)] = b["W"]
+    Dinv = np.empty((N + 2, n, n))
+    Mk = np.empty((N, n, n))
+    gaps = np.flatnonzero(pattern != pattern[-1]) if len(observed) > 1 else np.empty(0, int)
+    last_missing = int(gaps[-1]) + 1 if gaps.size else 0
+    if not observed[pattern[-1]].all():
+        last_missing = N  # the pattern at the end has gaps: no convergence shortcut
+    Kc, failed = _batch_kernels.factor(pattern, stack["Hkk"], stack["Hnn"], stack["Hoff"],
+                                       P0inv, last_missing, Dinv, Mk)
+    if failed >= 0:
+        raise NumericalError(f"the full-information Hessian lost definiteness at state "
+                             f"{failed}; the problem is too ill-conditioned")
+    X = np.empty((nser, N + 1, n))
+    w = np.empty((nser, N, n))
+    v = np.empty((nser, N, p))
+    cost = np.empty(nser)
+    scalar = n == 1 and p == 1 and model.m <= 1
+    kernel = _batch_kernels.solve_scalar if scalar else _batch_kernels.solve
+    kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"],
+                         stack["Jy_k"], W, Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv,
+                         y3, u3, x03, X, w, v, cost)
+    cov = np.empty((N + 1, n, n))
+    _batch_kernels.covariances(Dinv, Mk, Kc, cov)
+    return BatchResult(X, w, v, cost, cov, "solved")
+
+
+def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                 P0inv: np.ndarray, constraints: Constraints) -> BatchResult:
+    """One series with constraints: the sparse QP by Clarabel."""
     form = information_form(model, y, u, x0, P0inv)
-    if constraints is None or constraints.is_empty:
-        Hd, Hs = form.Hd.copy(), form.Hs.copy()
-        X = np.empty_like(form.rhs)
-        cov = np.empty_like(Hd)
-        failed = _kernels.information_solve(Hd, Hs, form.rhs, X, cov, True)
-        if failed >= 0:
-            raise NumericalError(f"the full-information Hessian lost definiteness at state "
-                                 f"{failed}; the problem is too ill-conditioned")
-        status = "solved"
-    else:
-        A, lower, upper = constraints.rows(model, y, u)
-        H = block_tridiagonal_matrix(form.Hd, form.Hs)
-        flat, status = _solve_qp(H, form.rhs, A, lower, upper)
-        X = flat.reshape(-1, model.n)
-        cov = None
+    A, lower, upper = constraints.rows(model, y, u)
+    H = block_tridiagonal_matrix(form.Hd, form.Hs)
+    flat, status = _solve_qp(H, form.rhs, A, lower, upper)
+    X = flat.reshape(-1, model.n)
     w, v = residuals(model, X, y, u)
     cost = full_information_cost(form, model, X, y, u, x0, P0inv)
-    return BatchResult(X, w, v, cost, cov, status)
+    return BatchResult(X[None], w[None], v[None], np.array([cost]), None, status)
+
+
+def _stack(runs: list[BatchResult]) -> BatchResult:
+    cov = None if runs[0].covariances is None else np.stack([r.covariances for r in runs])
+    return BatchResult(np.concatenate([r.means for r in runs]),
+                       np.concatenate([r.process_noise for r in runs]),
+                       np.concatenate([r.measurement_noise for r in runs]),
+                       np.concatenate([r.cost for r in runs]), cov,
+                       ", ".join(sorted({r.status for r in runs})))
+
+
+def _reshape(r: BatchResult, batch: tuple[int, ...]) -> BatchResult:
+    """From stacked series (S, ...) to the caller's batch shape; covariances shared or not."""
+    def shaped(arr: np.ndarray) -> np.ndarray:
+        return arr.reshape(*batch, *arr.shape[1:])
+
+    cov = r.covariances
+    if cov is not None:
+        if cov.ndim == 4:  # one per series
+            cov = shaped(cov)
+        elif batch:
+            cov = np.broadcast_to(cov, (*batch, *cov.shape))
+    return BatchResult(shaped(r.means), shaped(r.process_noise), shaped(r.measurement_noise),
+                       float(r.cost[0]) if not batch else r.cost.reshape(batch), cov, r.status)
 
 
 def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any):

@@ -1,0 +1,304 @@
+"""Compiled full-information estimation: the block-tridiagonal normal equations in one pass.
+
+The Hessian of the full-information cost depends on the model and on which measurements are
+missing, not on their values, so its block LDL' factorization is computed once and shared by
+every series of a batch; each series then costs one forward and one backward substitution.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _spd_inverse(M, out, L):
+    """inv(M) for a symmetric positive definite M via Cholesky; False if not definite."""
+    n = M.shape[0]
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = M[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    for j in range(n):  # inv(L) in the lower triangle of out
+        out[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * out[k, j]
+            out[i, j] = s / L[i, i]
+    for i in range(n):  # inv(M) = inv(L)' inv(L), kept in L's upper triangle, then copied
+        for j in range(i, n):
+            s = 0.0
+            for k in range(j, n):
+                s += out[k, i] * out[k, j]
+            L[i, j] = s
+    for i in range(n):
+        for j in range(i, n):
+            out[i, j] = L[i, j]
+            out[j, i] = L[i, j]
+    return True
+
+
+CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
+
+
+@_jit
+def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+    """Block LDL' of the Hessian: ``Dinv[k] = D[k]^-1``, ``Mk[k] = H[k+1, k] D[k]^-1``.
+
+    ``H[k, k] = Hkk[c_k] + Hnn[c_{k-1}]`` (with ``P0^-1`` at k = 0 and no ``Hkk`` at k = N),
+    ``H[k+1, k] = Hoff[c_k]``; ``D[k+1] = H[k+1, k+1] - Mk[k] H[k+1, k]'``. Like the Riccati
+    recursion it is (the information filter), D converges; once it repeats to a few ulps after
+    the last missing sample, the interior blocks stop changing. ``Dinv`` has N + 2 slots:
+    slots ``0..Kc`` hold blocks ``0..Kc`` and every interior block ``k > Kc`` equals slot Kc;
+    the last block (k = N, which has no ``Hkk``) goes to slot N + 1. Returns ``(Kc, failed)``.
+    """
+    N = Mk.shape[0]
+    n = Dinv.shape[1]
+    D = np.empty((n, n))
+    L = np.empty((n, n))
+    Kc = N  # until converged, every block has its own slot
+    k = 0
+    while True:
+        last = k == N
+        slot = N + 1 if last else k
+        prev = min(k - 1, Kc)
+        for i in range(n):
+            for j in range(n):
+                s = P0inv[i, j] if k == 0 else Hnn[pattern[k - 1], i, j]
+                if not last:
+                    s += Hkk[pattern[k], i, j]
+                if k > 0:
+                    c = pattern[k - 1]
+                    for a in range(n):
+                        s -= Mk[prev, i, a] * Hoff[c, j, a]
+                D[i, j] = s
+        for i in range(n):
+            for j in range(i + 1, n):
+                s = 0.5 * (D[i, j] + D[j, i])
+                D[i, j] = s
+                D[j, i] = s
+        if not _spd_inverse(D, Dinv[slot], L):
+            return Kc, k
+        if last:
+            return Kc, -1
+        c = pattern[k]
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for a in range(n):
+                    s += Hoff[c, i, a] * Dinv[slot, a, j]
+                Mk[slot, i, j] = s
+        if k > max(last_missing, 0) and Kc == N:
+            change = 0.0
+            scale = 0.0
+            for i in range(n):
+                for j in range(n):
+                    change = max(change, abs(Dinv[k, i, j] - Dinv[k - 1, i, j]))
+                    scale = max(scale, abs(Dinv[k, i, j]))
+            if change <= CONVERGED_RTOL * scale:
+                Kc = k
+                k = N  # every later interior block equals this one; only the last remains
+                continue
+        k += 1
+
+
+@_jit
+def covariances(Dinv, Mk, Kc, cov):
+    """Diagonal blocks of ``H^-1``: ``cov[k] = Dinv[k] + Mk[k]' cov[k+1] Mk[k]``.
+
+    In the interior (``k >= Kc``, constant blocks) the backward recursion converges too; once
+    it repeats to a few ulps the rest of the interior is filled with that value.
+    """
+    N = Mk.shape[0]
+    n = Dinv.shape[1]
+    T = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            cov[N, i, j] = Dinv[N + 1, i, j]
+    k = N - 1
+    while k >= 0:
+        j_ = min(k, Kc)
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for a in range(n):
+                    s += cov[k + 1, i, a] * Mk[j_, a, j]
+                T[i, j] = s
+        change = 0.0
+        scale = 0.0
+        for i in range(n):
+            for j in range(i, n):
+                s = Dinv[j_, i, j]
+                for a in range(n):
+                    s += Mk[j_, a, i] * T[a, j]
+                cov[k, i, j] = s
+                cov[k, j, i] = s
+                change = max(change, abs(s - cov[k + 1, i, j]))
+                scale = max(scale, abs(s))
+        if k > Kc and k < N - 1 and change <= CONVERGED_RTOL * scale:
+            for t in range(Kc, k):
+                for i in range(n):
+                    for j in range(n):
+                        cov[t, i, j] = cov[k, i, j]
+            k = Kc - 1
+            continue
+        k -= 1
+
+
+@_jit
+def solve(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C, D, P0inv,
+          y, u, x0, X, w, v, cost):
+    """Estimates, noises and costs of many series with the shared factorization.
+
+    ``rhs[k] = (Ju_k u_k + Jy_k y_k) + (Ju_next u_{k-1} + Jy_next y_{k-1})`` (plus
+    ``P0^-1 x0`` at k = 0), forward ``z[k] = rhs[k] - Mk[k-1] z[k-1]``, backward
+    ``X[k] = Dinv[k] z[k] - Mk[k]' X[k+1]``. Missing (NaN) measurements contribute nothing;
+    their ``v`` is NaN. ``cost`` is the lab's J.
+    """
+    nser, N, p = y.shape
+    n = A.shape[0]
+    m = B.shape[1]
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    z = np.empty((N + 1, n))
+    t = np.empty(n)
+    r = np.empty(n + p)
+    for s_ in range(nser):
+        us = s_ if su else 0
+        xs = s_ if sx else 0
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += P0inv[i, j] * x0[xs, j]
+            z[0, i] = acc
+        for k in range(N):
+            c = pattern[k]
+            for i in range(n):
+                a_k = 0.0
+                a_n = 0.0
+                for j in range(m):
+                    a_k += Ju_k[c, i, j] * u[us, k, j]
+                    a_n += Ju_next[c, i, j] * u[us, k, j]
+                for j in range(p):
+                    yj = y[s_, k, j]
+                    if not math.isnan(yj):
+                        a_k += Jy_k[c, i, j] * yj
+                        a_n += Jy_next[c, i, j] * yj
+                z[k, i] += a_k
+                t[i] = a_n
+            # z[k] is complete: z[k+1] starts as rhs part from step k minus Mk[k] z[k]
+            j_ = min(k, Kc)
+            for i in range(n):
+                acc = t[i]
+                for j in range(n):
+                    acc -= Mk[j_, i, j] * z[k, j]
+                z[k + 1, i] = acc
+        for k in range(N, -1, -1):
+            slot = N + 1 if k == N else min(k, Kc)
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += Dinv[slot, i, j] * z[k, j]
+                if k < N:
+                    for j in range(n):
+                        acc -= Mk[slot, j, i] * X[s_, k + 1, j]
+                t[i] = acc
+            for i in range(n):
+                X[s_, k, i] = t[i]
+        # noises and the cost
+        total = 0.0
+        for i in range(n):
+            d0 = X[s_, 0, i] - x0[xs, i]
+            for j in range(n):
+                total += d0 * P0inv[i, j] * (X[s_, 0, j] - x0[xs, j])
+        for k in range(N):
+            c = pattern[k]
+            for i in range(n):
+                acc = X[s_, k + 1, i]
+                for j in range(n):
+                    acc -= A[i, j] * X[s_, k, j]
+                for j in range(m):
+                    acc -= B[i, j] * u[us, k, j]
+                w[s_, k, i] = acc
+                r[i] = acc
+            for i in range(p):
+                acc = y[s_, k, i]
+                for j in range(n):
+                    acc -= C[i, j] * X[s_, k, j]
+                for j in range(m):
+                    acc -= D[i, j] * u[us, k, j]
+                v[s_, k, i] = acc
+                r[n + i] = 0.0 if math.isnan(acc) else acc
+            for i in range(n + p):
+                for j in range(n + p):
+                    total += r[i] * W[c, i, j] * r[j]
+        cost[s_] = total
+
+
+@_jit
+def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C, D, P0inv,
+                 y, u, x0, X, w, v, cost):
+    """``solve`` written out for one state, one output and at most one input."""
+    nser, N, _ = y.shape
+    a = A[0, 0]
+    c = C[0, 0]
+    has_u = B.shape[1] == 1
+    b = B[0, 0] if has_u else 0.0
+    d = D[0, 0] if has_u else 0.0
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    p0 = P0inv[0, 0]
+    z = np.empty(N + 1)
+    for s_ in range(nser):
+        us = s_ if su else 0
+        x0s = x0[s_ if sx else 0, 0]
+        zk = p0 * x0s
+        for k in range(N):
+            pc = pattern[k]
+            uk = u[us, k, 0] if has_u else 0.0
+            yk = y[s_, k, 0]
+            a_k = Ju_k[pc, 0, 0] * uk if has_u else 0.0
+            a_n = Ju_next[pc, 0, 0] * uk if has_u else 0.0
+            if not math.isnan(yk):
+                a_k += Jy_k[pc, 0, 0] * yk
+                a_n += Jy_next[pc, 0, 0] * yk
+            zk += a_k
+            z[k] = zk
+            zk = a_n - Mk[min(k, Kc), 0, 0] * zk
+        z[N] = zk
+        xk = Dinv[N + 1, 0, 0] * zk
+        X[s_, N, 0] = xk
+        for k in range(N - 1, -1, -1):
+            j = min(k, Kc)
+            xk = Dinv[j, 0, 0] * z[k] - Mk[j, 0, 0] * xk
+            X[s_, k, 0] = xk
+        d0 = X[s_, 0, 0] - x0s
+        total = d0 * p0 * d0
+        for k in range(N):
+            pc = pattern[k]
+            uk = u[us, k, 0] if has_u else 0.0
+            xk = X[s_, k, 0]
+            wk = X[s_, k + 1, 0] - a * xk - b * uk
+            vk = y[s_, k, 0] - c * xk - d * uk
+            w[s_, k, 0] = wk
+            v[s_, k, 0] = vk
+            if math.isnan(vk):
+                total += wk * W[pc, 0, 0] * wk
+            else:
+                total += (wk * W[pc, 0, 0] * wk + 2.0 * wk * W[pc, 0, 1] * vk
+                          + vk * W[pc, 1, 1] * vk)
+        cost[s_] = total
