@@ -372,3 +372,74 @@ def means_pass_scalar(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, l
                 x = a * x + b * uk + G[j, 0, 0] * v
         xp[s_, N, 0] = x
         loglik[s_] = -0.5 * (nobs * LOG_2PI + ll + quad)
+
+
+@_jit
+def mhe_store(data, h, Nw, y, u):
+    """Check a sample and put it in the doubled ring buffer ``data`` (2 Nw, p + m) at h.
+
+    Returns 0 (stored), 1 (stored, y has a missing entry), 2 (y infinite) or 3 (u not
+    finite); nothing is stored for 2 and 3.
+    """
+    p = y.shape[0]
+    m = u.shape[0]
+    status = 0
+    for i in range(p):
+        if math.isnan(y[i]):
+            status = 1
+        elif math.isinf(y[i]):
+            return 2
+    for i in range(m):
+        if not math.isfinite(u[i]):
+            return 3
+    for i in range(p):
+        data[h, i] = y[i]
+        data[h + Nw, i] = y[i]
+    for i in range(m):
+        data[h, p + i] = u[i]
+        data[h + Nw, p + i] = u[i]
+    return status
+
+
+@_jit
+def mhe_mapped(Kx, Kd, data, start, L, xbar, out):
+    """``out = Kx xbar + Kd vec(data[start:start + L])``: the unconstrained window estimate."""
+    n = Kx.shape[0]
+    q = data.shape[1]
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Kx[i, j] * xbar[j]
+        for r in range(L):
+            for c in range(q):
+                s += Kd[i, r * q + c] * data[start + r, c]
+        out[i] = s
+
+
+@_jit
+def mhe_qp_data(G, g0, A, data, start, L, xbar, out):
+    """The window QP's vectors, and whether its unconstrained minimizer is already feasible.
+
+    ``out = g0 + G [xbar; vec(data[start:start + L])]`` stacks the unconstrained minimizer X
+    (K n), the linear term rhs (K n) and the bounds lo, hi (r each). Returns True when
+    ``lo <= A X <= hi``, in which case X solves the constrained QP as well.
+    """
+    n = xbar.shape[0]
+    q = data.shape[1]
+    nq = L * q
+    for i in range(out.shape[0]):
+        s = g0[i]
+        for j in range(n):
+            s += G[i, j] * xbar[j]
+        for t in range(nq):
+            s += G[i, n + t] * data[start + t // q, t % q]
+        out[i] = s
+    Kn = A.shape[1]
+    r = A.shape[0]
+    for i in range(r):
+        ax = 0.0
+        for j in range(Kn):
+            ax += A[i, j] * out[j]
+        if ax < out[2 * Kn + i] or ax > out[2 * Kn + r + i]:
+            return False
+    return True

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
+from . import _filter_kernels, _kernels
 from ._validate import as_choice, as_covariance, as_positive_int, as_state, model_and_data
 from .batch import (
     _prior_information,
@@ -65,10 +65,15 @@ class _WindowMap:
     """Window of ``L`` samples with arrival information ``Pinv``: ``H X = Rx xbar + Rd d``."""
 
     H: np.ndarray          # (K n, K n), K = L + 1
+    H2: np.ndarray         # 2 H, the QP's Hessian
     Rx: np.ndarray         # (K n, n)
     Rd: np.ndarray         # (K n, L (p + m)), data ordered [y_0, u_0, y_1, u_1, ...]
-    Kx: np.ndarray         # last block row of H^-1 Rx
-    Kd: np.ndarray         # last block row of H^-1 Rd
+    Xx: np.ndarray         # H^-1 Rx: the unconstrained window states are Xx xbar + Xd d
+    Xd: np.ndarray         # H^-1 Rd
+    Kx: np.ndarray         # last block row of Xx
+    Kd: np.ndarray         # last block row of Xd
+    G: np.ndarray | None   # constrained only: [X; rhs; lo; hi] = g0 + G [xbar; d]
+    g0: np.ndarray | None
 
 
 class MovingHorizonEstimator:
@@ -138,6 +143,12 @@ class MovingHorizonEstimator:
         self._full = np.ones(p, dtype=bool)
         self._maps: dict[tuple[int, int], _WindowMap] = {}
         self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._sense: dict[int, np.ndarray] = {}
+        self._state_box = self.constraints is not None and (
+            self.constraints.x_min is not None or self.constraints.x_max is not None)
+        self._y_buf = np.empty(p)
+        self._u_buf = np.empty(m)
+        self._u_zero = np.zeros(m)
         self._bounds: dict[int, tuple] = {}
         self.last_active = False
 
@@ -165,40 +176,47 @@ class MovingHorizonEstimator:
         """
         model = self.model
         p, m, Nw = model.p, model.m, self.horizon
-        y = self._sample(y_k, p, "y_k", allow_nan=True)
+        y = self._sample(y_k, p, "y_k", self._y_buf)
         if u_k is None:
             if model.inputs_required:
                 raise ShapeError(f"u_k: expected an input of shape ({m},) since the model's B "
                                  "or D is nonzero, got None")
-            u = np.zeros(m)
+            u = self._u_zero
         else:
-            u = self._sample(u_k, m, "u_k", allow_nan=False)
+            u = self._sample(u_k, m, "u_k", self._u_buf)
         t = self._count  # index of this sample
-        missing = bool(np.isnan(y).any())
+        h = t % Nw
+        status = _filter_kernels.mhe_store(self._data, h, Nw, y, u)
+        if status >= 2:
+            bad = ("y_k", "infinite value; use NaN for a missing measurement") if status == 2 \
+                else ("u_k", "expected finite values")
+            raise DataError(f"{bad[0]}: {bad[1]}, got {(y if status == 2 else u).tolist()}")
+        missing = status == 1
         if missing:
             self._last_missing = t
-        h = t % Nw
-        self._data[h, :p] = y
-        self._data[h, p:] = u
-        self._data[h + Nw] = self._data[h]
         if self.arrival == "kalman":
             self._advance_covariance(t, ~np.isnan(y) if missing else self._full)
         self._count = t + 1
         L = min(t + 1, Nw)
         s = t + 1 - L  # window's first state
         xbar = self._pred[s % (Nw + 1)]
-        window = self._data[h + Nw - L + 1:h + Nw + 1]
+        start = h + Nw - L + 1
         key = (L, self._arrival_id(s))
+        out = self._pred[(t + 1) % (Nw + 1)]
         if t - self._last_missing < Nw:
-            est = self._solve_direct(window, xbar, s, missing=True)
+            out[:] = self._solve_direct(self._data[start:start + L], xbar, s, missing=True)
         elif key in self._maps or key[1] <= 0 or self._P_converged:
             # a map pays off only when it will be used again: fixed weights, or a converged
             # Kalman arrival covariance
-            est = self._solve_mapped(window, xbar, s, L)
+            wm = self._window_map(L, s)
+            _filter_kernels.mhe_mapped(wm.Kx, wm.Kd, self._data, start, L, xbar, out)
+            if self.constraints is None:
+                self.last_active = False
+            else:
+                out[:] = self._solve_mapped_qp(wm, start, L, xbar, out)
         else:
-            est = self._solve_direct(window, xbar, s, missing=False)
-        self._pred[(t + 1) % (Nw + 1)] = est
-        return est.copy()
+            out[:] = self._solve_direct(self._data[start:start + L], xbar, s, missing=False)
+        return out.copy()
 
     def run(self, y: Any, u: Any = None) -> MHEResult:
         """Estimate a whole record with a fresh estimator of the same settings.
@@ -237,19 +255,18 @@ class MovingHorizonEstimator:
 
     # ------------------------------------------------------------------------ internals
     @staticmethod
-    def _sample(value: Any, size: int, name: str, *, allow_nan: bool) -> np.ndarray:
+    def _sample(value: Any, size: int, name: str, buffer: np.ndarray) -> np.ndarray:
+        """One sample as a float vector (size,); a plain number goes into ``buffer``."""
+        if size == 1 and isinstance(value, float | int) and not isinstance(value, bool):
+            buffer[0] = value
+            return buffer
         arr = np.asarray(value)
-        if arr.dtype.kind not in "fiub":
+        if arr.dtype.kind not in "fiu":
             raise ShapeError(f"{name}: expected real numbers, got {arr.dtype} {value!r}"[:160])
-        arr = arr.astype(float).reshape(-1)
-        if arr.shape != (size,):
+        if arr.size != size:
             raise ShapeError(f"Incompatible dimensions of {name}: expected ({size},) but found "
                              f"{np.shape(value)}")
-        if not allow_nan and not np.isfinite(arr).all():
-            raise DataError(f"{name}: expected finite values, got {arr}")
-        if allow_nan and np.isinf(arr).any():
-            raise DataError(f"{name}: infinite value {arr}; use NaN for a missing measurement")
-        return arr
+        return np.ascontiguousarray(arr, dtype=float).reshape(size)
 
     def _advance_covariance(self, t: int, observed: np.ndarray) -> None:
         """P(t+1|t) from P(t|t-1), unless the recursion has converged and nothing is missing."""
@@ -336,25 +353,41 @@ class MovingHorizonEstimator:
             self._maps.clear()
         H, Rx, Rd = self._window_system(L, s)
         n = self.model.n
-        last = np.linalg.solve(H, np.hstack([Rx, Rd]))[-n:]
-        wm = _WindowMap(H, Rx, Rd, np.ascontiguousarray(last[:, :n]),
-                        np.ascontiguousarray(last[:, n:]))
+        full = np.linalg.solve(H, np.hstack([Rx, Rd]))
+        G = g0 = None
+        if self.constraints is not None:
+            _, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
+            pad = np.zeros((len(lo0), n))
+            G = np.ascontiguousarray(np.vstack([full, np.hstack([Rx, Rd]),
+                                                np.hstack([pad, Lo]), np.hstack([pad, Hi])]))
+            g0 = np.concatenate([np.zeros(2 * H.shape[0]), lo0, hi0])
+        wm = _WindowMap(H, 2.0 * H, Rx, Rd, np.ascontiguousarray(full[:, :n]),
+                        np.ascontiguousarray(full[:, n:]), np.ascontiguousarray(full[-n:, :n]),
+                        np.ascontiguousarray(full[-n:, n:]), G, g0)
         self._maps[key] = wm
         return wm
 
-    def _solve_mapped(self, window: np.ndarray, xbar: np.ndarray, s: int, L: int) -> np.ndarray:
-        wm = self._window_map(L, s)
-        d = window.reshape(-1)
-        est = wm.Kx @ xbar + wm.Kd @ d
-        if self.constraints is None:
+    def _solve_mapped_qp(self, wm: _WindowMap, start: int, L: int, xbar: np.ndarray,
+                         free: np.ndarray) -> np.ndarray:
+        """The constrained window from precomputed matrices; ``free`` is the unconstrained
+        answer, returned as it is when the unconstrained window already satisfies every
+        constraint (then it is the constrained minimizer too, and no QP is solved)."""
+        A = self._window_bounds_maps(L)[0]
+        out = np.empty(wm.G.shape[0])
+        if _filter_kernels.mhe_qp_data(wm.G, wm.g0, A, self._data, start, L, xbar, out):
             self.last_active = False
-            return est
-        rhs = wm.Rx @ xbar + wm.Rd @ d
-        A, lo, hi = self._window_bounds(L, d)
-        return self._qp(wm.H, rhs, A, lo, hi, est)
+            return free
+        Kn, r = A.shape[1], A.shape[0]
+        return self._qp(wm.H, out[Kn:2 * Kn], A, out[2 * Kn:2 * Kn + r], out[2 * Kn + r:],
+                        None, H2=wm.H2)
 
     def _window_bounds(self, L: int, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Constraint rows of a full window, with bounds affine in the window data ``d``."""
+        A, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
+        return A, lo0 + Lo @ d, hi0 + Hi @ d
+
+    def _window_bounds_maps(self, L: int) -> tuple[np.ndarray, ...]:
+        """``A``, ``lo0``, ``hi0``, ``Lo``, ``Hi`` with bounds ``lo0 + Lo d``, ``hi0 + Hi d``."""
         cached = self._bounds.get(L)
         if cached is None:
             model = self.model
@@ -378,11 +411,11 @@ class MovingHorizonEstimator:
             hi0 = np.where(np.isfinite(hi0), hi0, _BIG)
             cached = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
             self._bounds[L] = cached
-        A, lo0, hi0, Lo, Hi = cached
-        return A, lo0 + Lo @ d, hi0 + Hi @ d
+        return cached
 
     def _qp(self, H: np.ndarray, rhs: np.ndarray, A: np.ndarray, lo: np.ndarray,
-            hi: np.ndarray, start: np.ndarray | None) -> np.ndarray:
+            hi: np.ndarray, start: np.ndarray | None, H2: np.ndarray | None = None
+            ) -> np.ndarray:
         """min X'HX - 2 rhs'X s.t. lo <= A X <= hi by DAQP; returns the window's last state."""
         import daqp
 
@@ -390,17 +423,22 @@ class MovingHorizonEstimator:
         if A.shape[0] == 0:
             self.last_active = False
             return np.linalg.solve(H, rhs)[-n:]
-        x, _, flag, info = daqp.solve(2.0 * H, -2.0 * rhs, A, hi, lo, np.zeros(len(lo),
-                                      dtype=np.int32))
+        sense = self._sense.get(len(lo))
+        if sense is None:
+            sense = self._sense[len(lo)] = np.zeros(len(lo), dtype=np.int32)
+        # Box bounds on the states are the first rows (an identity block): DAQP takes them as
+        # simple bounds, which its active-set steps handle far more cheaply than general rows.
+        simple = len(rhs) if self._state_box else 0
+        x, _, flag, info = daqp.solve(2.0 * H if H2 is None else H2, -2.0 * rhs, A[simple:], hi,
+                                      lo, sense)
         if flag < 1:
             names = {-1: "primal infeasible", -2: "cycling", -3: "unbounded",
                      -4: "iteration limit", -5: "nonconvex", -6: "initial working set "
                      "overdetermined"}
             raise SolverError(f"constraints: the MHE window QP at sample {self._count - 1} "
                               f"failed: DAQP reports {names.get(flag, 'exit flag ' + str(flag))}")
-        lam = np.asarray(info["lam"])
-        self.last_active = bool(np.any(np.abs(lam) > 0.0))
-        return np.asarray(x)[-n:]
+        self.last_active = bool(np.any(info["lam"]))
+        return x[-n:]
 
     def _solve_direct(self, window: np.ndarray, xbar: np.ndarray, s: int, *,
                       missing: bool) -> np.ndarray:
