@@ -1,9 +1,23 @@
+import json
+import os
+import stat
+import struct
+
 import numpy as np
 import pytest
 import scipy.io
 
 import xhat
-from xhat.io import Record, read_record, write_record
+from xhat.io import (
+    Record,
+    atomic_write,
+    read_inputs,
+    read_model,
+    read_record,
+    write_estimates,
+    write_model,
+    write_record,
+)
 
 
 def test_csv_round_trip_keeps_missing_values(tmp_path):
@@ -55,3 +69,367 @@ def test_missing_and_corrupt_files(tmp_path):
     (tmp_path / "bin.csv").write_bytes(b"\xff\xfe\x00")
     with pytest.raises(xhat.DataError, match=r"bin\.csv"):
         read_record(tmp_path / "bin.csv")
+
+
+# ------------------------------------------------------------------------ CSV, hardened
+@pytest.mark.parametrize(
+    ("text", "where"),
+    [
+        ("  \n\n", "empty"),
+        ("u1,y1\n\n\n", r"no data rows after the header \(line 1\)"),
+        ("u1,y1\n1,2\n1,2,3\n", r"line 3: expected 2 values \(u1,y1\), found 3$"),
+        ("u1,y1\n1,2\n1\n", r"line 3: expected 2 values \(u1,y1\), found 1 \(is the line cut"),
+        ("u1,y1\n1,2\n\n\n1,x\n", r"line 5, column 'y1': not a number: 'x'"),
+        ("u1,y1\nnan,2\n", r"line 2, column 'u1': missing input value 'nan'"),
+        ("u1,y1\n1,2\ninf,2\n", r"line 3, column 'u1': infinite input value 'inf'"),
+        ("u1,x1,y1\n1,,2\n", r"line 2, column 'x1': missing true state value"),
+        ("u1,y1\n1,-inf\n", r"line 2, column 'y1': infinite value '-inf'"),
+        ("u1,y1\n1,1e999\n", r"line 2, column 'y1': infinite value '1e999'"),
+        ("u1,y1\n1,1+2j\n", r"line 2, column 'y1': not a number: '1\+2j'"),
+        ("u1,y1,y1\n1,2,3\n", r"line 1: duplicate column 'y1' \(columns 2 and 3\)"),
+        ("u1,y1,Y1\n1,2,3\n", r"line 1: duplicate column 'Y1' \(columns 2 and 3\)"),
+        ("u2,u1,y1\n1,1,1\n", r"line 1, column 'u2': expected u1 here"),
+        ("u1,u3,y1\n1,1,1\n", r"line 1, column 'u3': expected u2 here"),
+        ("y1,y01\n1,1\n", r"line 1, column 2: unknown column name 'y01'"),
+        ("u1,x1\n1,2\n", r"line 1: no measurement column"),
+        ("u1,,y1\n1,2,3\n", r"line 1, column 2: empty column name"),
+        ("\n\nu1,time\n1,2\n", r"line 3, column 2: unknown column name 'time'"),
+        ("u1,y1\n1,2\nu1,y1\n1,2\n", r"line 3, column 'u1': not a number: 'u1'"),
+        ('u1,y1\n1,"2\n', r"line \d+: unreadable CSV"),
+        ("u1,y1\n1," + "9" * 200_000 + "\n", r"line 2: unreadable CSV \(field larger"),
+        ("y" + "1" * 9 + "\n1\n", r"unknown column name 'y111111111'"),
+    ],
+)
+def test_every_csv_problem_names_file_line_and_column(tmp_path, text, where):
+    path = tmp_path / "bad.csv"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(xhat.DataError, match=where) as info:
+        read_record(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message
+    assert path.read_text(encoding="utf-8") == text
+
+
+@pytest.mark.parametrize(
+    ("raw", "where"),
+    [
+        (b"u1,y1\n1,2\xe9\n", r"line 2: not UTF-8 text \(byte 0xe9\)"),
+        ("u1,y1\n1,2\n".encode("utf-16"), "UTF-16"),
+        (b"u1,y1\n1\x00,2\n", "line 2: a NUL byte"),
+        (bytes(range(256)) * 4, "NUL byte"),
+    ],
+)
+def test_binary_and_wrongly_encoded_csv(tmp_path, raw, where):
+    path = tmp_path / "bad.csv"
+    path.write_bytes(raw)
+    with pytest.raises(xhat.DataError, match=where):
+        read_record(path)
+
+
+def test_csv_tolerates_bom_crlf_case_quotes_and_group_order(tmp_path):
+    path = tmp_path / "d.csv"
+    path.write_bytes(b'\xef\xbb\xbfY1,U1\r\n"2.5",1\r\n\r\n,1\r\n')
+    rec = read_record(path)
+    np.testing.assert_array_equal(rec.u, [[1.0], [1.0]])
+    np.testing.assert_array_equal(rec.y, [[2.5], [np.nan]])
+    assert rec.x is None and rec.lines.tolist() == [2, 4]
+    assert rec.locate(1) == "line 4"
+
+
+def test_single_column_record_keeps_its_missing_rows(tmp_path):
+    rec = Record(u=np.zeros((3, 0)), y=np.array([[1.0], [np.nan], [3.0]]))
+    back = read_record(write_record(tmp_path / "y.csv", rec))
+    np.testing.assert_array_equal(back.y, rec.y)
+    assert back.u.shape == (3, 0)
+
+
+def test_directory_and_missing_file(tmp_path):
+    with pytest.raises(xhat.DataError, match="is a directory"):
+        read_record(tmp_path)
+    with pytest.raises(xhat.DataError, match=r"none\.mat: no such data file"):
+        read_record(tmp_path / "none.mat")
+
+
+# --------------------------------------------------------------------------- MATLAB files
+def _mat(path, variables, **options):
+    scipy.io.savemat(path, variables, **options)
+    return path
+
+
+@pytest.mark.parametrize("options", [{}, {"do_compression": True}, {"format": "4"}])
+def test_mat_variables_in_every_format(tmp_path, options):
+    u, x, y = np.ones((5, 1)), np.arange(5.0)[:, None], np.linspace(0, 1, 10).reshape(5, 2)
+    path = _mat(tmp_path / "d.mat", {"u": u, "x": x, "y": y}, **options)
+    rec = read_record(path)
+    np.testing.assert_array_equal(rec.u, u)
+    np.testing.assert_array_equal(rec.x, x)
+    np.testing.assert_array_equal(rec.y, y)
+    assert rec.lines is None and rec.locate(2) == "row 3"
+
+
+def test_mat_small_integer_storage_and_row_vectors(tmp_path):
+    # MATLAB stores integer-valued doubles in small types; a row vector is read as a series
+    path = _mat(tmp_path / "d.mat", {"u": np.ones((1, 4), dtype=np.uint8),
+                                     "y": np.array([[1.0, 2.0, 3.0, np.nan]])})
+    rec = read_record(path)
+    assert rec.u.dtype == np.float64 and rec.u.shape == (4, 1)
+    np.testing.assert_array_equal(rec.y[:, 0], [1.0, 2.0, 3.0, np.nan])
+    single = read_record(_mat(tmp_path / "one.mat", {"y": np.array([[1.0, 2.0]])}), p=2)
+    assert single.y.shape == (1, 2)
+
+
+def _big_endian_mat(name: bytes, arr: np.ndarray, *, small_name: bool) -> bytes:
+    header = b"MATLAB 5.0 MAT-file, hand-made big-endian".ljust(116) + bytes(8) + b"\x01\x00MI"
+
+    def element(kind: int, payload: bytes) -> bytes:
+        return struct.pack(">II", kind, len(payload)) + payload + bytes(-len(payload) % 8)
+
+    flags = element(6, struct.pack(">II", 6, 0))
+    dims = element(5, struct.pack(">ii", *arr.shape))
+    if small_name:
+        label = struct.pack(">I", (len(name) << 16) | 1) + name.ljust(4, b"\0")
+    else:
+        label = element(1, name)
+    body = flags + dims + label + element(9, arr.astype(">f8").tobytes(order="F"))
+    return header + struct.pack(">II", 14, len(body)) + body
+
+
+@pytest.mark.parametrize("small_name", [True, False])
+def test_mat_big_endian_written_by_hand(tmp_path, small_name):
+    data = np.array([[1.0, 10.0, 1.5], [1.0, 10.8, 1.9]])
+    path = tmp_path / "be.mat"
+    path.write_bytes(_big_endian_mat(b"data", data, small_name=small_name))
+    rec = read_record(path)
+    np.testing.assert_array_equal(np.hstack([rec.u, rec.x, rec.y]), data)
+
+
+def test_corrupt_type_code_is_an_error_not_a_crash(tmp_path):
+    # scipy.io.loadmat dereferences an unchecked table entry here and kills the interpreter
+    path = _mat(tmp_path / "d.mat", {"data": np.ones((3, 3))})
+    raw = bytearray(path.read_bytes())
+    real_tag = raw.index(struct.pack("<II", 9, 72))
+    raw[real_tag] = 0xB1
+    path.write_bytes(bytes(raw))
+    with pytest.raises(xhat.DataError, match="unknown data type code 177"):
+        read_record(path)
+
+
+@pytest.mark.parametrize(
+    ("variables", "where"),
+    [
+        ({"data": np.array([[1 + 2j, 1.0, 1.0]])}, "variable 'data' is a complex array"),
+        ({"y": np.ones((2, 1), dtype=complex)}, "variable 'y' is a complex array"),
+        ({"data": np.array([1, "a"], dtype=object)}, "variable 'data' is a cell array"),
+        ({"data": "text"}, "variable 'data' is a character array"),
+        ({"data": np.ones((2, 3, 3))}, "variable 'data' is a 3-D array"),
+        ({"measurements": np.ones((3, 1))}, r"expected a variable 'data'.*found 'measurements'"),
+        ({"data": np.ones((3, 4))}, r"'data' has 4 columns; expected \[u x y\] \(3\)"),
+        ({"data": np.zeros((0, 3))}, "'data' is empty"),
+        ({"y": np.ones((4, 1)), "u": np.ones((3, 1))}, "'u' has 3 rows but 'y' has 4"),
+        ({"data": np.array([[1.0, 1, 1], [np.nan, 1, 1]])},
+         r"variable 'data', row 2, column 1 \(u1\): missing input value nan"),
+        ({"data": np.array([[1.0, 1, 1], [1, 1, 1], [1, 1, -np.inf]])},
+         r"variable 'data', row 3, column 3 \(y1\): infinite measurement value -inf"),
+        ({"y": np.ones((2, 1)), "x": np.array([[1.0], [np.inf]])},
+         r"variable 'x', row 2, column 1 \(x1\): infinite true state"),
+    ],
+)
+def test_mat_problems_name_the_variable_row_and_column(tmp_path, variables, where):
+    path = _mat(tmp_path / "d.mat", variables)
+    before = path.read_bytes()
+    with pytest.raises(xhat.DataError, match=where) as info:
+        read_record(path)
+    assert str(info.value).startswith(f"{path}: ")
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("cut", [0, 3, 100, 127, 128, 150, -9, -1])
+def test_truncated_mat_files(tmp_path, cut):
+    raw = _mat(tmp_path / "full.mat", {"data": np.ones((4, 3))}).read_bytes()
+    path = tmp_path / "cut.mat"
+    path.write_bytes(raw[:cut])
+    with pytest.raises(xhat.DataError, match=r"cut\.mat: "):
+        read_record(path)
+
+
+def test_hdf5_mat_file_is_refused_with_advice(tmp_path):
+    header = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, HDF5 schema 1.00 .".ljust(116)
+    path = tmp_path / "v73.mat"
+    path.write_bytes(header + bytes(8) + b"\x00\x02IM" + b"\x89HDF\r\n\x1a\n" + bytes(400))
+    with pytest.raises(xhat.DataError, match=r"v7\.3 \(HDF5\).*-v7"):
+        read_record(path)
+
+
+def test_write_record_as_mat_reads_back(tmp_path):
+    rec = Record(u=np.ones((4, 2)), y=np.array([[1.0], [np.nan], [2.0], [3.0]]),
+                 x=np.arange(4.0)[:, None])
+    back = read_record(write_record(tmp_path / "r.mat", rec))
+    for a, b in ((back.u, rec.u), (back.y, rec.y), (back.x, rec.x)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_read_inputs(tmp_path):
+    (tmp_path / "u.csv").write_text("u1,u2,y1\n1,2,3\n4,5,\n")
+    np.testing.assert_array_equal(read_inputs(tmp_path / "u.csv", m=2), [[1, 2], [4, 5]])
+    with pytest.raises(xhat.DataError, match=r"u\.csv: line 1: 2 input column\(s\), expected m"):
+        read_inputs(tmp_path / "u.csv", m=1)
+    (tmp_path / "y.csv").write_text("y1\n1\n")
+    with pytest.raises(xhat.DataError, match="line 1: no input column"):
+        read_inputs(tmp_path / "y.csv")
+    _mat(tmp_path / "u.mat", {"u": np.ones((1, 3))})
+    assert read_inputs(tmp_path / "u.mat", m=1).shape == (3, 1)
+    _mat(tmp_path / "bad.mat", {"u": np.array([[1.0], [np.nan]])})
+    with pytest.raises(xhat.DataError, match=r"variable 'u', row 2, column 1"):
+        read_inputs(tmp_path / "bad.mat")
+
+
+# ---------------------------------------------------------------------------- writing
+def test_atomic_write_failure_leaves_the_target_and_no_temporary(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_text("old")
+    target.chmod(0o640)
+
+    def fail(fh):
+        fh.write("half")
+        raise RuntimeError("stop")
+
+    with pytest.raises(RuntimeError, match="stop"):
+        atomic_write(target, fail)
+    assert target.read_text() == "old" and os.listdir(tmp_path) == ["out.txt"]
+    atomic_write(target, lambda fh: fh.write("new"))
+    assert target.read_text() == "new" and stat.S_IMODE(target.stat().st_mode) == 0o640
+
+
+def test_atomic_write_new_file_gets_umask_permissions(tmp_path):
+    umask = os.umask(0o027)
+    try:
+        path = atomic_write(tmp_path / "sub" / "new.txt", lambda fh: fh.write("x"))
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+
+
+def test_write_estimates_columns(tmp_path):
+    means = np.arange(6.0).reshape(3, 2)
+    path = write_estimates(tmp_path / "e.csv", means)
+    assert path.read_text().splitlines()[0] == "k,xhat1,xhat2"
+    path = write_estimates(tmp_path / "e.csv", means, means - 1, means + 1)
+    lines = path.read_text().splitlines()
+    assert lines[0] == "k,xhat1,xhat2,lower1,lower2,upper1,upper2"
+    assert lines[3] == "2,4.0,5.0,3.0,4.0,5.0,6.0"
+    with pytest.raises(xhat.ShapeError, match="both or neither"):
+        write_estimates(tmp_path / "f.csv", means, means)
+    assert not (tmp_path / "f.csv").exists()
+
+
+# --------------------------------------------------------------------------- model files
+def _two_state(**changes):
+    spec = {"A": [[0.9, 0.1], [0.0, 0.8]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]],
+            "Q": [[0.1, 0.0], [0.0, 0.1]], "R": [[0.2]], "x0": [1.0, 0.0],
+            "P0": [[1.0, 0.0], [0.0, 1.0]]}
+    spec.update(changes)
+    return {k: v for k, v in spec.items() if v is not None}
+
+
+def _model_file(tmp_path, spec, name="m.json"):
+    path = tmp_path / name
+    path.write_text(spec if isinstance(spec, str) else json.dumps(spec, indent=1))
+    return path
+
+
+def test_model_round_trip_is_exact(tmp_path):
+    model = xhat.LinearModel([[0.9, 0.1], [0.0, 0.8]], [[0.0], [1.0]], [[1.0, 0.0]],
+                             [[0.5]], Q=[[0.1, 0.02], [0.02, 0.1]], R=[[0.2]],
+                             S=[[0.01], [0.0]])
+    path = write_model(tmp_path / "m.json", model, x0=[1.0, 2.0], P0=np.eye(2) / 3)
+    back, prior = read_model(path)
+    for key in "ABCDQRS":
+        np.testing.assert_array_equal(getattr(back, key), getattr(model, key))
+    np.testing.assert_array_equal(prior["x0"], [1.0, 2.0])
+    np.testing.assert_array_equal(prior["P0"], np.eye(2) / 3)
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_model_without_inputs_or_prior(tmp_path):
+    model, prior = read_model(_model_file(tmp_path, {"A": 0.5, "C": 1, "Q": 1, "R": 1}))
+    assert (model.n, model.m, model.p) == (1, 0, 1) and prior == {}
+    back, _ = read_model(write_model(tmp_path / "w.json", model))
+    assert back.m == 0
+
+
+def test_continuous_model_is_discretized(tmp_path):
+    path = _model_file(tmp_path, {"A": -0.1, "B": 2, "C": 0.1, "Q": 0.1, "R": 0.1, "T": 1})
+    model, _ = read_model(path)
+    ref = xhat.LinearModel.from_continuous(-0.1, 2.0, 0.1, T=1.0, Q=0.1, R=0.1)
+    np.testing.assert_array_equal(model.A, ref.A)
+    np.testing.assert_array_equal(model.B, ref.B)
+
+
+@pytest.mark.parametrize(
+    ("spec", "error", "where"),
+    [
+        ("", xhat.DataError, "the model file is empty"),
+        ('{\n  "A": [[0.9]],\n  "C": [[1]]\n  "Q": 1}', xhat.DataError,
+         r"line 4, column 3: invalid JSON: Expecting ',' delimiter"),
+        ("[1, 2]", xhat.DataError, "expected a JSON object"),
+        ('{"A": 1, "C": 1, "Q": 1, "R": 1, "Q": 2}', xhat.DataError,
+         r"line 1: duplicate key 'Q'"),
+        ('{"A": ' + "1" * 5000 + "}", xhat.DataError, "invalid JSON"),
+        ('{"A": ' + "[" * 100_000 + "}", xhat.DataError, "nested too deeply"),
+        (_two_state(q=1), xhat.DataError, r"line \d+: unknown key 'q'; expected A, B, C"),
+        (_two_state(R=None), xhat.DataError, "missing key 'R'"),
+        (_two_state(A=None), xhat.DataError, "missing key 'A'"),
+        (_two_state(A=[[0.9, "x"], [0, 1]]), xhat.DataError,
+         r"A: expected numbers, got a string '\"x\"' in row 0, column 1"),
+        (_two_state(A="1+2j"), xhat.DataError, r"A: expected a number or a matrix.*string"),
+        (_two_state(A=[[0.9, 0.1], [0.0]]), xhat.DataError, "rows of different lengths"),
+        (_two_state(A=[[[0.9]]]), xhat.DataError, "A: expected numbers, got a list"),
+        (_two_state(A=[[True, 0], [0, 1]]), xhat.DataError, "got a boolean"),
+        (_two_state(T=-1), xhat.DataError, "T: expected a positive sample time"),
+        (_two_state(T=[1]), xhat.DataError, "T: expected a positive sample time"),
+        (_two_state(A=[[float("nan"), 0], [0, 1]]), xhat.DataError, "A: expected finite"),
+        (_two_state(A=[[10**400, 0], [0, 1]]), xhat.DataError, "A: expected finite"),
+        (_two_state(A=[[1.0, 0.0]]), xhat.ShapeError, "A: expected a square matrix"),
+        (_two_state(B=[[1.0]]), xhat.ShapeError, r"dimensions of B: expected \(2, any\)"),
+        (_two_state(Q=[[0.1, 0.05], [0.0, 0.1]]), xhat.ShapeError, "Q: expected a symmetric"),
+        (_two_state(Q=[[0.1, 0.0], [0.0, -0.1]]), xhat.ShapeError,
+         "Q: expected a positive semi-definite"),
+        (_two_state(R=[[0.0]]), xhat.ShapeError, "R: expected a positive definite"),
+        (_two_state(P0=[[1.0, 0.5], [0.0, 1.0]]), xhat.ShapeError, "P0: expected a symmetric"),
+        (_two_state(P0=[[1.0, 2.0], [2.0, 1.0]]), xhat.ShapeError,
+         "P0: expected a positive semi-definite"),
+        (_two_state(P0=[[1.0]]), xhat.ShapeError, r"dimensions of P0: expected \(2, 2\)"),
+        (_two_state(x0=[1.0, 2.0, 3.0]), xhat.ShapeError, r"dimensions of x0: expected \(2,\)"),
+        (_two_state(A=[[1e308, 0], [0, 1]], T=1e300), xhat.DataError,
+         "numbers overflow floating point"),
+        (_two_state(Q=[[1e308, 1e308], [1e308, 1e308]]), xhat.DataError,
+         "numbers overflow floating point"),
+    ],
+)
+def test_model_file_problems(tmp_path, spec, error, where):
+    path = _model_file(tmp_path, spec)
+    before = path.read_bytes()
+    with pytest.raises(error, match=where) as info:
+        read_model(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message
+    assert path.read_bytes() == before
+
+
+def test_model_key_errors_give_the_line(tmp_path):
+    text = '{\n  "A": 0.9,\n  "C": 1,\n  "Q": 1,\n  "R": 1,\n  "P1": 0.2\n}\n'
+    with pytest.raises(xhat.DataError, match=r"m\.json: line 6: unknown key 'P1'"):
+        read_model(_model_file(tmp_path, text))
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(xhat.DataError, match=r"none\.json: no such model file"):
+        read_model(tmp_path / "none.json")
+
+
+def test_write_model_checks_the_prior(tmp_path):
+    with pytest.raises(xhat.ShapeError, match="x0"):
+        write_model(tmp_path / "m.json", xhat.tank(), x0=[1.0, 2.0])
+    with pytest.raises(xhat.ShapeError, match="P0"):
+        write_model(tmp_path / "m.json", xhat.tank(), P0=-1.0)
+    assert not list(tmp_path.iterdir())

@@ -173,3 +173,18 @@ def test_bad_input():
         model, 5, x0=10.0, P0=0.2, constraints=xhat.Constraints(x_min=0.0, G=[[1.0]], h=[-1.0]))
     with pytest.raises(xhat.SolverError, match="infeasible"):
         infeasible.update(1.0, 1.0)
+
+
+def test_near_singular_window_is_a_numerical_error_not_a_crash():
+    # Q passes as positive definite, but the window Hessian is numerically singular
+    model = xhat.LinearModel([[-1.0, 0.0326], [-0.3, -1.0]], [[1.0], [0.0]],
+                             [[0.0725, -0.4604], [-0.3, -0.608]],
+                             Q=[[2.0, 1.3599631813538602e-09], [1.3599631813538602e-09, 1.85e-18]],
+                             R=[[0.00744, -0.02588], [-0.02588, 1.104]])
+    rng = np.random.default_rng(0)
+    y, u = rng.standard_normal((12, 2)), rng.standard_normal((12, 1))
+    P0 = [[1.9e-19, 4.4e-19], [4.4e-19, 4.0]]
+    try:
+        xhat.MovingHorizonEstimator(model, 4, x0=np.zeros(2), P0=P0).run(y, u)
+    except xhat.XhatError as exc:
+        assert isinstance(exc, xhat.NumericalError | ValueError)

@@ -106,6 +106,9 @@ def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> n
     """
     arr = as_matrix(value, name, (n, n))
     scale = float(np.max(np.abs(arr))) if arr.size else 0.0
+    if scale > 1e150:  # its square, in the eigenvalue solver, would overflow
+        raise ShapeError(f"{name}: entries up to {scale:.3g} are too large to be a usable "
+                         "covariance (rescale the units)")
     asym = float(np.max(np.abs(arr - arr.T))) if arr.size else 0.0
     if asym > SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
         raise ShapeError(

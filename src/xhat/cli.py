@@ -1,20 +1,47 @@
 """The command line: parses, calls the library, reports. ``xhat --help`` lists the commands.
 
-Every failure prints one line to stderr and exits non-zero; no traceback reaches the user.
+    xhat lab       [--out DIR] [--seed S] [--samples N] [--level L] [--no-plots]
+    xhat simulate  --model M.json (--samples N | --inputs U.csv) [--input V] [--x0 V]
+                   [--seed S] --out DATA.csv
+    xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv
+                   [--method kalman|steady|smoother|batch|mhe] [--horizon N]
+                   [--arrival kalman|steady|fixed] [--x-min V] [--x-max V] [--level L]
+
+Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
+for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
+line and exit code 2 for a bad command line, and ``xhat: error: internal error: ...`` with exit
+code 3 for anything else, which is a bug. No traceback reaches the user. Inputs are never
+written to; an output is written to a temporary file beside it and renamed, only after the
+computation succeeded, so a failed run leaves no output and no temporary file.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import secrets
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
-from .exceptions import XhatError
+import numpy as np
+
+from .exceptions import DataError, NumericalError, ShapeError, XhatError
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
+EXIT_INTERNAL = 3
+
+METHODS = ("kalman", "steady", "smoother", "batch", "mhe")
+ARRIVALS = ("kalman", "steady", "fixed")
+_CONSTRAINED = ("batch", "mhe")
+# The names error messages start with, by the file they concern.
+_MODEL_NAMES = {"A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0", "model", "[[Q, S], [S', R]]"}
+_DATA_NAMES = {"y", "u", "y_k", "u_k"}
 
 
 class _UsageError(Exception):
@@ -56,6 +83,46 @@ def _nonnegative_int(text: str) -> int:
     return value
 
 
+def _numbers(text: str) -> np.ndarray:
+    """One finite number, or several separated by commas (one per component)."""
+    try:
+        values = np.array([float(part) for part in text.split(",")])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or comma-separated numbers, got "
+                                         f"{text!r}") from None
+    if not np.isfinite(values).all():
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return values
+
+
+_NUMBER_OPTIONS = ("--x-min", "--x-max", "--x0", "--input")
+
+
+def _is_numbers(text: str) -> bool:
+    try:
+        _numbers(text)
+    except argparse.ArgumentTypeError:
+        return False
+    return True
+
+
+def _attach_negative_values(argv: Sequence[str]) -> list[str]:
+    """``--x-min -1e3`` as ``--x-min=-1e3``: argparse takes a value such as ``-1e3`` or
+    ``-1,2`` for an option unless it is attached."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if (arg in _NUMBER_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-")
+                and _is_numbers(argv[i + 1])):
+            out.append(f"{arg}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(arg)
+            i += 1
+    return out
+
+
 def _parser() -> _Parser:
     parser = _Parser(prog="xhat", description="Optimal state estimation of linear systems.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -65,9 +132,108 @@ def _parser() -> _Parser:
     lab.add_argument("--samples", type=_positive_int, default=100, help="number of samples N")
     lab.add_argument("--level", type=_probability, default=0.95, help="confidence level")
     lab.add_argument("--no-plots", action="store_true", help="do not draw the pictures")
+
+    sim = sub.add_parser("simulate", help="simulate a model file, writing u, x, y columns",
+                         description="Simulate the model from its x0 (or --x0) and write the "
+                                     "inputs, the true states and the measurements.")
+    sim.add_argument("--model", required=True, metavar="M.json", help="model file")
+    sim.add_argument("--samples", type=_positive_int, metavar="N",
+                     help="number of samples (default: the length of --inputs)")
+    sim.add_argument("--seed", type=_nonnegative_int, metavar="S",
+                     help="seed of the noise (default: a fresh one, which is printed)")
+    given = sim.add_mutually_exclusive_group()
+    given.add_argument("--input", type=_numbers, metavar="V[,V...]",
+                       help="constant input: one value, or one per input")
+    given.add_argument("--inputs", metavar="FILE", help="input sequence: a CSV with u1..um "
+                       "columns, or a .mat file with a variable u")
+    sim.add_argument("--x0", type=_numbers, metavar="V[,V...]",
+                     help="initial state (default: the model file's x0)")
+    sim.add_argument("--out", required=True, metavar="DATA.csv",
+                     help="output record (.csv, or .mat for MATLAB variables u, x, y)")
+
+    est = sub.add_parser("estimate", help="estimate the states of a record",
+                         description="Estimate xhat[0..N] from a record with the prior x0, P0 "
+                                     "of the model file and write k, xhat1..n and, where the "
+                                     "method has covariances, lower1..n, upper1..n.")
+    est.add_argument("--model", required=True, metavar="M.json", help="model file")
+    est.add_argument("--data", required=True, metavar="DATA", help="record (.csv or .mat)")
+    est.add_argument("--out", required=True, metavar="EST.csv", help="output CSV")
+    est.add_argument("--method", choices=METHODS, default="kalman",
+                     help="estimator (default kalman)")
+    est.add_argument("--horizon", type=_positive_int, metavar="N",
+                     help="MHE window length (default 10; mhe only)")
+    est.add_argument("--arrival", choices=ARRIVALS,
+                     help="MHE arrival-cost weight (default kalman; mhe only)")
+    est.add_argument("--x-min", type=_numbers, metavar="V[,V...]",
+                     help="lower bound on the estimates (batch and mhe)")
+    est.add_argument("--x-max", type=_numbers, metavar="V[,V...]",
+                     help="upper bound on the estimates (batch and mhe)")
+    est.add_argument("--level", type=_probability,
+                     help="confidence level of the bounds (default 0.95)")
     return parser
 
 
+# ------------------------------------------------------------------------------- helpers
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.resolve() == b.resolve():
+            return True
+    except (OSError, RuntimeError, ValueError):  # a symlink loop, a NUL in the name
+        pass
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
+
+
+def _output(out: str, inputs: dict[str, str | None]) -> Path:
+    """The output path, refused when it is a folder or one of the inputs."""
+    target = Path(out)
+    for option, value in inputs.items():
+        if value is not None and _same_file(target, Path(value)):
+            raise XhatError(f"--out {out}: the same file as {option} {value}; xhat never "
+                            "overwrites an input")
+    if target.is_dir():
+        raise XhatError(f"--out {out}: is a directory; expected a file name")
+    return target
+
+
+def _write(target: Path, write: Callable[[Path], object]) -> None:
+    try:
+        write(target)
+    except OSError as exc:
+        raise XhatError(f"{target}: cannot write the output ({exc.strerror or exc})") from None
+
+
+def _blame(exc: XhatError, model: str, data: str) -> XhatError:
+    """The library's error with the file it concerns in front."""
+    text = str(exc)
+    head = text.split(":", 1)[0]
+    name = head.removeprefix("Incompatible dimensions of ")
+    if name in _MODEL_NAMES:
+        where = model
+        if head == "model":
+            text = text.split(":", 1)[1].lstrip()
+    elif name in _DATA_NAMES:
+        where = data
+    else:
+        where = f"{data} with {model}"
+    return type(exc)(f"{where}: {text}")
+
+
+def _span(prefix: str, count: int) -> str:
+    """``x1`` or ``x1..x3``."""
+    return f"{prefix}1" if count == 1 else f"{prefix}1..{prefix}{count}"
+
+
+def _vector(values: np.ndarray, option: str, n: int) -> np.ndarray:
+    if len(values) not in (1, n):
+        raise ShapeError(f"{option}: expected 1 value or n = {n} (one per state), got "
+                         f"{len(values)}")
+    return np.broadcast_to(values, (n,)).copy()
+
+
+# ------------------------------------------------------------------------------ commands
 def _lab(args: argparse.Namespace) -> None:
     from .lab import format_report, run_lab, write_lab
 
@@ -77,23 +243,248 @@ def _lab(args: argparse.Namespace) -> None:
     print(f"\nwrote {', '.join(p.name for p in written)} to {args.out}/")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``xhat`` command; returns the exit code."""
+def _simulate(args: argparse.Namespace) -> None:
+    from .io import Record, read_inputs, read_model, write_record
+    from .simulate import simulate
+
+    if args.samples is None and args.inputs is None:
+        raise _UsageError("xhat simulate: the following arguments are required: --samples "
+                          "(or --inputs)")
+    out = _output(args.out, {"--model": args.model, "--inputs": args.inputs})
+    model, prior = read_model(args.model)
+    n, m = model.n, model.m
+    if args.x0 is not None:
+        if len(args.x0) != n:
+            raise ShapeError(f"--x0: expected n = {n} value(s), one per state, got "
+                             f"{len(args.x0)}")
+        x0 = args.x0
+    elif "x0" in prior:
+        x0 = prior["x0"]
+    else:
+        raise DataError(f"{args.model}: no key 'x0'; simulate starts from the model's x0 "
+                        "(or give --x0)")
+    if args.inputs is not None:
+        if m == 0:
+            raise ShapeError(f"--inputs: {args.model} has no inputs (m = 0)")
+        u = read_inputs(args.inputs, m=m)
+        if args.samples is not None and args.samples != len(u):
+            raise ShapeError(f"--samples {args.samples}: {args.inputs} has {len(u)} samples")
+    elif args.input is not None:
+        if m == 0:
+            raise ShapeError(f"--input: {args.model} has no inputs (m = 0)")
+        if len(args.input) not in (1, m):
+            raise ShapeError(f"--input: expected 1 value or m = {m} (one per input), got "
+                             f"{len(args.input)}")
+        u = np.tile(np.broadcast_to(args.input, (m,)), (args.samples, 1))
+    elif model.inputs_required:
+        raise ShapeError(f"--input or --inputs is required: {args.model} has m = {m} input(s) "
+                         "and a nonzero B or D")
+    else:
+        u = np.zeros((args.samples, m))
+    seed = secrets.randbelow(2**32) if args.seed is None else args.seed
+    traj = simulate(model, u, x0, seed=seed)
+    if not (np.isfinite(traj.x).all() and np.isfinite(traj.y).all()):
+        raise NumericalError(f"{args.model}: the simulation overflows (the model is unstable "
+                             f"over {len(u)} samples); use fewer samples")
+    _write(out, lambda t: write_record(t, Record(u=traj.u, y=traj.y, x=traj.x[:-1])))
+    print(f"xhat: simulated {len(u)} samples of {args.model} (n={n}, m={m}, p={model.p}, "
+          f"seed {seed}); wrote {out}")
+
+
+@dataclass(frozen=True)
+class _Estimate:
+    means: np.ndarray
+    lower: np.ndarray | None
+    upper: np.ndarray | None
+    log_likelihood: float | None = None
+
+
+def _estimate_options(args: argparse.Namespace) -> None:
+    """Options that only some methods take."""
+    method = args.method
+    for option, value, methods in (("--x-min", args.x_min, _CONSTRAINED),
+                                   ("--x-max", args.x_max, _CONSTRAINED),
+                                   ("--horizon", args.horizon, ("mhe",)),
+                                   ("--arrival", args.arrival, ("mhe",))):
+        if value is not None and method not in methods:
+            raise _UsageError(f"xhat estimate: argument {option}: applies only to --method "
+                              f"{' or '.join(methods)}, not {method}")
+    constrained = args.x_min is not None or args.x_max is not None
+    if args.level is not None and (method == "mhe" or (method == "batch" and constrained)):
+        raise _UsageError(f"xhat estimate: argument --level: --method {method}"
+                          f"{' with bounds' if method == 'batch' else ''} has no covariances, "
+                          "so no confidence bounds")
+
+
+def _constraints(args: argparse.Namespace, n: int):
+    from .constraints import Constraints
+
+    if args.x_min is None and args.x_max is None:
+        return None
+    lo = None if args.x_min is None else _vector(args.x_min, "--x-min", n)
+    hi = None if args.x_max is None else _vector(args.x_max, "--x-max", n)
+    if lo is not None and hi is not None and (lo > hi).any():
+        i = int(np.argmax(lo > hi))
+        raise ShapeError(f"--x-min, --x-max: infeasible bounds: --x-min {lo[i]:g} exceeds "
+                         f"--x-max {hi[i]:g} for state {i + 1}")
+    return Constraints(x_min=lo, x_max=hi)
+
+
+def _record_inputs(record, model, data: str, model_file: str) -> np.ndarray | None:
+    """Check the record's columns against the model; the inputs to pass (None: zero)."""
+    is_csv = record.lines is not None
+    head = f"{data}: line 1: " if is_csv else f"{data}: "
+    y_cols, u_cols = record.y.shape[1], record.u.shape[1]
+    if y_cols != model.p:
+        raise ShapeError(f"{head}{y_cols} measurement column(s) {_span('y', y_cols)}, but "
+                         f"{model_file} has p = {model.p} output(s)")
+    if record.x is not None and record.x.shape[1] != model.n:
+        raise ShapeError(f"{head}{record.x.shape[1]} true-state column(s) "
+                         f"{_span('x', record.x.shape[1])}, but {model_file} has n = "
+                         f"{model.n} state(s)")
+    if u_cols == 0 and model.m:
+        if model.inputs_required:
+            raise ShapeError(f"{head}no input columns, but {model_file} has m = {model.m} "
+                             f"input(s) and a nonzero B or D; expected {_span('u', model.m)}")
+        return None
+    if u_cols != model.m:
+        raise ShapeError(f"{head}{u_cols} input column(s) {_span('u', u_cols)}, but "
+                         f"{model_file} has m = {model.m} input(s)")
+    return record.u
+
+
+def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, args,
+         constraints) -> _Estimate:
+    from . import (
+        MovingHorizonEstimator,
+        batch_estimate,
+        kalman_filter,
+        rts_smoother,
+        steady_state_filter,
+    )
+    from .kalman import confidence_bounds
+
+    level = 0.95 if args.level is None else args.level
+    if method in ("kalman", "steady"):
+        if method == "kalman":
+            r = kalman_filter(model, y, u, x0=prior["x0"], P0=prior["P0"])
+        else:
+            r = steady_state_filter(model, y, u, x0=prior["x0"])
+        return _Estimate(r.predicted_means, *r.interval(level), r.log_likelihood)
+    if method == "smoother":
+        s = rts_smoother(model, y, u, x0=prior["x0"], P0=prior["P0"])
+        return _Estimate(s.means, *s.interval(level))
+    if method == "batch":
+        b = batch_estimate(model, y, u, x0=prior["x0"], P0=prior["P0"], constraints=constraints)
+        if b.covariances is None:
+            return _Estimate(b.means, None, None)
+        return _Estimate(b.means, *confidence_bounds(b.means, b.covariances, level))
+    mhe = MovingHorizonEstimator(model, 10 if args.horizon is None else args.horizon,
+                                 x0=prior["x0"], P0=prior["P0"],
+                                 arrival=args.arrival or "kalman", constraints=constraints)
+    return _Estimate(mhe.run(y, u).means, None, None)
+
+
+def _estimate(args: argparse.Namespace) -> None:
+    from .io import read_model, read_record, write_estimates
+
+    _estimate_options(args)
+    method = args.method
+    out = _output(args.out, {"--model": args.model, "--data": args.data})
+    if out.suffix.lower() == ".mat":
+        raise XhatError(f"--out {args.out}: estimate writes CSV; give a .csv file name")
+    model, prior = read_model(args.model)
+    needed = ("x0",) if method == "steady" else ("x0", "P0")
+    for key in needed:
+        if key not in prior:
+            raise DataError(f"{args.model}: no key {key!r}; --method {method} takes the prior "
+                            f"{' and '.join(needed)} from the model file")
+    constraints = _constraints(args, model.n)
+    record = read_record(args.data, n=model.n, m=model.m, p=model.p)
+    u = _record_inputs(record, model, args.data, args.model)
+    if method == "steady" and np.isnan(record.y).any():
+        k, j = (int(i) for i in np.argwhere(np.isnan(record.y))[0])
+        raise DataError(f"{args.data}: {record.locate(k)}, column 'y{j + 1}': missing "
+                        "measurement; --method steady has a fixed gain and cannot skip one "
+                        "(use --method kalman)")
     try:
-        args = _parser().parse_args(argv)
-        {"lab": _lab}[args.command](args)
+        result = _run(method, model, record.y, u, prior, args, constraints)
+    except XhatError as exc:
+        raise _blame(exc, args.model, args.data) from None
+    except np.linalg.LinAlgError as exc:  # a solve the library left unguarded
+        raise NumericalError(f"{args.data} with {args.model}: --method {method} failed "
+                             f"numerically ({exc}); the model is too ill-conditioned") from None
+    parts = [result.means] + ([] if result.lower is None else [result.lower, result.upper])
+    if not all(np.isfinite(a).all() for a in parts):
+        raise NumericalError(f"{args.data} with {args.model}: --method {method} gave non-finite "
+                             "estimates (overflow); rescale the model or the data")
+    _write(out, lambda t: write_estimates(t, result.means, result.lower, result.upper))
+    N = record.y.shape[0]
+    summary = [f"xhat: {method}: {N} samples, n = {model.n}"]
+    if method == "kalman":
+        summary.append(f"log-likelihood {result.log_likelihood:.6g}")
+    if record.x is not None:
+        rmse = float(np.sqrt(np.mean((result.means[:-1] - record.x) ** 2)))
+        summary.append(f"rmse {rmse:.6g} against {_span('x', model.n)}")
+    print("; ".join(summary) + f"; wrote {out}")
+
+
+_COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
+    "lab": _lab,
+    "simulate": _simulate,
+    "estimate": _estimate,
+}
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``xhat`` command; returns the exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments after the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 1 for bad input, 2 for a bad command line, 3 for an internal error.
+    """
+    try:
+        with warnings.catch_warnings():
+            # Floating-point trouble is an error, not a second line on stderr; other warnings
+            # (deprecations in dependencies) are not the user's business.
+            warnings.simplefilter("ignore")
+            warnings.simplefilter("error", RuntimeWarning)
+            argv = sys.argv[1:] if argv is None else argv
+            args = _parser().parse_args(_attach_negative_values([str(a) for a in argv]))
+            _COMMANDS[args.command](args)
     except _UsageError as exc:
-        print(str(exc), file=sys.stderr)
+        print(_one_line(str(exc)), file=sys.stderr)
         return EXIT_USAGE
     except XhatError as exc:
-        print(f"xhat: error: {exc}", file=sys.stderr)
+        print(f"xhat: error: {_one_line(str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
     except OSError as exc:
-        print(f"xhat: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"xhat: error: {where}{_one_line(exc.strerror or str(exc))}", file=sys.stderr)
+        return EXIT_FAILURE
+    except RuntimeWarning as exc:
+        print(f"xhat: error: numerical failure ({_one_line(str(exc))}); rescale the model or "
+              "the data", file=sys.stderr)
         return EXIT_FAILURE
     except KeyboardInterrupt:
         print("xhat: interrupted", file=sys.stderr)
         return 130
+    except SystemExit as exc:  # --help, --version
+        return exc.code if isinstance(exc.code, int) else 0
+    except Exception as exc:
+        print(f"xhat: error: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
+              "(this is a bug in xhat; please report it)", file=sys.stderr)
+        return EXIT_INTERNAL
     return 0
 
 

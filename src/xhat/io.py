@@ -1,25 +1,57 @@
-"""Reading and writing records: CSV with a header, and the lab's MATLAB files.
+"""Files: records (CSV with a header, MATLAB ``.mat``), model files (JSON), estimates (CSV).
 
-Outputs are written whole or not at all: to a temporary file beside the target, then renamed.
+Outputs are written whole or not at all: to a temporary file beside the target, flushed, then
+renamed over it. Readers never raise anything but an :class:`~xhat.XhatError` for a bad file,
+whatever its bytes: the record readers a :class:`~xhat.DataError`, the model reader the error of
+the check that failed. Every message names the file and, where there is one, the line and the
+column or key.
+
+MATLAB v5 files (``save`` with ``-v6`` or the default ``-v7``) are parsed here rather than by
+``scipy.io.loadmat``, whose v5 reader is not hardened against corrupt files: it can crash the
+interpreter on a single flipped type byte. Only numeric matrices are read; other variables are
+named in messages but never decoded. v4 files go to scipy (its v4 reader is pure Python), and
+v7.3 files (HDF5) are refused with a message.
 """
 
 from __future__ import annotations
 
+import codecs
+import contextlib
 import csv
 import io as _io
 import json
+import math
 import os
+import re
+import stat
 import tempfile
-from collections.abc import Callable
+import warnings
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .exceptions import DataError
+from ._validate import as_covariance, as_state
+from .exceptions import DataError, ShapeError, XhatError
+from .model import LinearModel
 
-__all__ = ["Record", "atomic_write", "read_record", "write_json", "write_record"]
+__all__ = [
+    "Record",
+    "atomic_write",
+    "read_inputs",
+    "read_model",
+    "read_record",
+    "write_estimates",
+    "write_json",
+    "write_model",
+    "write_record",
+]
+
+MAX_MAT_BYTES = 1 << 30  # largest MATLAB variable read after decompression (1 GiB)
+_QUOTE_CHARS = 40  # longest cell, name or key quoted in a message
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,26 +61,79 @@ class Record:
     Attributes
     ----------
     u : (N, m) array
+        Inputs, finite; ``(N, 0)`` for a record without inputs.
     y : (N, p) array
-        NaN marks a missing measurement.
+        Measurements; NaN marks a missing one.
     x : (N, n) array or None
         True states when known (simulated data).
+    lines : (N,) int array or None
+        The line of the CSV file each sample was read from, for messages; None otherwise.
     """
 
     u: np.ndarray
     y: np.ndarray
     x: np.ndarray | None = None
+    lines: np.ndarray | None = None
+
+    def locate(self, k: int) -> str:
+        """Where sample ``k`` came from: ``"line 7"`` of a CSV file, else ``"row 6"``."""
+        if self.lines is not None:
+            return f"line {int(self.lines[k])}"
+        return f"row {k + 1}"
+
+
+# ----------------------------------------------------------------------------------- writing
+def _new_file_mode(target: Path) -> int:
+    """The permissions of the file being replaced, else what the umask gives a new file."""
+    try:
+        return stat.S_IMODE(target.stat().st_mode)
+    except OSError:
+        umask = os.umask(0o022)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
                  binary: bool = False) -> Path:
-    """Write a file through ``write(handle)`` so that it appears whole or not at all."""
+    """Write a file through ``write(handle)`` so that it appears whole or not at all.
+
+    The content goes to a temporary file beside the target, is flushed to disk and renamed over
+    the target. If ``write`` raises, the temporary file is removed, the target is left as it
+    was, and the exception propagates. A replaced file keeps its permissions; a new one gets
+    those the umask allows.
+
+    Parameters
+    ----------
+    path : path-like
+        The target; missing parent folders are created.
+    write : callable
+        Called with the open handle (text, UTF-8, ``newline=""``; or binary).
+    binary : bool
+        Open the handle in binary mode.
+
+    Returns
+    -------
+    pathlib.Path
+        The target.
+
+    Examples
+    --------
+    >>> import os, tempfile, xhat.io as xio
+    >>> target = os.path.join(tempfile.mkdtemp(), "note.txt")
+    >>> xio.atomic_write(target, lambda fh: fh.write("whole")).read_text()
+    'whole'
+    """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    mode = _new_file_mode(target)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.", suffix=".tmp", dir=target.parent)
     try:
-        with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as fh:
+        options: dict[str, Any] = {} if binary else {"newline": "", "encoding": "utf-8"}
+        with os.fdopen(fd, "wb" if binary else "w", **options) as fh:
             write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -57,7 +142,24 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically."""
+    """Write ``obj`` as indented JSON, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+    obj : JSON-serializable object
+
+    Returns
+    -------
+    pathlib.Path
+
+    Examples
+    --------
+    >>> import json, os, tempfile, xhat.io as xio
+    >>> path = xio.write_json(os.path.join(tempfile.mkdtemp(), "s.json"), {"L": 0.3981})
+    >>> json.loads(path.read_text())
+    {'L': 0.3981}
+    """
     return atomic_write(path, lambda fh: fh.write(json.dumps(obj, indent=2) + "\n"))
 
 
@@ -67,8 +169,38 @@ def _columns(prefix: str, arr: np.ndarray | None) -> list[str]:
     return [f"{prefix}{i + 1}" for i in range(arr.shape[1])]
 
 
+def _cell(value: float) -> str:
+    return "" if np.isnan(value) else repr(float(value))
+
+
+def _record_arrays(record: Record) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    if not isinstance(record, Record):
+        raise ShapeError(f"record: expected an xhat.io.Record, got {type(record).__name__}")
+    y = np.asarray(record.y, dtype=float)
+    u = np.asarray(record.u, dtype=float)
+    x = None if record.x is None else np.asarray(record.x, dtype=float)
+    for name, arr in (("y", y), ("u", u), ("x", x)):
+        if arr is not None and (arr.ndim != 2 or arr.shape[0] != y.shape[0]):
+            raise ShapeError(f"record.{name}: expected a 2-D array with {y.shape[0]} rows, got "
+                             f"shape {arr.shape}")
+    return u, y, x
+
+
 def write_record(path: str | os.PathLike[str], record: Record) -> Path:
-    """Write a record as CSV with columns ``u1.. x1.. y1..`` (x only when known), atomically.
+    """Write a record atomically: CSV with columns ``u1.. x1.. y1..`` (x only when known), or,
+    for a name ending in ``.mat``, a MATLAB file with variables ``u``, ``y`` (and ``x``).
+
+    Missing measurements are empty CSV cells (NaN in a MATLAB file). Numbers are written with
+    all their digits, so reading the file back gives the same floats.
+
+    Parameters
+    ----------
+    path : path-like
+    record : Record
+
+    Returns
+    -------
+    pathlib.Path
 
     Examples
     --------
@@ -78,113 +210,782 @@ def write_record(path: str | os.PathLike[str], record: Record) -> Path:
     >>> bool(np.isnan(xio.read_record(path).y[1, 0]))
     True
     """
-    parts = [a for a in (record.u, record.x, record.y) if a is not None]
-    header = _columns("u", record.u) + _columns("x", record.x) + _columns("y", record.y)
+    u, y, x = _record_arrays(record)
+    if Path(path).suffix.lower() == ".mat":
+        import scipy.io
+
+        arrays = {"u": u, "y": y} | ({} if x is None else {"x": x})
+        return atomic_write(path, lambda fh: scipy.io.savemat(fh, arrays), binary=True)
+    parts = [a for a in (u, x, y) if a is not None]
+    header = _columns("u", u) + _columns("x", x) + _columns("y", y)
     table = np.hstack(parts)
 
     def write(fh: Any) -> None:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
         for row in table:
-            w.writerow(["" if np.isnan(v) else repr(float(v)) for v in row])
+            w.writerow([_cell(v) for v in row])
 
     return atomic_write(path, write)
 
 
+def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
+                    upper: Any = None) -> Path:
+    """Write estimates as CSV with columns ``k, xhat1..xhatn`` (and ``lower1..n, upper1..n``).
+
+    Parameters
+    ----------
+    path : path-like
+    means : (K, n) array_like
+        ``xhat[k]`` for ``k = 0..K-1``.
+    lower, upper : (K, n) array_like, optional
+        Confidence bounds, both or neither.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, os, xhat.io as xio
+    >>> path = xio.write_estimates(os.path.join(tempfile.mkdtemp(), "e.csv"), np.ones((2, 1)),
+    ...                            np.zeros((2, 1)), np.full((2, 1), 2.0))
+    >>> path.read_text().splitlines()[:2]
+    ['k,xhat1,lower1,upper1', '0,1.0,0.0,2.0']
+    """
+    xs = np.asarray(means, dtype=float)
+    if xs.ndim != 2:
+        raise ShapeError(f"means: expected a 2-D array (K, n), got shape {xs.shape}")
+    if (lower is None) != (upper is None):
+        raise ShapeError("lower, upper: expected both or neither")
+    bounds = [] if lower is None else [np.asarray(lower, float), np.asarray(upper, float)]
+    for name, arr in zip(("lower", "upper"), bounds, strict=False):
+        if arr.shape != xs.shape:
+            raise ShapeError(f"Incompatible dimensions of {name}: expected {xs.shape} but found "
+                             f"{arr.shape}")
+    header = ["k", *_columns("xhat", xs)]
+    for name in ("lower", "upper")[:len(bounds)]:
+        header += _columns(name, xs)
+    table = np.hstack([xs, *bounds])
+
+    def write(fh: Any) -> None:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        for k, row in enumerate(table):
+            w.writerow([k, *(_cell(v) for v in row)])
+
+    return atomic_write(path, write)
+
+
+# ------------------------------------------------------------------------- reading: common
+def _quote(text: str) -> str:
+    """``repr`` of a cell or name, shortened for a one-line message."""
+    if len(text) > _QUOTE_CHARS:
+        text = text[:_QUOTE_CHARS - 3] + "..."
+    return repr(text)
+
+
+def _brief(exc: BaseException) -> str:
+    """An exception as a short one-line text."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _read_bytes(src: Path, what: str) -> bytes:
+    try:
+        return src.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{src}: no such {what} file") from None
+    except IsADirectoryError:
+        raise DataError(f"{src}: is a directory, not a {what} file") from None
+    except OSError as exc:
+        raise DataError(f"{src}: cannot read the {what} file ({exc.strerror or exc})") from None
+    except ValueError as exc:  # a NUL byte in the name
+        raise DataError(f"{src!r}: not a usable file name ({exc})") from None
+
+
+def _decode(src: Path, raw: bytes) -> str:
+    """UTF-8 text (a byte-order mark is dropped), or a DataError naming the line."""
+    if raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise DataError(f"{src}: the file is UTF-16 (or UTF-32) text; save it as UTF-8")
+    nul = raw.find(b"\0")
+    if nul >= 0:
+        line = raw.count(b"\n", 0, nul) + 1
+        raise DataError(f"{src}: line {line}: a NUL byte; this is a binary file, not text")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise DataError(f"{src}: line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x}); "
+                        "save the file as UTF-8") from None
+
+
+# ----------------------------------------------------------------------------- reading: CSV
+_COLUMN = re.compile(r"([uxy])([1-9][0-9]{0,5})", re.IGNORECASE)
+_KIND = {"u": "input", "x": "true state", "y": "measurement"}
+
+
+@dataclass(frozen=True)
+class _Table:
+    columns: dict[str, np.ndarray | None]  # "u", "x", "y" -> (N, k) or None when absent
+    lines: np.ndarray
+    header_line: int
+
+
+def _csv_rows(src: Path, text: str) -> list[tuple[int, list[str]]]:
+    reader = csv.reader(_io.StringIO(text, newline=""), strict=True)
+    rows = []
+    try:
+        for row in reader:
+            if row:  # a blank line
+                rows.append((reader.line_num, row))
+    except csv.Error as exc:
+        raise DataError(f"{src}: line {reader.line_num}: unreadable CSV ({_brief(exc)})") from None
+    return rows
+
+
+def _csv_header(src: Path, line: int, cells: list[str]) -> list[str]:
+    names = [c.strip() for c in cells]
+    count = {"u": 0, "x": 0, "y": 0}
+    seen: dict[str, int] = {}
+    for j, name in enumerate(names):
+        match = _COLUMN.fullmatch(name)
+        if not match:
+            what = "empty column name" if not name else f"unknown column name {_quote(name)}"
+            raise DataError(f"{src}: line {line}, column {j + 1}: {what}; expected u1.., x1.., "
+                            "y1.. (inputs, true states, measurements)")
+        kind, index = match.group(1).lower(), int(match.group(2))
+        key = f"{kind}{index}"
+        if key in seen:
+            raise DataError(f"{src}: line {line}: duplicate column {_quote(name)} (columns "
+                            f"{seen[key] + 1} and {j + 1})")
+        seen[key] = j
+        count[kind] += 1
+        if index != count[kind]:
+            raise DataError(f"{src}: line {line}, column {_quote(name)}: expected "
+                            f"{kind}{count[kind]} here; the {_KIND[kind]} columns must be "
+                            f"numbered {kind}1, {kind}2, ... in order, without gaps")
+    return names
+
+
+def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
+    """Parse and check a CSV record; ``need`` is the column kind that must be present."""
+    rows = _csv_rows(src, _decode(src, raw))
+    while rows and not any(c.strip() for c in rows[0][1]):
+        rows.pop(0)  # leading lines of blanks
+    if not rows:
+        raise DataError(f"{src}: the file is empty; expected a header such as 'u1,y1'")
+    header_line, cells = rows[0]
+    names = _csv_header(src, header_line, cells)
+    kinds = [name[0].lower() for name in names]
+    if need not in kinds:
+        raise DataError(f"{src}: line {header_line}: no {_KIND[need]} column; expected "
+                        f"{need}1, {need}2, ...")
+    ncol = len(names)
+    # In a file of one column an empty cell is a missing value; otherwise a line holding
+    # nothing but blanks is a blank line.
+    body = [(ln, r) for ln, r in rows[1:] if ncol == 1 or len(r) > 1 or r[0].strip()]
+    if not body:
+        raise DataError(f"{src}: no data rows after the header (line {header_line})")
+    table = np.empty((len(body), ncol))
+    for i, (line, row) in enumerate(body):
+        if len(row) != ncol:
+            hint = " (is the line cut short?)" if len(row) < ncol else ""
+            raise DataError(f"{src}: line {line}: expected {ncol} values ({','.join(names)}), "
+                            f"found {len(row)}{hint}")
+        for j, cell in enumerate(row):
+            text = cell.strip()
+            where = f"{src}: line {line}, column {names[j]!r}"
+            if not text:
+                value = math.nan
+            else:
+                try:
+                    value = float(text)
+                except ValueError:
+                    raise DataError(f"{where}: not a number: {_quote(text)}") from None
+            if kinds[j] == "y":
+                if math.isinf(value):
+                    raise DataError(f"{where}: infinite value {_quote(text)}; leave the cell "
+                                    "empty (or write nan) for a missing measurement")
+            elif not math.isfinite(value):
+                what = "missing" if not text or math.isnan(value) else "infinite"
+                raise DataError(f"{where}: {what} {_KIND[kinds[j]]} value {_quote(text)}; "
+                                f"{_KIND[kinds[j]]} values cannot be missing")
+            table[i, j] = value
+    columns = {k: (table[:, [j for j, c in enumerate(kinds) if c == k]] if k in kinds else None)
+               for k in "uxy"}
+    return _Table(columns, np.array([ln for ln, _ in body]), header_line)
+
+
+# ---------------------------------------------------------------------------- reading: .mat
+class _MatError(Exception):
+    """Corrupt or unsupported content of a MATLAB file (turned into a DataError)."""
+
+
+_MI_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 9: "f8", 12: "i8",
+              13: "u8"}
+_MI_MATRIX, _MI_COMPRESSED = 14, 15
+_MX_NUMERIC = range(6, 16)
+_MX_OTHER = {1: "a cell array", 2: "a struct", 3: "an object", 4: "a character array",
+             5: "a sparse matrix", 16: "a function handle", 17: "a MATLAB object"}
+
+
+def _mat5_element(buf: bytes, pos: int, order: str) -> tuple[int, bytes, int]:
+    """One tagged data element at ``pos``: its type code, its bytes and the next position."""
+    if pos + 8 > len(buf):
+        raise _MatError(f"truncated at byte {pos} (an element tag needs 8 bytes, "
+                        f"{len(buf) - pos} remain)")
+    byteorder = "little" if order == "<" else "big"
+    word = int.from_bytes(buf[pos:pos + 4], byteorder)
+    if word >> 16:  # small data element: type and size share the tag, data in the next 4 bytes
+        nbytes = word >> 16
+        if nbytes > 4:
+            raise _MatError(f"bad small element at byte {pos} ({nbytes} bytes, at most 4)")
+        return word & 0xFFFF, buf[pos + 4:pos + 4 + nbytes], pos + 8
+    nbytes = int.from_bytes(buf[pos + 4:pos + 8], byteorder)
+    end = pos + 8 + nbytes
+    if end > len(buf):
+        raise _MatError(f"truncated: the element at byte {pos} claims {nbytes} bytes, "
+                        f"{len(buf) - pos - 8} remain")
+    return word, buf[pos + 8:end], end if word == _MI_COMPRESSED else end + (-nbytes % 8)
+
+
+def _inflate(data: bytes) -> bytes:
+    inflater = zlib.decompressobj()
+    try:
+        out = inflater.decompress(data, MAX_MAT_BYTES)
+    except zlib.error as exc:
+        raise _MatError(f"a compressed variable is corrupt ({_brief(exc)})") from None
+    if inflater.unconsumed_tail:
+        raise _MatError(f"a compressed variable is larger than {MAX_MAT_BYTES} bytes")
+    return out
+
+
+def _mat5_matrix(data: bytes, order: str) -> tuple[str, np.ndarray | str]:
+    """Name and value of one miMATRIX element: a 2-D float array, or why it is not one."""
+    if not data:
+        return "", "an empty element"
+    kind, flags, pos = _mat5_element(data, 0, order)
+    if kind != 6 or len(flags) != 8:
+        raise _MatError("bad array flags")
+    word = int.from_bytes(flags[:4], "little" if order == "<" else "big")
+    mclass = word & 0xFF
+    kind, name_or_dims, pos = _mat5_element(data, pos, order)
+    if mclass == 17:  # opaque objects have no dimensions: the name comes first
+        return _mat5_name(kind, name_or_dims), _MX_OTHER[17]
+    if kind not in (5, 6) or len(name_or_dims) % 4 or len(name_or_dims) < 8:
+        raise _MatError("bad array dimensions")
+    dims = [int(d) for d in np.frombuffer(name_or_dims, order + ("i4" if kind == 5 else "u4"))]
+    if min(dims) < 0:
+        raise _MatError(f"negative array dimensions {dims}")
+    kind, name_bytes, pos = _mat5_element(data, pos, order)
+    name = _mat5_name(kind, name_bytes)
+    if mclass not in _MX_NUMERIC:
+        return name, _MX_OTHER.get(mclass, f"an array of unknown class {mclass}")
+    if word & 0x0200:
+        return name, "a logical array"
+    if word & 0x0800:
+        return name, "a complex array"
+    kind, real, pos = _mat5_element(data, pos, order)
+    if kind not in _MI_DTYPES:
+        raise _MatError(f"variable {_quote(name)}: unknown data type code {kind}")
+    dtype = np.dtype(order + _MI_DTYPES[kind])
+    count, rest = divmod(len(real), dtype.itemsize)
+    if rest or math.prod(dims) != count:
+        raise _MatError(f"variable {_quote(name)}: dimensions {dims} do not match its "
+                        f"{len(real)} bytes of data")
+    if len(dims) != 2:
+        return name, f"a {len(dims)}-D array"
+    return name, np.frombuffer(real, dtype).astype(np.float64).reshape(dims, order="F")
+
+
+def _mat5_name(kind: int, raw: bytes) -> str:
+    if kind not in (1, 2, 16):
+        raise _MatError(f"bad variable name (data type code {kind})")
+    return raw.rstrip(b"\0").decode("utf-8", "replace")
+
+
+def _mat5_variables(raw: bytes, order: str) -> dict[str, np.ndarray | str]:
+    variables: dict[str, np.ndarray | str] = {}
+    pos = 128
+    while pos < len(raw):
+        start = pos
+        kind, data, pos = _mat5_element(raw, pos, order)
+        if kind == _MI_COMPRESSED:
+            kind, data, _ = _mat5_element(_inflate(data), 0, order)
+        if kind != _MI_MATRIX:
+            raise _MatError(f"expected a matrix at byte {start}, found data type code {kind}")
+        name, value = _mat5_matrix(data, order)
+        variables[name] = value
+    return variables
+
+
+def _mat4_variables(raw: bytes) -> dict[str, np.ndarray | str]:
+    import scipy.io
+
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")
+        content = scipy.io.loadmat(_io.BytesIO(raw))
+    out: dict[str, np.ndarray | str] = {}
+    for name, value in content.items():
+        if name.startswith("__"):
+            continue
+        arr = value if isinstance(value, np.ndarray) else None
+        if arr is None:
+            out[name] = "a sparse matrix"
+        elif np.iscomplexobj(arr):
+            out[name] = "a complex array"
+        elif arr.dtype.kind not in "fiu" or arr.ndim != 2:
+            out[name] = f"an array of type {arr.dtype}"
+        else:
+            out[name] = arr.astype(np.float64)
+    return out
+
+
+def _mat_variables(src: Path, raw: bytes) -> dict[str, np.ndarray | str]:
+    if len(raw) >= 4 and 0 in raw[:4]:  # v4: the first word is a small type code
+        try:
+            return _mat4_variables(raw)
+        except Exception as exc:  # scipy's v4 reader raises many types for a corrupt file
+            raise DataError(f"{src}: not a readable MATLAB file ({_brief(exc)})") from None
+    if len(raw) < 128:
+        raise DataError(f"{src}: not a MATLAB file (only {len(raw)} bytes; a MATLAB header has "
+                        "128)")
+    order = {b"IM": "<", b"MI": ">"}.get(raw[126:128])
+    if order is None:
+        raise DataError(f"{src}: not a MATLAB file (no byte-order mark at byte 126)")
+    version = int.from_bytes(raw[124:126], "little" if order == "<" else "big")
+    if version == 0x0200:
+        raise DataError(f"{src}: a MATLAB v7.3 (HDF5) file, which xhat does not read; save it "
+                        "with save(name, ..., '-v7')")
+    if version != 0x0100:
+        raise DataError(f"{src}: not a MATLAB file (unknown version 0x{version:04x})")
+    try:
+        return _mat5_variables(raw, order)
+    except _MatError as exc:
+        raise DataError(f"{src}: not a readable MATLAB file ({exc})") from None
+
+
+def _mat_matrix(src: Path, variables: dict[str, np.ndarray | str], name: str,
+                columns: int | None, *, series: bool = True) -> np.ndarray:
+    """A numeric variable as (N, k). With ``series``, a row vector is read as a series (a
+    column) unless it has ``columns`` entries."""
+    value = variables[name]
+    if isinstance(value, str):
+        raise DataError(f"{src}: variable {name!r} is {value}; expected a real numeric matrix")
+    if series and value.shape[0] == 1 and value.shape[1] not in (1, columns):
+        value = value.T
+    return value
+
+
+def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str]) -> None:
+    """Inputs and true states finite, measurements never infinite; labels name each column."""
+    for j, label in enumerate(labels):
+        col = arr[:, j]
+        bad = np.isinf(col) if label[0] == "y" else ~np.isfinite(col)
+        if bad.any():
+            i = int(np.argmax(bad))
+            kind = _KIND[label[0]]
+            hint = ("; use NaN for a missing measurement" if label[0] == "y" else
+                    f"; {kind} values cannot be missing")
+            raise DataError(f"{src}: variable {name!r}, row {i + 1}, column {j + 1} ({label}): "
+                            f"{'infinite' if np.isinf(col[i]) else 'missing'} {kind} value "
+                            f"{col[i]}{hint}")
+
+
+def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
+              p: int | None) -> Record:
+    variables = _mat_variables(src, raw)
+    if "y" in variables:
+        y = _mat_matrix(src, variables, "y", p)
+        N = y.shape[0]
+        if y.size == 0:
+            raise DataError(f"{src}: variable 'y' is empty (shape {y.shape})")
+        parts = {"u": np.zeros((N, 0)), "x": None}
+        for name, size in (("u", m), ("x", n)):
+            if name in variables:
+                arr = _mat_matrix(src, variables, name, size)
+                if arr.size == 0 and name == "u":
+                    continue
+                if arr.shape[0] != N:
+                    raise DataError(f"{src}: variable {name!r} has {arr.shape[0]} rows but 'y' "
+                                    f"has {N}; expected one row per sample")
+                parts[name] = arr
+        for name, arr in (("u", parts["u"]), ("x", parts["x"]), ("y", y)):
+            if arr is not None:
+                _mat_check(src, name, arr, _columns(name, arr))
+        return Record(u=parts["u"], y=y, x=parts["x"])
+    if "data" not in variables:
+        found = ", ".join(repr(k) for k in sorted(variables)) or "none"
+        raise DataError(f"{src}: expected a variable 'data' = [u x y] or variables 'u', 'y' "
+                        f"(and 'x'); found {found}")
+    data = _mat_matrix(src, variables, "data", None, series=False)
+    if data.size == 0:
+        raise DataError(f"{src}: variable 'data' is empty (shape {data.shape})")
+    n, m, p = n or 1, 1 if m is None else m, p or 1
+    cols = data.shape[1]
+    if cols == m + n + p:
+        rec = Record(u=data[:, :m], x=data[:, m:m + n], y=data[:, m + n:])
+    elif cols == m + p:
+        rec = Record(u=data[:, :m], y=data[:, m:])
+    else:
+        raise DataError(f"{src}: variable 'data' has {cols} columns; expected [u x y] "
+                        f"({m + n + p}) or [u y] ({m + p}) for m={m}, n={n}, p={p}")
+    labels = _columns("u", rec.u) + _columns("x", rec.x) + _columns("y", rec.y)
+    _mat_check(src, "data", data, labels)
+    return rec
+
+
+# -------------------------------------------------------------------------- reading: records
 def read_record(path: str | os.PathLike[str], *, n: int | None = None,
                 m: int | None = None, p: int | None = None) -> Record:
     """Read a record from CSV (header ``u1.. x1.. y1..``) or a MATLAB ``.mat`` file.
 
-    A MATLAB file holds either variables ``u``, ``y`` (and ``x``), or the lab's single matrix
-    ``data = [u x y]`` (or ``[u y]``), split by the sizes ``n``, ``m``, ``p`` (default 1 each).
-    Empty CSV cells and ``nan`` are missing measurements.
+    CSV: one header line naming the columns ``u1..um`` (inputs, optional), ``x1..xn`` (true
+    states, optional) and ``y1..yp`` (measurements), each group numbered from 1 in order
+    (groups may come in any order), then one line per sample. An empty cell or ``nan`` is a
+    missing measurement; inputs and true states must be finite. Blank lines are skipped.
+
+    MATLAB (v4, v6, v7; not v7.3): either variables ``u``, ``y`` (and ``x``), one row per sample
+    (a row vector is read as a series), or the lab's single matrix ``data = [u x y]`` (or
+    ``[u y]``), split by the sizes ``n``, ``m``, ``p`` (default 1 each).
+
+    Parameters
+    ----------
+    path : path-like
+    n, m, p : int, optional
+        States, inputs and outputs of the model the record is for; they split a ``data``
+        matrix and decide how a MATLAB row vector is read.
+
+    Returns
+    -------
+    Record
+        With equal numbers of rows in ``u``, ``y`` and ``x``.
 
     Raises
     ------
     DataError
-        Naming the file, and the line and column where the problem is.
+        For any unusable file, naming the file and the line and column (CSV) or the variable,
+        row and column (MATLAB) of the problem.
+
+    Examples
+    --------
+    >>> import os, tempfile, xhat.io as xio
+    >>> path = os.path.join(tempfile.mkdtemp(), "d.csv")
+    >>> with open(path, "w") as fh:
+    ...     _ = fh.write("u1,y1\\n1,1.5\\n1,\\n")
+    >>> rec = xio.read_record(path)
+    >>> rec.u.shape, rec.y[:, 0].tolist(), rec.locate(1)
+    ((2, 1), [1.5, nan], 'line 3')
     """
     src = Path(path)
-    if not src.is_file():
-        raise DataError(f"{src}: no such data file")
+    raw = _read_bytes(src, "data")
     if src.suffix.lower() == ".mat":
-        return _read_mat(src, n=n, m=m, p=p)
-    return _read_csv(src)
+        return _read_mat(src, raw, n=n, m=m, p=p)
+    table = _csv_table(src, raw, need="y")
+    u, x, y = (table.columns[k] for k in "uxy")
+    assert y is not None  # _csv_table checked
+    return Record(u=u if u is not None else np.zeros((y.shape[0], 0)), y=y, x=x,
+                  lines=table.lines)
 
 
-def _read_csv(src: Path) -> Record:
+def read_inputs(path: str | os.PathLike[str], *, m: int | None = None) -> np.ndarray:
+    """Read an input sequence ``u`` (N, m): the ``u1..um`` columns of a CSV file (any ``x``,
+    ``y`` columns are checked and ignored), or a MATLAB file's variable ``u`` (else the first
+    ``m`` columns of ``data``).
+
+    Parameters
+    ----------
+    path : path-like
+    m : int, optional
+        The number of inputs expected; a file with another number is an error.
+
+    Returns
+    -------
+    (N, m) array
+        Finite values.
+
+    Raises
+    ------
+    DataError
+        Naming the file, line and column.
+
+    Examples
+    --------
+    >>> import os, tempfile, xhat.io as xio
+    >>> path = os.path.join(tempfile.mkdtemp(), "u.csv")
+    >>> with open(path, "w") as fh:
+    ...     _ = fh.write("u1,u2\\n1,0\\n1,0.5\\n")
+    >>> xio.read_inputs(path, m=2).tolist()
+    [[1.0, 0.0], [1.0, 0.5]]
+    """
+    src = Path(path)
+    raw = _read_bytes(src, "input")
+    if src.suffix.lower() == ".mat":
+        variables = _mat_variables(src, raw)
+        if "u" in variables:
+            u = _mat_matrix(src, variables, "u", m)
+            name, labels = "u", _columns("u", u)
+        elif "data" in variables:
+            data = _mat_matrix(src, variables, "data", None, series=False)
+            u = data[:, :1 if m is None else m]
+            name, labels = "data", _columns("u", u)
+        else:
+            raise DataError(f"{src}: expected a variable 'u' (or 'data' = [u ...]); found "
+                            f"{', '.join(repr(k) for k in sorted(variables)) or 'none'}")
+        if u.size == 0:
+            raise DataError(f"{src}: variable {name!r} holds no inputs (shape {u.shape})")
+        _mat_check(src, name, u, labels)
+        where = f"variable {name!r}"
+    else:
+        table = _csv_table(src, raw, need="u")
+        u = table.columns["u"]
+        assert u is not None  # _csv_table checked
+        where = f"line {table.header_line}"
+    if m is not None and u.shape[1] != m:
+        raise DataError(f"{src}: {where}: {u.shape[1]} input column(s), expected m = {m}")
+    return u
+
+
+# --------------------------------------------------------------------------- model files
+MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0")
+_REQUIRED = ("A", "C", "Q", "R")
+
+
+class _DuplicateKey(Exception):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _key_line(text: str, key: str, occurrence: int = 1) -> str:
+    """``"line L: "`` of the key's ``occurrence``-th appearance in the JSON text, if found."""
+    hits = list(re.finditer(re.escape(json.dumps(key)) + r"\s*:", text))
+    if len(hits) < occurrence:
+        return ""
+    return f"line {text.count(chr(10), 0, hits[occurrence - 1].start()) + 1}: "
+
+
+def _json_number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
     try:
-        text = src.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{src}: cannot read the file ({exc})") from None
-    rows = list(csv.reader(_io.StringIO(text)))
-    if not rows or not any(cell.strip() for cell in rows[0]):
-        raise DataError(f"{src}: the file is empty; expected a header such as 'u1,y1'")
-    header = [h.strip() for h in rows[0]]
-    groups: dict[str, list[int]] = {"u": [], "x": [], "y": []}
-    for j, name in enumerate(header):
-        key = name[:1].lower()
-        if key not in groups or not name[1:].isdigit():
-            raise DataError(f"{src}: line 1, column {j + 1}: unknown column name {name!r}; "
-                            "expected u1.., x1.., y1..")
-        groups[key].append(j)
-    if not groups["y"]:
-        raise DataError(f"{src}: line 1: no measurement column; expected y1, y2, ...")
-    body = [r for r in rows[1:] if any(c.strip() for c in r)]
-    if not body:
-        raise DataError(f"{src}: no data rows after the header")
-    table = np.empty((len(body), len(header)))
-    for i, row in enumerate(body):
-        if len(row) != len(header):
-            raise DataError(f"{src}: line {i + 2}: expected {len(header)} values, found "
-                            f"{len(row)}")
-        for j, cell in enumerate(row):
-            cell = cell.strip()
-            try:
-                table[i, j] = float(cell) if cell else np.nan
-            except ValueError:
-                raise DataError(f"{src}: line {i + 2}, column {header[j]!r}: not a number: "
-                                f"{cell!r}") from None
-            if not np.isfinite(table[i, j]) and header[j][0] != "y":
-                raise DataError(f"{src}: line {i + 2}, column {header[j]!r}: expected a "
-                                f"finite value, got {cell!r}")
-            if np.isinf(table[i, j]):
-                raise DataError(f"{src}: line {i + 2}, column {header[j]!r}: infinite value")
-    pick = {k: table[:, v] if v else None for k, v in groups.items()}
-    u = pick["u"] if pick["u"] is not None else np.zeros((len(body), 0))
-    return Record(u=u, y=pick["y"], x=pick["x"])
+        return float(value)
+    except OverflowError:  # an integer beyond float range
+        return math.inf if value > 0 else -math.inf
 
 
-def _read_mat(src: Path, *, n: int | None, m: int | None, p: int | None) -> Record:
-    import scipy.io
+def _describe_json(value: Any) -> str:
+    if value is None:
+        return "null"
+    kinds = {bool: "a boolean", str: "a string", dict: "an object", list: "a list"}
+    text = json.dumps(value)
+    return f"{kinds.get(type(value), type(value).__name__)} {_quote(text)}"
 
+
+def _json_matrix(value: Any) -> np.ndarray | str:
+    """A number, a list of numbers or a list of equal rows of numbers as an array; otherwise
+    the reason it is not one."""
+    number = _json_number(value)
+    if number is not None:
+        return np.array(number)
+    if not isinstance(value, list):
+        return f"expected a number or a matrix (a list of rows), got {_describe_json(value)}"
+    if not any(isinstance(v, list) for v in value):
+        numbers = [_json_number(v) for v in value]
+        if None in numbers:
+            bad = value[numbers.index(None)]
+            return f"expected numbers, got {_describe_json(bad)} at index {numbers.index(None)}"
+        return np.array(numbers, dtype=float)
+    if not all(isinstance(v, list) for v in value):
+        return "expected a list of numbers or a list of rows, got a mixture of both"
+    rows = []
+    for i, row in enumerate(value):
+        numbers = [_json_number(v) for v in row]
+        if None in numbers:
+            j = numbers.index(None)
+            return f"expected numbers, got {_describe_json(row[j])} in row {i}, column {j}"
+        rows.append(numbers)
+    lengths = sorted({len(r) for r in rows})
+    if len(lengths) > 1:
+        return f"rows of different lengths {lengths}; a matrix needs equal rows"
+    return np.array(rows, dtype=float).reshape(len(rows), lengths[0] if rows else 0)
+
+
+@contextlib.contextmanager
+def _float_trouble_as_errors() -> Iterator[None]:
+    """Overflow and invalid operations raise instead of warning (or passing silently)."""
+    with warnings.catch_warnings(), np.errstate(over="raise", invalid="raise", divide="raise",
+                                                 under="ignore"):
+        warnings.simplefilter("error")
+        yield
+
+
+def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.ndarray]]:
+    """Read a model file: a JSON object with the matrices of a :class:`~xhat.LinearModel` and,
+    optionally, the estimator's prior.
+
+    Keys: ``A``, ``C``, ``Q``, ``R`` (required); ``B`` (absent or null: no inputs), ``D``, ``S``
+    (optional, zero when absent); ``T`` (optional: a positive sample time, meaning that ``A``
+    and ``B`` are continuous-time and are discretized exactly, by
+    :meth:`LinearModel.from_continuous`); ``x0``, ``P0`` (optional prior mean and covariance of
+    ``x[0]``). A matrix is a list of rows, a vector a list of numbers, a scalar system may use
+    plain numbers. Any other key is an error.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    model : LinearModel
+    prior : dict
+        ``"x0"`` (n,) and ``"P0"`` (n, n) arrays, for the keys the file has.
+
+    Raises
+    ------
+    XhatError
+        A :class:`~xhat.DataError` for an unreadable file, invalid JSON (with its line and
+        column), an unknown, missing or duplicate key, or a value that is not a matrix; for a
+        model that fails validation, the model's own error (:class:`~xhat.ShapeError`, ...)
+        with the file name in front, such as ``"m.json: Q: expected a symmetric matrix, ..."``.
+
+    Examples
+    --------
+    >>> import json, os, tempfile, xhat.io as xio
+    >>> path = os.path.join(tempfile.mkdtemp(), "tank.json")
+    >>> spec = {"A": -0.1, "B": 2.0, "C": 0.1, "Q": 0.1, "R": 0.1, "T": 1.0, "x0": 10, "P0": 0.2}
+    >>> with open(path, "w") as fh:
+    ...     json.dump(spec, fh)
+    >>> model, prior = xio.read_model(path)
+    >>> round(float(model.A[0, 0]), 6), sorted(prior)
+    (0.904837, ['P0', 'x0'])
+    """
+    src = Path(path)
+    text = _decode(src, _read_bytes(src, "model"))
+    if not text.strip():
+        raise DataError(f"{src}: the model file is empty; expected a JSON object with keys "
+                        "A, C, Q, R (and B, D, S, T, x0, P0)")
     try:
-        content = scipy.io.loadmat(src)
-    except Exception as exc:  # scipy raises many types for a corrupt file
-        raise DataError(f"{src}: not a readable MATLAB file ({exc})") from None
+        obj = json.loads(text, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as exc:
+        raise DataError(f"{src}: {_key_line(text, exc.key, 2)}duplicate key "
+                        f"{_quote(exc.key)}") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{src}: line {exc.lineno}, column {exc.colno}: invalid JSON: "
+                        f"{exc.msg}") from None
+    except RecursionError:
+        raise DataError(f"{src}: invalid JSON: nested too deeply") from None
+    except ValueError as exc:  # such as an integer of more than 4300 digits
+        raise DataError(f"{src}: invalid JSON: {_brief(exc)}") from None
+    if not isinstance(obj, dict):
+        raise DataError(f"{src}: expected a JSON object with keys A, C, Q, R, ...; got "
+                        f"{_describe_json(obj)}")
+    for key in obj:
+        if key not in MODEL_KEYS:
+            raise DataError(f"{src}: {_key_line(text, key)}unknown key {_quote(key)}; expected "
+                            f"{', '.join(MODEL_KEYS)}")
+    for key in _REQUIRED:
+        if obj.get(key) is None:
+            raise DataError(f"{src}: missing key {key!r}; a model needs A, C, Q and R (B, D, S, "
+                            "T, x0 and P0 are optional)")
+    values: dict[str, Any] = {}
+    for key in MODEL_KEYS:
+        if obj.get(key) is None:
+            values[key] = None
+            continue
+        if key == "T":
+            T = _json_number(obj[key])
+            if T is None or not math.isfinite(T) or T <= 0:
+                raise DataError(f"{src}: {_key_line(text, key)}T: expected a positive sample "
+                                f"time, got {_describe_json(obj[key])}")
+            values[key] = T
+            continue
+        value = _json_matrix(obj[key])
+        if isinstance(value, str):
+            raise DataError(f"{src}: {_key_line(text, key)}{key}: {value}")
+        values[key] = value
+    matrices = {k: values[k] for k in ("A", "B", "C", "D")}
+    noise = {k: values[k] for k in ("Q", "R", "S")}
+    try:
+        with _float_trouble_as_errors():
+            if values["T"] is None:
+                model = LinearModel(**matrices, **noise)
+            else:
+                model = LinearModel.from_continuous(**matrices, T=values["T"], **noise)
+            prior = {}
+            if values["x0"] is not None:
+                prior["x0"] = as_state(values["x0"], "x0", model.n)
+            if values["P0"] is not None:
+                prior["P0"] = as_covariance(values["P0"], "P0", model.n)
+    except XhatError as exc:
+        raise type(exc)(f"{src}: {exc}") from None
+    except (ArithmeticError, Warning, np.linalg.LinAlgError) as exc:
+        raise DataError(f"{src}: the model's numbers overflow floating point ({_brief(exc)}); "
+                        "rescale the model") from None
+    return model, prior
 
-    def get(name: str) -> np.ndarray | None:
-        if name not in content:
-            return None
-        arr = np.asarray(content[name])
-        if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
-            raise DataError(f"{src}: variable {name!r} is not a real numeric matrix")
-        arr = arr.astype(float)
-        return arr.reshape(-1, 1) if arr.ndim == 1 or arr.shape[0] == 1 else arr
 
-    y = get("y")
-    if y is not None:
-        u = get("u")
-        return Record(u=u if u is not None else np.zeros((y.shape[0], 0)), y=y, x=get("x"))
-    data = get("data")
-    if data is None:
-        raise DataError(f"{src}: expected a variable 'data' = [u x y] or variables 'u', 'y'; "
-                        f"found {sorted(k for k in content if not k.startswith('__'))}")
-    n, m, p = n or 1, 1 if m is None else m, p or 1
-    cols = data.shape[1]
-    if cols == m + n + p:
-        return Record(u=data[:, :m], x=data[:, m:m + n], y=data[:, m + n:])
-    if cols == m + p:
-        return Record(u=data[:, :m], y=data[:, m:])
-    raise DataError(f"{src}: variable 'data' has {cols} columns; expected [u x y] "
-                    f"({m + n + p}) or [u y] ({m + p}) for m={m}, n={n}, p={p}")
+def _json_value_text(arr: np.ndarray, indent: int) -> str:
+    if arr.ndim < 2 or arr.shape[0] <= 1:
+        return json.dumps(arr.tolist())
+    rows = [json.dumps(row) for row in arr.tolist()]
+    return "[" + (",\n" + " " * (indent + 1)).join(rows) + "]"
+
+
+def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None,
+                P0: Any = None) -> Path:
+    """Write a model file that :func:`read_model` reads back exactly, atomically.
+
+    ``B`` is written when the model has inputs, ``D`` and ``S`` when they are nonzero; every
+    number is written with all its digits.
+
+    Parameters
+    ----------
+    path : path-like
+    model : LinearModel
+    x0 : (n,) array_like, optional
+        Prior mean of ``x[0]``.
+    P0 : (n, n) array_like, optional
+        Prior covariance of ``x[0]``.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Examples
+    --------
+    >>> import os, tempfile, numpy as np, xhat, xhat.io as xio
+    >>> path = xio.write_model(os.path.join(tempfile.mkdtemp(), "tank.json"), xhat.tank(),
+    ...                        x0=10.0, P0=0.2)
+    >>> model, prior = xio.read_model(path)
+    >>> bool(np.array_equal(model.A, xhat.tank().A)), prior["P0"].tolist()
+    (True, [[0.2]])
+    """
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    entries: dict[str, np.ndarray] = {"A": model.A}
+    if model.m:
+        entries["B"] = model.B
+    entries["C"] = model.C
+    if model.D.any():
+        entries["D"] = model.D
+    entries["Q"], entries["R"] = model.Q, model.R
+    if model.S.any():
+        entries["S"] = model.S
+    if x0 is not None:
+        entries["x0"] = as_state(x0, "x0", model.n)
+    if P0 is not None:
+        entries["P0"] = as_covariance(P0, "P0", model.n)
+    lines = [f'  "{k}": ' + _json_value_text(v, len(f'  "{k}": ')) for k, v in entries.items()]
+    text = "{\n" + ",\n".join(lines) + "\n}\n"
+    return atomic_write(path, lambda fh: fh.write(text))

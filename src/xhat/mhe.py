@@ -76,6 +76,18 @@ class _WindowMap:
     g0: np.ndarray | None
 
 
+def _solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
+    """``H^-1 rhs`` for a window Hessian, or a NumericalError naming the sample."""
+    try:
+        out = np.linalg.solve(H, rhs)
+    except np.linalg.LinAlgError:
+        out = None
+    if out is None or not np.all(np.isfinite(out)):
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
+                             "model's Q (or the arrival covariance) is too ill-conditioned")
+    return out
+
+
 class MovingHorizonEstimator:
     """A streaming moving horizon estimator: feed one sample at a time with :meth:`update`.
 
@@ -353,7 +365,7 @@ class MovingHorizonEstimator:
             self._maps.clear()
         H, Rx, Rd = self._window_system(L, s)
         n = self.model.n
-        full = np.linalg.solve(H, np.hstack([Rx, Rd]))
+        full = _solve(H, np.hstack([Rx, Rd]), self._count - 1)
         G = g0 = None
         if self.constraints is not None:
             _, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
@@ -422,7 +434,7 @@ class MovingHorizonEstimator:
         n = self.model.n
         if A.shape[0] == 0:
             self.last_active = False
-            return np.linalg.solve(H, rhs)[-n:]
+            return _solve(H, rhs, self._count - 1)[-n:]
         sense = self._sense.get(len(lo))
         if sense is None:
             sense = self._sense[len(lo)] = np.zeros(len(lo), dtype=np.int32)
@@ -451,7 +463,7 @@ class MovingHorizonEstimator:
             rhs = Rx @ xbar + Rd @ d
             if self.constraints is None:
                 self.last_active = False
-                return np.linalg.solve(H, rhs)[-model.n:]
+                return _solve(H, rhs, self._count - 1)[-model.n:]
             return self._qp(H, rhs, *self._window_bounds(L, d), None)
         p = model.p
         y_w = np.ascontiguousarray(window[:, :p])
