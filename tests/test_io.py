@@ -402,8 +402,8 @@ def test_continuous_model_is_discretized(tmp_path):
         (_two_state(x0=[1.0, 2.0, 3.0]), xhat.ShapeError, r"dimensions of x0: expected \(2,\)"),
         (_two_state(A=[[1e308, 0], [0, 1]], T=1e300), xhat.DataError,
          "numbers overflow floating point"),
-        (_two_state(Q=[[1e308, 1e308], [1e308, 1e308]]), xhat.DataError,
-         "numbers overflow floating point"),
+        (_two_state(Q=[[1e308, 1e308], [1e308, 1e308]]), xhat.ShapeError,
+         "Q: entries up to 1e.308 are too large"),
     ],
 )
 def test_model_file_problems(tmp_path, spec, error, where):
