@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from . import _filter_kernels, _kernels
-from ._validate import as_choice, as_covariance, as_positive_int, as_state, model_and_data
+from ._validate import as_batch, as_choice, as_covariance, as_positive_int, as_state
 from .batch import (
     _prior_information,
     _weights,
@@ -237,8 +237,9 @@ class MovingHorizonEstimator:
 
         Parameters
         ----------
-        y : (N, p) array_like
-        u : (N, m) array_like, optional
+        y : (..., N, p) array_like
+            Leading dimensions are independent series, each estimated as its own stream.
+        u : (N, m) or (..., N, m) array_like, optional
 
         Returns
         -------
@@ -253,17 +254,21 @@ class MovingHorizonEstimator:
         >>> r.means.shape
         (21, 1)
         """
-        y, u = model_and_data(self.model, y, u)
-        fresh = MovingHorizonEstimator(self.model, self.horizon, x0=self._x0, P0=self._P0,
-                                       arrival=self.arrival, constraints=self.constraints)
-        N = y.shape[0]
-        means = np.empty((N + 1, self.model.n))
-        active = np.zeros(N, dtype=bool)
-        means[0] = self._x0
-        for k in range(N):
-            means[k + 1] = fresh.update(y[k], u[k])
-            active[k] = fresh.last_active
-        return MHEResult(means, active)
+        y3, u3, batch = as_batch(self.model, y, u)
+        nser, N, _ = y3.shape
+        means = np.empty((nser, N + 1, self.model.n))
+        active = np.zeros((nser, N), dtype=bool)
+        for i in range(nser):
+            # each series is its own stream (the windows' QPs are independent)
+            fresh = MovingHorizonEstimator(self.model, self.horizon, x0=self._x0,
+                                           P0=self._P0, arrival=self.arrival,
+                                           constraints=self.constraints)
+            ui = u3[i if len(u3) > 1 else 0]
+            means[i, 0] = self._x0
+            for k in range(N):
+                means[i, k + 1] = fresh.update(y3[i, k], ui[k])
+                active[i, k] = fresh.last_active
+        return MHEResult(means.reshape(*batch, N + 1, self.model.n), active.reshape(*batch, N))
 
     # ------------------------------------------------------------------------ internals
     @staticmethod

@@ -55,9 +55,10 @@ def rts_smoother(
     Parameters
     ----------
     model : LinearModel
-    y : (N, p) array_like
-    u : (N, m) array_like, optional
-    x0 : (n,) array_like
+    y : (..., N, p) array_like
+        Leading dimensions are independent series.
+    u : (N, m) or (..., N, m) array_like, optional
+    x0 : (n,) or (..., n) array_like
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``.
@@ -76,16 +77,27 @@ def rts_smoother(
     ((51, 1), True)
     """
     filt = kalman_filter(model, y, u, x0=x0, P0=P0)
-    N, n = filt.filtered_means.shape
-    xs = np.empty((N + 1, n))
-    Ps = np.empty((N + 1, n, n))
-    yv = np.where(np.isnan(filt.innovations), np.nan, 0.0)  # only the missing mask is needed
-    failed = _kernels.rts_backward(model.A, model.C, model.R, model.S, yv,
-                                   filt.predicted_means, filt.predicted_covariances,
-                                   filt.filtered_means, filt.filtered_covariances, xs, Ps)
-    if failed >= 0:
-        raise NumericalError(
-            f"predicted covariance P({failed}|{failed - 1}) is singular, so the smoother gain "
-            "is undefined; give Q positive definite or P0 positive definite"
-        )
-    return SmootherResult(xs, Ps, filt)
+    batch = filt.filtered_means.shape[:-2]
+    N, n = filt.filtered_means.shape[-2:]
+    flat = int(np.prod(batch, dtype=int))
+    xs = np.empty((flat, N + 1, n))
+    Ps = np.empty((flat, N + 1, n, n))
+
+    def series(arr: np.ndarray) -> np.ndarray:
+        return arr.reshape(flat, *arr.shape[len(batch):])
+
+    # One backward pass per series (the forward pass above ran them all in one call).
+    innov, xp, xf = (series(a) for a in (filt.innovations, filt.predicted_means,
+                                         filt.filtered_means))
+    Pp, Pf = series(filt.predicted_covariances), series(filt.filtered_covariances)
+    for i in range(flat):
+        yv = np.where(np.isnan(innov[i]), np.nan, 0.0)  # only the missing mask is needed
+        failed = _kernels.rts_backward(model.A, model.C, model.R, model.S, yv, xp[i],
+                                       np.ascontiguousarray(Pp[i]), xf[i],
+                                       np.ascontiguousarray(Pf[i]), xs[i], Ps[i])
+        if failed >= 0:
+            raise NumericalError(
+                f"predicted covariance P({failed}|{failed - 1}) is singular, so the smoother "
+                "gain is undefined; give Q positive definite or P0 positive definite"
+            )
+    return SmootherResult(xs.reshape(*batch, N + 1, n), Ps.reshape(*batch, N + 1, n, n), filt)
