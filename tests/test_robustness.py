@@ -104,3 +104,22 @@ def test_random_walk_without_noise_is_refused_by_everything_that_needs_the_stead
     # the time-varying filter is fine: it needs no steady state
     r = xhat.kalman_filter(walk, np.ones(3), x0=0.0, P0=1.0)
     assert np.all(np.diff(r.predicted_covariances[:, 0, 0]) < 0)
+
+
+def test_ten_million_steps_with_recurring_gaps_keep_valid_covariances():
+    # Gaps every 1000 samples keep the covariance moving, so the recursion is really run
+    # over all 10^7 steps rather than stopped at convergence.
+    N = 10_000_000
+    model = xhat.tank()
+    rng = np.random.default_rng(0)
+    y = 2.0 + 0.3 * rng.standard_normal(N)
+    y[::1000] = np.nan
+    r = xhat.kalman_filter(model, y, np.ones(N), x0=10.0, P0=0.2)
+    P = r.predicted_covariances[:, 0, 0]
+    assert np.all(P > 0) and np.all(np.isfinite(P))
+    assert np.all(r.filtered_covariances[:, 0, 0] > 0)
+    ss = xhat.steady_state(model)
+    # right after a gap the variance is the predicted one, just before the next it is P_ss
+    assert P[999] == pytest.approx(ss.P[0, 0], rel=1e-12)
+    assert P[N - 1] == pytest.approx(ss.P[0, 0], rel=1e-12)
+    assert P[1001] > ss.P[0, 0]
