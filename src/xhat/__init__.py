@@ -1,6 +1,5 @@
 """xhat: optimal state estimation for discrete-time linear systems."""
 
-from . import diagnostics
 from .batch import BatchResult, batch_estimate, batch_problem
 from .constraints import Constraints
 from .exceptions import (
@@ -20,6 +19,16 @@ from .smoother import SmootherResult, rts_smoother
 from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # xhat.diagnostics needs scipy.stats, whose import costs more than the rest of xhat
+    # together: load it on first use.
+    if name == "diagnostics":
+        import importlib
+
+        return importlib.import_module(".diagnostics", __name__)
+    raise AttributeError(f"module 'xhat' has no attribute {name!r}")
 
 __all__ = [
     "BatchResult",

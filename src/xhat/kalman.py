@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
-from scipy.stats import norm
 
 from . import _filter_kernels, _kernels
 from ._validate import as_batch, as_batch_state, as_choice, as_covariance, as_probability
@@ -91,7 +91,7 @@ def confidence_bounds(
     means: np.ndarray, covariances: np.ndarray, level: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """``means -+ z sqrt(diag(covariances))`` with the normal quantile for ``level``."""
-    z = float(norm.ppf(0.5 + 0.5 * as_probability(level)))
+    z = NormalDist().inv_cdf(0.5 + 0.5 * as_probability(level))
     sd = np.sqrt(np.clip(np.diagonal(covariances, axis1=-2, axis2=-1), 0.0, None))
     return means - z * sd, means + z * sd
 
