@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 import xhat
 from xhat.cli import main
-from xhat.io import read_record, write_model
+from xhat.io import read_record
+from xhat.modelfile import write_model
 
 
 def test_lab_writes_summary_data_and_pictures(tmp_path, capsys):

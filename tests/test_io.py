@@ -12,12 +12,11 @@ from xhat.io import (
     Record,
     atomic_write,
     read_inputs,
-    read_model,
     read_record,
     write_estimates,
-    write_model,
     write_record,
 )
+from xhat.modelfile import read_model, write_model
 
 
 def test_csv_round_trip_keeps_missing_values(tmp_path):

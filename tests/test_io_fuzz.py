@@ -16,7 +16,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import xhat
-from xhat.io import MODEL_KEYS, Record, read_inputs, read_model, read_record, write_record
+from xhat.io import Record, read_inputs, read_record, write_record
+from xhat.modelfile import MODEL_KEYS, read_model
 
 FUZZ = settings(max_examples=200, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -244,7 +244,8 @@ def _lab(args: argparse.Namespace) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> None:
-    from .io import Record, read_inputs, read_model, write_record
+    from .io import Record, read_inputs, write_record
+    from .modelfile import read_model
     from .simulate import simulate
 
     if args.samples is None and args.inputs is None:
@@ -386,7 +387,8 @@ def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, a
 
 
 def _estimate(args: argparse.Namespace) -> None:
-    from .io import read_model, read_record, write_estimates
+    from .io import read_record, write_estimates
+    from .modelfile import read_model
 
     _estimate_options(args)
     method = args.method

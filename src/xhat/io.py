@@ -1,22 +1,19 @@
-"""Files: records (CSV with a header, MATLAB ``.mat``), model files (JSON), estimates (CSV).
+"""Files: records (CSV with a header, MATLAB ``.mat``) and estimates (CSV).
 
 Outputs are written whole or not at all: to a temporary file beside the target, flushed, then
-renamed over it. Readers never raise anything but an :class:`~xhat.XhatError` for a bad file,
-whatever its bytes: the record readers a :class:`~xhat.DataError`, the model reader the error of
-the check that failed. Every message names the file and, where there is one, the line and the
-column or key.
+renamed over it (:func:`atomic_write`, which the model files and pictures use too). The record
+readers never raise anything but a :class:`~xhat.DataError` for a bad file, whatever its bytes.
+Every message names the file and, where there is one, the line and the column (in a MATLAB
+file, the variable, row and column).
 
-MATLAB v5 files (``save`` with ``-v6`` or the default ``-v7``) are parsed here rather than by
-``scipy.io.loadmat``, whose v5 reader is not hardened against corrupt files: it can crash the
-interpreter on a single flipped type byte. Only numeric matrices are read; other variables are
-named in messages but never decoded. v4 files go to scipy (its v4 reader is pure Python), and
-v7.3 files (HDF5) are refused with a message.
+MATLAB files are parsed by the private module ``xhat._matfile`` (not by ``scipy.io.loadmat``,
+which can crash the interpreter on a corrupt file); this module makes records of their
+variables. Model files (JSON) are :mod:`xhat.modelfile`.
 """
 
 from __future__ import annotations
 
 import codecs
-import contextlib
 import csv
 import io as _io
 import json
@@ -25,33 +22,25 @@ import os
 import re
 import stat
 import tempfile
-import warnings
-import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._validate import as_covariance, as_state
-from .exceptions import DataError, ShapeError, XhatError
-from .model import LinearModel
+from ._matfile import _brief, _mat_matrix, _mat_variables, _quote
+from .exceptions import DataError, ShapeError
 
 __all__ = [
     "Record",
     "atomic_write",
     "read_inputs",
-    "read_model",
     "read_record",
     "write_estimates",
     "write_json",
-    "write_model",
     "write_record",
 ]
-
-MAX_MAT_BYTES = 1 << 30  # largest MATLAB variable read after decompression (1 GiB)
-_QUOTE_CHARS = 40  # longest cell, name or key quoted in a message
 
 
 @dataclass(frozen=True, eq=False)
@@ -278,19 +267,6 @@ def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
 
 
 # ------------------------------------------------------------------------- reading: common
-def _quote(text: str) -> str:
-    """``repr`` of a cell or name, shortened for a one-line message."""
-    if len(text) > _QUOTE_CHARS:
-        text = text[:_QUOTE_CHARS - 3] + "..."
-    return repr(text)
-
-
-def _brief(exc: BaseException) -> str:
-    """An exception as a short one-line text."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= 160 else text[:157] + "..."
-
-
 def _read_bytes(src: Path, what: str) -> bytes:
     try:
         return src.read_bytes()
@@ -417,167 +393,7 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
     return _Table(columns, np.array([ln for ln, _ in body]), header_line)
 
 
-# ---------------------------------------------------------------------------- reading: .mat
-class _MatError(Exception):
-    """Corrupt or unsupported content of a MATLAB file (turned into a DataError)."""
-
-
-_MI_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 9: "f8", 12: "i8",
-              13: "u8"}
-_MI_MATRIX, _MI_COMPRESSED = 14, 15
-_MX_NUMERIC = range(6, 16)
-_MX_OTHER = {1: "a cell array", 2: "a struct", 3: "an object", 4: "a character array",
-             5: "a sparse matrix", 16: "a function handle", 17: "a MATLAB object"}
-
-
-def _mat5_element(buf: bytes, pos: int, order: str) -> tuple[int, bytes, int]:
-    """One tagged data element at ``pos``: its type code, its bytes and the next position."""
-    if pos + 8 > len(buf):
-        raise _MatError(f"truncated at byte {pos} (an element tag needs 8 bytes, "
-                        f"{len(buf) - pos} remain)")
-    byteorder = "little" if order == "<" else "big"
-    word = int.from_bytes(buf[pos:pos + 4], byteorder)
-    if word >> 16:  # small data element: type and size share the tag, data in the next 4 bytes
-        nbytes = word >> 16
-        if nbytes > 4:
-            raise _MatError(f"bad small element at byte {pos} ({nbytes} bytes, at most 4)")
-        return word & 0xFFFF, buf[pos + 4:pos + 4 + nbytes], pos + 8
-    nbytes = int.from_bytes(buf[pos + 4:pos + 8], byteorder)
-    end = pos + 8 + nbytes
-    if end > len(buf):
-        raise _MatError(f"truncated: the element at byte {pos} claims {nbytes} bytes, "
-                        f"{len(buf) - pos - 8} remain")
-    return word, buf[pos + 8:end], end if word == _MI_COMPRESSED else end + (-nbytes % 8)
-
-
-def _inflate(data: bytes) -> bytes:
-    inflater = zlib.decompressobj()
-    try:
-        out = inflater.decompress(data, MAX_MAT_BYTES)
-    except zlib.error as exc:
-        raise _MatError(f"a compressed variable is corrupt ({_brief(exc)})") from None
-    if inflater.unconsumed_tail:
-        raise _MatError(f"a compressed variable is larger than {MAX_MAT_BYTES} bytes")
-    return out
-
-
-def _mat5_matrix(data: bytes, order: str) -> tuple[str, np.ndarray | str]:
-    """Name and value of one miMATRIX element: a 2-D float array, or why it is not one."""
-    if not data:
-        return "", "an empty element"
-    kind, flags, pos = _mat5_element(data, 0, order)
-    if kind != 6 or len(flags) != 8:
-        raise _MatError("bad array flags")
-    word = int.from_bytes(flags[:4], "little" if order == "<" else "big")
-    mclass = word & 0xFF
-    kind, name_or_dims, pos = _mat5_element(data, pos, order)
-    if mclass == 17:  # opaque objects have no dimensions: the name comes first
-        return _mat5_name(kind, name_or_dims), _MX_OTHER[17]
-    if kind not in (5, 6) or len(name_or_dims) % 4 or len(name_or_dims) < 8:
-        raise _MatError("bad array dimensions")
-    dims = [int(d) for d in np.frombuffer(name_or_dims, order + ("i4" if kind == 5 else "u4"))]
-    if min(dims) < 0:
-        raise _MatError(f"negative array dimensions {dims}")
-    kind, name_bytes, pos = _mat5_element(data, pos, order)
-    name = _mat5_name(kind, name_bytes)
-    if mclass not in _MX_NUMERIC:
-        return name, _MX_OTHER.get(mclass, f"an array of unknown class {mclass}")
-    if word & 0x0200:
-        return name, "a logical array"
-    if word & 0x0800:
-        return name, "a complex array"
-    kind, real, pos = _mat5_element(data, pos, order)
-    if kind not in _MI_DTYPES:
-        raise _MatError(f"variable {_quote(name)}: unknown data type code {kind}")
-    dtype = np.dtype(order + _MI_DTYPES[kind])
-    count, rest = divmod(len(real), dtype.itemsize)
-    if rest or math.prod(dims) != count:
-        raise _MatError(f"variable {_quote(name)}: dimensions {dims} do not match its "
-                        f"{len(real)} bytes of data")
-    if len(dims) != 2:
-        return name, f"a {len(dims)}-D array"
-    return name, np.frombuffer(real, dtype).astype(np.float64).reshape(dims, order="F")
-
-
-def _mat5_name(kind: int, raw: bytes) -> str:
-    if kind not in (1, 2, 16):
-        raise _MatError(f"bad variable name (data type code {kind})")
-    return raw.rstrip(b"\0").decode("utf-8", "replace")
-
-
-def _mat5_variables(raw: bytes, order: str) -> dict[str, np.ndarray | str]:
-    variables: dict[str, np.ndarray | str] = {}
-    pos = 128
-    while pos < len(raw):
-        start = pos
-        kind, data, pos = _mat5_element(raw, pos, order)
-        if kind == _MI_COMPRESSED:
-            kind, data, _ = _mat5_element(_inflate(data), 0, order)
-        if kind != _MI_MATRIX:
-            raise _MatError(f"expected a matrix at byte {start}, found data type code {kind}")
-        name, value = _mat5_matrix(data, order)
-        variables[name] = value
-    return variables
-
-
-def _mat4_variables(raw: bytes) -> dict[str, np.ndarray | str]:
-    import scipy.io
-
-    with warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore")
-        content = scipy.io.loadmat(_io.BytesIO(raw))
-    out: dict[str, np.ndarray | str] = {}
-    for name, value in content.items():
-        if name.startswith("__"):
-            continue
-        arr = value if isinstance(value, np.ndarray) else None
-        if arr is None:
-            out[name] = "a sparse matrix"
-        elif np.iscomplexobj(arr):
-            out[name] = "a complex array"
-        elif arr.dtype.kind not in "fiu" or arr.ndim != 2:
-            out[name] = f"an array of type {arr.dtype}"
-        else:
-            out[name] = arr.astype(np.float64)
-    return out
-
-
-def _mat_variables(src: Path, raw: bytes) -> dict[str, np.ndarray | str]:
-    if len(raw) >= 4 and 0 in raw[:4]:  # v4: the first word is a small type code
-        try:
-            return _mat4_variables(raw)
-        except Exception as exc:  # scipy's v4 reader raises many types for a corrupt file
-            raise DataError(f"{src}: not a readable MATLAB file ({_brief(exc)})") from None
-    if len(raw) < 128:
-        raise DataError(f"{src}: not a MATLAB file (only {len(raw)} bytes; a MATLAB header has "
-                        "128)")
-    order = {b"IM": "<", b"MI": ">"}.get(raw[126:128])
-    if order is None:
-        raise DataError(f"{src}: not a MATLAB file (no byte-order mark at byte 126)")
-    version = int.from_bytes(raw[124:126], "little" if order == "<" else "big")
-    if version == 0x0200:
-        raise DataError(f"{src}: a MATLAB v7.3 (HDF5) file, which xhat does not read; save it "
-                        "with save(name, ..., '-v7')")
-    if version != 0x0100:
-        raise DataError(f"{src}: not a MATLAB file (unknown version 0x{version:04x})")
-    try:
-        return _mat5_variables(raw, order)
-    except _MatError as exc:
-        raise DataError(f"{src}: not a readable MATLAB file ({exc})") from None
-
-
-def _mat_matrix(src: Path, variables: dict[str, np.ndarray | str], name: str,
-                columns: int | None, *, series: bool = True) -> np.ndarray:
-    """A numeric variable as (N, k). With ``series``, a row vector is read as a series (a
-    column) unless it has ``columns`` entries."""
-    value = variables[name]
-    if isinstance(value, str):
-        raise DataError(f"{src}: variable {name!r} is {value}; expected a real numeric matrix")
-    if series and value.shape[0] == 1 and value.shape[1] not in (1, columns):
-        value = value.T
-    return value
-
-
+# ------------------------------------------------------------------- reading: .mat records
 def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str]) -> None:
     """Inputs and true states finite, measurements never infinite; labels name each column."""
     for j, label in enumerate(labels):
@@ -745,247 +561,3 @@ def read_inputs(path: str | os.PathLike[str], *, m: int | None = None) -> np.nda
     if m is not None and u.shape[1] != m:
         raise DataError(f"{src}: {where}: {u.shape[1]} input column(s), expected m = {m}")
     return u
-
-
-# --------------------------------------------------------------------------- model files
-MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0")
-_REQUIRED = ("A", "C", "Q", "R")
-
-
-class _DuplicateKey(Exception):
-    def __init__(self, key: str) -> None:
-        super().__init__(key)
-        self.key = key
-
-
-def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in out:
-            raise _DuplicateKey(key)
-        out[key] = value
-    return out
-
-
-def _key_line(text: str, key: str, occurrence: int = 1) -> str:
-    """``"line L: "`` of the key's ``occurrence``-th appearance in the JSON text, if found."""
-    hits = list(re.finditer(re.escape(json.dumps(key)) + r"\s*:", text))
-    if len(hits) < occurrence:
-        return ""
-    return f"line {text.count(chr(10), 0, hits[occurrence - 1].start()) + 1}: "
-
-
-def _json_number(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    try:
-        return float(value)
-    except OverflowError:  # an integer beyond float range
-        return math.inf if value > 0 else -math.inf
-
-
-def _describe_json(value: Any) -> str:
-    if value is None:
-        return "null"
-    kinds = {bool: "a boolean", str: "a string", dict: "an object", list: "a list"}
-    text = json.dumps(value)
-    return f"{kinds.get(type(value), type(value).__name__)} {_quote(text)}"
-
-
-def _json_matrix(value: Any) -> np.ndarray | str:
-    """A number, a list of numbers or a list of equal rows of numbers as an array; otherwise
-    the reason it is not one."""
-    number = _json_number(value)
-    if number is not None:
-        return np.array(number)
-    if not isinstance(value, list):
-        return f"expected a number or a matrix (a list of rows), got {_describe_json(value)}"
-    if not any(isinstance(v, list) for v in value):
-        numbers = [_json_number(v) for v in value]
-        if None in numbers:
-            bad = value[numbers.index(None)]
-            return f"expected numbers, got {_describe_json(bad)} at index {numbers.index(None)}"
-        return np.array(numbers, dtype=float)
-    if not all(isinstance(v, list) for v in value):
-        return "expected a list of numbers or a list of rows, got a mixture of both"
-    rows = []
-    for i, row in enumerate(value):
-        numbers = [_json_number(v) for v in row]
-        if None in numbers:
-            j = numbers.index(None)
-            return f"expected numbers, got {_describe_json(row[j])} in row {i}, column {j}"
-        rows.append(numbers)
-    lengths = sorted({len(r) for r in rows})
-    if len(lengths) > 1:
-        return f"rows of different lengths {lengths}; a matrix needs equal rows"
-    return np.array(rows, dtype=float).reshape(len(rows), lengths[0] if rows else 0)
-
-
-@contextlib.contextmanager
-def _float_trouble_as_errors() -> Iterator[None]:
-    """Overflow and invalid operations raise instead of warning (or passing silently)."""
-    with warnings.catch_warnings(), np.errstate(over="raise", invalid="raise", divide="raise",
-                                                 under="ignore"):
-        warnings.simplefilter("error")
-        yield
-
-
-def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.ndarray]]:
-    """Read a model file: a JSON object with the matrices of a :class:`~xhat.LinearModel` and,
-    optionally, the estimator's prior.
-
-    Keys: ``A``, ``C``, ``Q``, ``R`` (required); ``B`` (absent or null: no inputs), ``D``, ``S``
-    (optional, zero when absent); ``T`` (optional: a positive sample time, meaning that ``A``
-    and ``B`` are continuous-time and are discretized exactly, by
-    :meth:`LinearModel.from_continuous`); ``x0``, ``P0`` (optional prior mean and covariance of
-    ``x[0]``). A matrix is a list of rows, a vector a list of numbers, a scalar system may use
-    plain numbers. Any other key is an error.
-
-    Parameters
-    ----------
-    path : path-like
-
-    Returns
-    -------
-    model : LinearModel
-    prior : dict
-        ``"x0"`` (n,) and ``"P0"`` (n, n) arrays, for the keys the file has.
-
-    Raises
-    ------
-    XhatError
-        A :class:`~xhat.DataError` for an unreadable file, invalid JSON (with its line and
-        column), an unknown, missing or duplicate key, or a value that is not a matrix; for a
-        model that fails validation, the model's own error (:class:`~xhat.ShapeError`, ...)
-        with the file name in front, such as ``"m.json: Q: expected a symmetric matrix, ..."``.
-
-    Examples
-    --------
-    >>> import json, os, tempfile, xhat.io as xio
-    >>> path = os.path.join(tempfile.mkdtemp(), "tank.json")
-    >>> spec = {"A": -0.1, "B": 2.0, "C": 0.1, "Q": 0.1, "R": 0.1, "T": 1.0, "x0": 10, "P0": 0.2}
-    >>> with open(path, "w") as fh:
-    ...     json.dump(spec, fh)
-    >>> model, prior = xio.read_model(path)
-    >>> round(float(model.A[0, 0]), 6), sorted(prior)
-    (0.904837, ['P0', 'x0'])
-    """
-    src = Path(path)
-    text = _decode(src, _read_bytes(src, "model"))
-    if not text.strip():
-        raise DataError(f"{src}: the model file is empty; expected a JSON object with keys "
-                        "A, C, Q, R (and B, D, S, T, x0, P0)")
-    try:
-        obj = json.loads(text, object_pairs_hook=_no_duplicates)
-    except _DuplicateKey as exc:
-        raise DataError(f"{src}: {_key_line(text, exc.key, 2)}duplicate key "
-                        f"{_quote(exc.key)}") from None
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{src}: line {exc.lineno}, column {exc.colno}: invalid JSON: "
-                        f"{exc.msg}") from None
-    except RecursionError:
-        raise DataError(f"{src}: invalid JSON: nested too deeply") from None
-    except ValueError as exc:  # such as an integer of more than 4300 digits
-        raise DataError(f"{src}: invalid JSON: {_brief(exc)}") from None
-    if not isinstance(obj, dict):
-        raise DataError(f"{src}: expected a JSON object with keys A, C, Q, R, ...; got "
-                        f"{_describe_json(obj)}")
-    for key in obj:
-        if key not in MODEL_KEYS:
-            raise DataError(f"{src}: {_key_line(text, key)}unknown key {_quote(key)}; expected "
-                            f"{', '.join(MODEL_KEYS)}")
-    for key in _REQUIRED:
-        if obj.get(key) is None:
-            raise DataError(f"{src}: missing key {key!r}; a model needs A, C, Q and R (B, D, S, "
-                            "T, x0 and P0 are optional)")
-    values: dict[str, Any] = {}
-    for key in MODEL_KEYS:
-        if obj.get(key) is None:
-            values[key] = None
-            continue
-        if key == "T":
-            T = _json_number(obj[key])
-            if T is None or not math.isfinite(T) or T <= 0:
-                raise DataError(f"{src}: {_key_line(text, key)}T: expected a positive sample "
-                                f"time, got {_describe_json(obj[key])}")
-            values[key] = T
-            continue
-        value = _json_matrix(obj[key])
-        if isinstance(value, str):
-            raise DataError(f"{src}: {_key_line(text, key)}{key}: {value}")
-        values[key] = value
-    matrices = {k: values[k] for k in ("A", "B", "C", "D")}
-    noise = {k: values[k] for k in ("Q", "R", "S")}
-    try:
-        with _float_trouble_as_errors():
-            if values["T"] is None:
-                model = LinearModel(**matrices, **noise)
-            else:
-                model = LinearModel.from_continuous(**matrices, T=values["T"], **noise)
-            prior = {}
-            if values["x0"] is not None:
-                prior["x0"] = as_state(values["x0"], "x0", model.n)
-            if values["P0"] is not None:
-                prior["P0"] = as_covariance(values["P0"], "P0", model.n)
-    except XhatError as exc:
-        raise type(exc)(f"{src}: {exc}") from None
-    except (ArithmeticError, Warning, np.linalg.LinAlgError) as exc:
-        raise DataError(f"{src}: the model's numbers overflow floating point ({_brief(exc)}); "
-                        "rescale the model") from None
-    return model, prior
-
-
-def _json_value_text(arr: np.ndarray, indent: int) -> str:
-    if arr.ndim < 2 or arr.shape[0] <= 1:
-        return json.dumps(arr.tolist())
-    rows = [json.dumps(row) for row in arr.tolist()]
-    return "[" + (",\n" + " " * (indent + 1)).join(rows) + "]"
-
-
-def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None,
-                P0: Any = None) -> Path:
-    """Write a model file that :func:`read_model` reads back exactly, atomically.
-
-    ``B`` is written when the model has inputs, ``D`` and ``S`` when they are nonzero; every
-    number is written with all its digits.
-
-    Parameters
-    ----------
-    path : path-like
-    model : LinearModel
-    x0 : (n,) array_like, optional
-        Prior mean of ``x[0]``.
-    P0 : (n, n) array_like, optional
-        Prior covariance of ``x[0]``.
-
-    Returns
-    -------
-    pathlib.Path
-
-    Examples
-    --------
-    >>> import os, tempfile, numpy as np, xhat, xhat.io as xio
-    >>> path = xio.write_model(os.path.join(tempfile.mkdtemp(), "tank.json"), xhat.tank(),
-    ...                        x0=10.0, P0=0.2)
-    >>> model, prior = xio.read_model(path)
-    >>> bool(np.array_equal(model.A, xhat.tank().A)), prior["P0"].tolist()
-    (True, [[0.2]])
-    """
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
-    entries: dict[str, np.ndarray] = {"A": model.A}
-    if model.m:
-        entries["B"] = model.B
-    entries["C"] = model.C
-    if model.D.any():
-        entries["D"] = model.D
-    entries["Q"], entries["R"] = model.Q, model.R
-    if model.S.any():
-        entries["S"] = model.S
-    if x0 is not None:
-        entries["x0"] = as_state(x0, "x0", model.n)
-    if P0 is not None:
-        entries["P0"] = as_covariance(P0, "P0", model.n)
-    lines = [f'  "{k}": ' + _json_value_text(v, len(f'  "{k}": ')) for k, v in entries.items()]
-    text = "{\n" + ",\n".join(lines) + "\n}\n"
-    return atomic_write(path, lambda fh: fh.write(text))
