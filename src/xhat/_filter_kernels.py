@@ -426,13 +426,15 @@ def mhe_qp_data(G, g0, A, data, start, L, xbar, out):
     """
     n = xbar.shape[0]
     q = data.shape[1]
-    nq = L * q
     for i in range(out.shape[0]):
         s = g0[i]
         for j in range(n):
             s += G[i, j] * xbar[j]
-        for t in range(nq):
-            s += G[i, n + t] * data[start + t // q, t % q]
+        col = n
+        for r in range(L):
+            for c in range(q):
+                s += G[i, col] * data[start + r, c]
+                col += 1
         out[i] = s
     Kn = A.shape[1]
     r = A.shape[0]
@@ -443,3 +445,30 @@ def mhe_qp_data(G, g0, A, data, start, L, xbar, out):
         if ax < out[2 * Kn + i] or ax > out[2 * Kn + r + i]:
             return False
     return True
+
+
+@_jit
+def mhe_fast_step(data, h, Nw, y, u, Kx, Kd, xbar, out):
+    """Store a sample and, unless it has a missing entry, apply the window map in one call.
+
+    The steady state of a streaming MHE without constraints: ``mhe_store`` followed by
+    ``mhe_mapped`` over the full window ending at slot h. Returns ``mhe_store``'s status; the
+    estimate is written to ``out`` only for status 0.
+    """
+    status = mhe_store(data, h, Nw, y, u)
+    if status == 0:
+        mhe_mapped(Kx, Kd, data, h + 1, Nw, xbar, out)
+    return status
+
+
+@_jit
+def mhe_fast_qp_step(data, h, Nw, y, u, G, g0, A, xbar, qp):
+    """``mhe_fast_step`` with constraints: store the sample and fill the QP data ``qp``.
+
+    Returns 0 when the unconstrained window is feasible (so ``qp[Kn - n:Kn]``, the last state,
+    is the estimate), 4 when the QP must be solved, or ``mhe_store``'s status 1, 2, 3.
+    """
+    status = mhe_store(data, h, Nw, y, u)
+    if status != 0:
+        return status
+    return 0 if mhe_qp_data(G, g0, A, data, h + 1, Nw, xbar, qp) else 4

@@ -41,6 +41,8 @@ __all__ = ["MHEResult", "MovingHorizonEstimator"]
 # Relative change below which the arrival covariance counts as converged: a few ulps.
 _CONVERGED_RTOL = 4 * np.finfo(float).eps
 _BIG = 1e30  # DAQP's stand-in for an absent bound
+_PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance (its default, 1e-6, is loose for estimates)
+_daqp = None  # imported on the first constrained solve
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,7 +67,6 @@ class _WindowMap:
     """Window of ``L`` samples with arrival information ``Pinv``: ``H X = Rx xbar + Rd d``."""
 
     H: np.ndarray          # (K n, K n), K = L + 1
-    H2: np.ndarray         # 2 H, the QP's Hessian
     Rx: np.ndarray         # (K n, n)
     Rd: np.ndarray         # (K n, L (p + m)), data ordered [y_0, u_0, y_1, u_1, ...]
     Xx: np.ndarray         # H^-1 Rx: the unconstrained window states are Xx xbar + Xd d
@@ -156,6 +157,8 @@ class MovingHorizonEstimator:
         self._maps: dict[tuple[int, int], _WindowMap] = {}
         self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._sense: dict[int, np.ndarray] = {}
+        self._fast: _WindowMap | None = None
+        self._rest_rows: dict[tuple[int, int], np.ndarray] = {}
         self._state_box = self.constraints is not None and (
             self.constraints.x_min is not None or self.constraints.x_max is not None)
         self._y_buf = np.empty(p)
@@ -198,7 +201,25 @@ class MovingHorizonEstimator:
             u = self._sample(u_k, m, "u_k", self._u_buf)
         t = self._count  # index of this sample
         h = t % Nw
-        status = _filter_kernels.mhe_store(self._data, h, Nw, y, u)
+        fast = self._fast
+        if fast is not None:
+            out = self._pred[(t + 1) % (Nw + 1)]
+            xbar = self._pred[(t + 1 - Nw) % (Nw + 1)]
+            if fast.G is None:
+                status = _filter_kernels.mhe_fast_step(self._data, h, Nw, y, u, fast.Kx,
+                                                       fast.Kd, xbar, out)
+            else:
+                status = _filter_kernels.mhe_fast_qp_step(self._data, h, Nw, y, u, fast.G,
+                                                          fast.g0, self._fast_A, xbar,
+                                                          self._qp_buf)
+            if status in (0, 4):
+                self._count = t + 1
+                if fast.G is not None:
+                    out[:] = self._fast_qp(fast, status == 4)
+                return out.copy()
+            self._fast = None  # a gap or a bad sample: back to the general path
+        else:
+            status = _filter_kernels.mhe_store(self._data, h, Nw, y, u)
         if status >= 2:
             bad = ("y_k", "infinite value; use NaN for a missing measurement") if status == 2 \
                 else ("u_k", "expected finite values")
@@ -226,9 +247,31 @@ class MovingHorizonEstimator:
                 self.last_active = False
             else:
                 out[:] = self._solve_mapped_qp(wm, start, L, xbar, out)
+            # From here on every window is full, gap-free and has this arrival weight, so the
+            # whole update is one compiled call (and a QP when a constraint binds) until a gap.
+            if s > 0 and L == Nw and (self.arrival != "kalman" or (
+                    self._P_converged and np.all(self._P_id == key[1]))):
+                self._enter_fast(wm)
         else:
             out[:] = self._solve_direct(self._data[start:start + L], xbar, s, missing=False)
         return out.copy()
+
+    def _enter_fast(self, wm: _WindowMap) -> None:
+        self._fast = wm
+        if wm.G is not None:
+            self._fast_A = self._window_bounds_maps(self.horizon)[0]
+            self._qp_buf = np.empty(wm.G.shape[0])
+
+    def _fast_qp(self, wm: _WindowMap, solve: bool) -> np.ndarray:
+        """The estimate from the QP data ``mhe_fast_qp_step`` left in ``_qp_buf``."""
+        buf = self._qp_buf
+        Kn = wm.H.shape[0]
+        if not solve:
+            self.last_active = False
+            return buf[Kn - self.model.n:Kn]
+        r = self._fast_A.shape[0]
+        return self._qp(wm.H, buf[Kn:2 * Kn], self._fast_A, buf[2 * Kn:2 * Kn + r],
+                        buf[2 * Kn + r:])
 
     def run(self, y: Any, u: Any = None) -> MHEResult:
         """Estimate a whole record with a fresh estimator of the same settings.
@@ -277,6 +320,9 @@ class MovingHorizonEstimator:
         if size == 1 and isinstance(value, float | int) and not isinstance(value, bool):
             buffer[0] = value
             return buffer
+        if (type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,)
+                and value.flags.c_contiguous):
+            return value
         arr = np.asarray(value)
         if arr.dtype.kind not in "fiu":
             raise ShapeError(f"{name}: expected real numbers, got {arr.dtype} {value!r}"[:160])
@@ -375,10 +421,10 @@ class MovingHorizonEstimator:
         if self.constraints is not None:
             _, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
             pad = np.zeros((len(lo0), n))
-            G = np.ascontiguousarray(np.vstack([full, np.hstack([Rx, Rd]),
+            G = np.ascontiguousarray(np.vstack([full, -np.hstack([Rx, Rd]),
                                                 np.hstack([pad, Lo]), np.hstack([pad, Hi])]))
             g0 = np.concatenate([np.zeros(2 * H.shape[0]), lo0, hi0])
-        wm = _WindowMap(H, 2.0 * H, Rx, Rd, np.ascontiguousarray(full[:, :n]),
+        wm = _WindowMap(H, Rx, Rd, np.ascontiguousarray(full[:, :n]),
                         np.ascontiguousarray(full[:, n:]), np.ascontiguousarray(full[-n:, :n]),
                         np.ascontiguousarray(full[-n:, n:]), G, g0)
         self._maps[key] = wm
@@ -395,8 +441,7 @@ class MovingHorizonEstimator:
             self.last_active = False
             return free
         Kn, r = A.shape[1], A.shape[0]
-        return self._qp(wm.H, out[Kn:2 * Kn], A, out[2 * Kn:2 * Kn + r], out[2 * Kn + r:],
-                        None, H2=wm.H2)
+        return self._qp(wm.H, out[Kn:2 * Kn], A, out[2 * Kn:2 * Kn + r], out[2 * Kn + r:])
 
     def _window_bounds(self, L: int, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Constraint rows of a full window, with bounds affine in the window data ``d``."""
@@ -430,32 +475,41 @@ class MovingHorizonEstimator:
             self._bounds[L] = cached
         return cached
 
-    def _qp(self, H: np.ndarray, rhs: np.ndarray, A: np.ndarray, lo: np.ndarray,
-            hi: np.ndarray, start: np.ndarray | None, H2: np.ndarray | None = None
-            ) -> np.ndarray:
-        """min X'HX - 2 rhs'X s.t. lo <= A X <= hi by DAQP; returns the window's last state."""
-        import daqp
+    def _qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lo: np.ndarray,
+            hi: np.ndarray) -> np.ndarray:
+        """min 1/2 X'HX + f'X s.t. lo <= A X <= hi by DAQP; returns the window's last state.
 
+        (The window cost is X'HX - 2 rhs'X + const, so ``f = -rhs``.)
+        """
+        global _daqp
+        if _daqp is None:
+            import daqp as _daqp
         n = self.model.n
         if A.shape[0] == 0:
             self.last_active = False
-            return _solve(H, rhs, self._count - 1)[-n:]
+            return _solve(H, -f, self._count - 1)[-n:]
         sense = self._sense.get(len(lo))
         if sense is None:
             sense = self._sense[len(lo)] = np.zeros(len(lo), dtype=np.int32)
         # Box bounds on the states are the first rows (an identity block): DAQP takes them as
         # simple bounds, which its active-set steps handle far more cheaply than general rows.
-        simple = len(rhs) if self._state_box else 0
-        x, _, flag, info = daqp.solve(2.0 * H if H2 is None else H2, -2.0 * rhs, A[simple:], hi,
-                                      lo, sense)
+        rest = self._rest_rows.get(A.shape)
+        if rest is None:
+            rest = self._rest_rows[A.shape] = np.ascontiguousarray(
+                A[len(f):] if self._state_box else A)
+        x, _, flag, info = _daqp.solve(H, f, rest, hi, lo, sense, primal_tol=_PRIMAL_TOL)
         if flag < 1:
             names = {-1: "primal infeasible", -2: "cycling", -3: "unbounded",
                      -4: "iteration limit", -5: "nonconvex", -6: "initial working set "
                      "overdetermined"}
             raise SolverError(f"constraints: the MHE window QP at sample {self._count - 1} "
                               f"failed: DAQP reports {names.get(flag, 'exit flag ' + str(flag))}")
-        self.last_active = bool(np.any(info["lam"]))
-        return x[-n:]
+        self.last_active = bool(info["lam"].any())
+        last = x[-n:]
+        if self._state_box:
+            # DAQP meets bounds to its tolerance; on a box, projecting is exact and harmless
+            np.clip(last, lo[len(f) - n:len(f)], hi[len(f) - n:len(f)], out=last)
+        return last
 
     def _solve_direct(self, window: np.ndarray, xbar: np.ndarray, s: int, *,
                       missing: bool) -> np.ndarray:
@@ -469,7 +523,7 @@ class MovingHorizonEstimator:
             if self.constraints is None:
                 self.last_active = False
                 return _solve(H, rhs, self._count - 1)[-model.n:]
-            return self._qp(H, rhs, *self._window_bounds(L, d), None)
+            return self._qp(H, -rhs, *self._window_bounds(L, d))
         p = model.p
         y_w = np.ascontiguousarray(window[:, :p])
         u_w = np.ascontiguousarray(window[:, p:])
@@ -488,4 +542,4 @@ class MovingHorizonEstimator:
         lo = np.where(np.isfinite(lo), lo, -_BIG)
         hi = np.where(np.isfinite(hi), hi, _BIG)
         H = block_tridiagonal_matrix(form.Hd, form.Hs).toarray()
-        return self._qp(H, form.rhs.reshape(-1), A, lo, hi, None)
+        return self._qp(H, -form.rhs.reshape(-1), A, lo, hi)
