@@ -472,3 +472,29 @@ def mhe_fast_qp_step(data, h, Nw, y, u, G, g0, A, xbar, qp):
     if status != 0:
         return status
     return 0 if mhe_qp_data(G, g0, A, data, h + 1, Nw, xbar, qp) else 4
+
+
+@_jit
+def estimator_pass_scalar(A, Bu, By, C, Du, Dy, u, y, x0, out):
+    """``estimator_pass`` for one state, one output and at most one input (two outputs:
+    the output estimate and the state estimate), written out."""
+    nser, N, _ = y.shape
+    has_u = Bu.shape[1] == 1
+    a = A[0, 0]
+    bu = Bu[0, 0] if has_u else 0.0
+    by = By[0, 0]
+    c0, c1 = C[0, 0], C[1, 0]
+    du0 = Du[0, 0] if has_u else 0.0
+    du1 = Du[1, 0] if has_u else 0.0
+    dy0, dy1 = Dy[0, 0], Dy[1, 0]
+    su = u.shape[0] > 1
+    sx = x0.shape[0] > 1
+    for s_ in range(nser):
+        us = s_ if su else 0
+        x = x0[s_ if sx else 0, 0]
+        for k in range(N):
+            uk = u[us, k, 0] if has_u else 0.0
+            yk = y[s_, k, 0]
+            out[s_, k, 0] = c0 * x + du0 * uk + dy0 * yk
+            out[s_, k, 1] = c1 * x + du1 * uk + dy1 * yk
+            x = a * x + bu * uk + by * yk

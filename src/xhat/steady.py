@@ -173,7 +173,9 @@ class Estimator:
         x03 = as_batch_state(x0, "x0", n, batch)
         out = np.empty((*y3.shape[:2], self.C.shape[0]))
         B, D = np.ascontiguousarray(self.B), np.ascontiguousarray(self.D)
-        _filter_kernels.estimator_pass(
+        kernel = (_filter_kernels.estimator_pass_scalar if n == 1 and p == 1 and m <= 1
+                  else _filter_kernels.estimator_pass)
+        kernel(
             self.A, np.ascontiguousarray(B[:, :m]), np.ascontiguousarray(B[:, m:]), self.C,
             np.ascontiguousarray(D[:, :m]), np.ascontiguousarray(D[:, m:]), u3, y3, x03, out)
         return out.reshape(*batch, *out.shape[1:])
