@@ -262,43 +262,57 @@ def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C
     su = u.shape[0] > 1
     sx = x0.shape[0] > 1
     p0 = P0inv[0, 0]
+    npat = Ju_k.shape[0]
+    # per-pattern scalars as flat arrays; per-step gains of the converged tail as locals
+    juk = Ju_k[:, 0, 0] if has_u else np.zeros(npat)
+    jun = Ju_next[:, 0, 0] if has_u else np.zeros(npat)
+    jyk = Jy_k[:, 0, 0]
+    jyn = Jy_next[:, 0, 0]
+    w00 = W[:, 0, 0]
+    w01 = W[:, 0, 1]
+    w11 = W[:, 1, 1]
+    mk = Mk[:, 0, 0]
+    dv = Dinv[:, 0, 0]
     z = np.empty(N + 1)
+    zero_u = np.zeros(N)
     for s_ in range(nser):
-        us = s_ if su else 0
+        uk_ = u[s_ if su else 0, :, 0] if has_u else zero_u
+        yk_ = y[s_, :, 0]
+        Xs = X[s_, :, 0]
+        ws = w[s_, :, 0]
+        vs = v[s_, :, 0]
         x0s = x0[s_ if sx else 0, 0]
         zk = p0 * x0s
         for k in range(N):
             pc = pattern[k]
-            uk = u[us, k, 0] if has_u else 0.0
-            yk = y[s_, k, 0]
-            a_k = Ju_k[pc, 0, 0] * uk if has_u else 0.0
-            a_n = Ju_next[pc, 0, 0] * uk if has_u else 0.0
-            if not math.isnan(yk):
-                a_k += Jy_k[pc, 0, 0] * yk
-                a_n += Jy_next[pc, 0, 0] * yk
+            uk = uk_[k]
+            yk = yk_[k]
+            a_k = juk[pc] * uk
+            a_n = jun[pc] * uk
+            if yk == yk:  # not NaN
+                a_k += jyk[pc] * yk
+                a_n += jyn[pc] * yk
             zk += a_k
             z[k] = zk
-            zk = a_n - Mk[min(k, Kc), 0, 0] * zk
-        z[N] = zk
-        xk = Dinv[N + 1, 0, 0] * zk
-        X[s_, N, 0] = xk
+            zk = a_n - mk[k if k < Kc else Kc] * zk
+        xk = dv[N + 1] * zk
+        Xs[N] = xk
         for k in range(N - 1, -1, -1):
-            j = min(k, Kc)
-            xk = Dinv[j, 0, 0] * z[k] - Mk[j, 0, 0] * xk
-            X[s_, k, 0] = xk
-        d0 = X[s_, 0, 0] - x0s
+            j = k if k < Kc else Kc
+            xk = dv[j] * z[k] - mk[j] * xk
+            Xs[k] = xk
+        d0 = Xs[0] - x0s
         total = d0 * p0 * d0
         for k in range(N):
             pc = pattern[k]
-            uk = u[us, k, 0] if has_u else 0.0
-            xk = X[s_, k, 0]
-            wk = X[s_, k + 1, 0] - a * xk - b * uk
-            vk = y[s_, k, 0] - c * xk - d * uk
-            w[s_, k, 0] = wk
-            v[s_, k, 0] = vk
-            if math.isnan(vk):
-                total += wk * W[pc, 0, 0] * wk
+            uk = uk_[k]
+            xk = Xs[k]
+            wk = Xs[k + 1] - a * xk - b * uk
+            vk = yk_[k] - c * xk - d * uk
+            ws[k] = wk
+            vs[k] = vk
+            if vk == vk:
+                total += wk * w00[pc] * wk + 2.0 * wk * w01[pc] * vk + vk * w11[pc] * vk
             else:
-                total += (wk * W[pc, 0, 0] * wk + 2.0 * wk * W[pc, 0, 1] * vk
-                          + vk * W[pc, 1, 1] * vk)
+                total += wk * w00[pc] * wk
         cost[s_] = total

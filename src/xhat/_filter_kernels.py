@@ -498,3 +498,21 @@ def estimator_pass_scalar(A, Bu, By, C, Du, Dy, u, y, x0, out):
             out[s_, k, 0] = c0 * x + du0 * uk + dy0 * yk
             out[s_, k, 1] = c1 * x + du1 * uk + dy1 * yk
             x = a * x + bu * uk + by * yk
+
+
+@_jit
+def qp_finish(x, lam, lo, hi, box, out):
+    """The window's last state from a QP solution ``x``, projected on the state box when
+    ``box`` (bounds at the end of ``lo``, ``hi``' first ``len(x)`` entries), into ``out``;
+    returns whether any constraint is active (a nonzero multiplier)."""
+    n = out.shape[0]
+    K = x.shape[0]
+    for i in range(n):
+        v = x[K - n + i]
+        if box:
+            v = min(max(v, lo[K - n + i]), hi[K - n + i])
+        out[i] = v
+    for i in range(lam.shape[0]):
+        if lam[i] != 0.0:
+            return True
+    return False

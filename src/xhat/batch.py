@@ -78,12 +78,31 @@ def _weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndarray]:
     Models are immutable, so the blocks are computed once per model and pattern.
     """
     cache = _WEIGHTS.setdefault(model, {})
-    key = np.asarray(observed, dtype=bool).tobytes()
+    key = ("step", np.asarray(observed, dtype=bool).tobytes())
     if key not in cache:
         blocks = _step_weights(model, np.asarray(observed, dtype=bool))
         for arr in blocks.values():
             arr.setflags(write=False)
         cache[key] = blocks
+    return cache[key]
+
+
+def _stacked_weights(model: LinearModel, observed: np.ndarray
+                     ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The blocks of every pattern in ``observed`` (c, p) stacked for the kernels, and the
+    weights ``W`` padded to (c, n + p, n + p) with zeros for missing outputs; cached."""
+    cache = _WEIGHTS.setdefault(model, {})
+    key = ("stacked", observed.shape, np.asarray(observed, dtype=bool).tobytes())
+    if key not in cache:
+        n, p = model.n, model.p
+        blocks = [_weights(model, obs) for obs in observed]
+        stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks])) for k in blocks[0]
+                 if k != "W"}
+        W = np.zeros((len(blocks), n + p, n + p))
+        for c, (obs, b) in enumerate(zip(observed, blocks, strict=True)):
+            idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
+            W[c][np.ix_(idx, idx)] = b["W"]
+        cache[key] = (stack, W)
     return cache[key]
 
 
@@ -284,13 +303,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     nser, N, p = y3.shape
     n = model.n
     observed, pattern = observation_patterns(~np.isnan(y3[0]))
-    blocks = [_weights(model, obs) for obs in observed]
-    stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks])) for k in blocks[0]
-             if k != "W"}
-    W = np.zeros((len(blocks), n + p, n + p))
-    for c, (obs, b) in enumerate(zip(observed, blocks, strict=True)):
-        idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
-        W[c][np.ix_(idx, idx)] = b["W"]
+    stack, W = _stacked_weights(model, observed)
     Dinv = np.empty((N + 2, n, n))
     Mk = np.empty((N, n, n))
     gaps = np.flatnonzero(pattern != pattern[-1]) if len(observed) > 1 else np.empty(0, int)

@@ -504,11 +504,10 @@ class MovingHorizonEstimator:
                      "overdetermined"}
             raise SolverError(f"constraints: the MHE window QP at sample {self._count - 1} "
                               f"failed: DAQP reports {names.get(flag, 'exit flag ' + str(flag))}")
-        self.last_active = bool(info["lam"].any())
-        last = x[-n:]
-        if self._state_box:
-            # DAQP meets bounds to its tolerance; on a box, projecting is exact and harmless
-            np.clip(last, lo[len(f) - n:len(f)], hi[len(f) - n:len(f)], out=last)
+        # DAQP meets bounds to its tolerance; on a state box, projecting is exact and harmless
+        last = np.empty(n)
+        self.last_active = _filter_kernels.qp_finish(x, info["lam"], lo, hi, self._state_box,
+                                                     last)
         return last
 
     def _solve_direct(self, window: np.ndarray, xbar: np.ndarray, s: int, *,
