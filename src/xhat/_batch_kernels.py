@@ -295,19 +295,18 @@ def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C
             zk += a_k
             z[k] = zk
             zk = a_n - mk[k if k < Kc else Kc] * zk
+        # backward substitution, with the noises and the cost of each step on the way
         xk = dv[N + 1] * zk
         Xs[N] = xk
+        total = 0.0
         for k in range(N - 1, -1, -1):
             j = k if k < Kc else Kc
-            xk = dv[j] * z[k] - mk[j] * xk
+            x_next = xk
+            xk = dv[j] * z[k] - mk[j] * x_next
             Xs[k] = xk
-        d0 = Xs[0] - x0s
-        total = d0 * p0 * d0
-        for k in range(N):
             pc = pattern[k]
             uk = uk_[k]
-            xk = Xs[k]
-            wk = Xs[k + 1] - a * xk - b * uk
+            wk = x_next - a * xk - b * uk
             vk = yk_[k] - c * xk - d * uk
             ws[k] = wk
             vs[k] = vk
@@ -315,4 +314,6 @@ def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C
                 total += wk * w00[pc] * wk + 2.0 * wk * w01[pc] * vk + vk * w11[pc] * vk
             else:
                 total += wk * w00[pc] * wk
+        d0 = xk - x0s
+        total += d0 * p0 * d0
         cost[s_] = total

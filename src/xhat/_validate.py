@@ -31,6 +31,14 @@ def describe(value: Any) -> str:
     return f"{type(value).__name__} {value!r}"[:120]
 
 
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry is finite, in one pass (a sum is NaN or infinite otherwise, or it
+    overflowed, in which case the entries are checked one by one)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = arr.sum()
+    return bool(np.isfinite(total)) or bool(np.isfinite(arr).all())
+
+
 def as_real_array(
     value: Any, name: str, *, allow_nan: bool = False, allow_inf: bool = False,
     copy: bool = True,
@@ -39,18 +47,24 @@ def as_real_array(
     unless allowed. With ``copy=False`` a float64 array is used as it is (long records)."""
     if value is None:
         raise ShapeError(f"{name}: expected a real array, got None")
-    try:
-        arr = np.asarray(value)
-    except Exception as exc:  # ragged lists and the like
-        raise ShapeError(f"{name}: expected a real array, got {describe(value)} ({exc})") from None
-    if np.iscomplexobj(arr):
-        raise ShapeError(f"{name}: expected real values, got complex {arr.dtype}")
-    if arr.dtype == object or not (
-        np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.bool_)
-    ):
-        raise ShapeError(f"{name}: expected a real array, got {describe(value)}")
-    arr = np.array(arr, dtype=np.float64, copy=copy or None)
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        arr = value.copy() if copy else value  # the common case, without the type checks
+    elif isinstance(value, float | int) and not isinstance(value, bool):
+        arr = np.array(value, dtype=np.float64)
+    else:
+        try:
+            arr = np.asarray(value)
+        except Exception as exc:  # ragged lists and the like
+            raise ShapeError(f"{name}: expected a real array, got {describe(value)} "
+                             f"({exc})") from None
+        if arr.dtype.kind == "c":
+            raise ShapeError(f"{name}: expected real values, got complex {arr.dtype}")
+        if arr.dtype.kind not in "biuf":
+            raise ShapeError(f"{name}: expected a real array, got {describe(value)}")
+        arr = np.array(arr, dtype=np.float64, copy=copy or None)
     if allow_nan and allow_inf:
+        return arr
+    if all_finite(arr):
         return arr
     bad = (np.isnan(arr) & (not allow_nan)) | (np.isinf(arr) & (not allow_inf))
     if bad.any():
@@ -117,7 +131,7 @@ def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> n
         )
     arr = 0.5 * (arr + arr.T)
     if n:
-        eig = np.linalg.eigvalsh(arr)
+        eig = arr[0] if n == 1 else np.linalg.eigvalsh(arr)
         tol = DEFINITE_RTOL * max(scale, np.finfo(float).tiny)
         if positive and eig[0] <= tol:
             raise ShapeError(
@@ -160,7 +174,7 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
         )
     if arr.shape[-2] == 0:
         raise ShapeError(f"{name}: expected at least one sample, got {arr.shape}")
-    if not np.isfinite(arr.sum()) and np.isinf(arr).any():  # the sum is a cheap first test
+    if not all_finite(arr) and np.isinf(arr).any():
         idx = np.argwhere(np.isinf(arr))[0]
         raise DataError(f"{name}: infinite value at sample {int(idx[-2])} (component "
                         f"{int(idx[-1])}); use NaN for a missing measurement")
@@ -180,7 +194,7 @@ def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.
     if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({N}, {m}) but found "
                          f"{arr.shape}")
-    if not np.isfinite(arr.sum()):
+    if not all_finite(arr):
         idx = np.argwhere(~np.isfinite(arr))[0]
         raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample {int(idx[-2])} "
                         f"(component {int(idx[-1])}); inputs cannot be missing")

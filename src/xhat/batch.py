@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _batch_kernels, _kernels
-from ._validate import as_batch, as_batch_state, as_covariance, as_state, model_and_data
+from ._validate import all_finite, as_batch, as_batch_state, as_covariance, as_state, model_and_data
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError, SolverError
 from .model import LinearModel
@@ -167,6 +167,8 @@ def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
 
 
 def _prior_information(P0: np.ndarray) -> np.ndarray:
+    if P0.shape == (1, 1) and P0[0, 0] > 0:
+        return 1.0 / P0
     try:
         chol = np.linalg.cholesky(P0)
     except np.linalg.LinAlgError:
@@ -285,7 +287,7 @@ def batch_estimate(
         raise ShapeError(f"constraints: expected xhat.Constraints, got "
                          f"{type(constraints).__name__}")
     constrained = constraints is not None and not constraints.is_empty
-    missing = not np.isfinite(y3.sum())
+    missing = not all_finite(y3)
     if not constrained and not (missing and len(y3) > 1):
         return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
     runs = []

@@ -9,7 +9,14 @@ from typing import Any
 import numpy as np
 
 from . import _filter_kernels, _kernels
-from ._validate import as_batch, as_batch_state, as_choice, as_covariance, as_probability
+from ._validate import (
+    all_finite,
+    as_batch,
+    as_batch_state,
+    as_choice,
+    as_covariance,
+    as_probability,
+)
 from .exceptions import NumericalError, ShapeError
 from .model import LinearModel
 
@@ -167,7 +174,7 @@ def kalman_filter(
     method = as_choice(method, "method", ("standard", "square_root"))
     store = as_choice(store, "store", ("all", "means"))
     nser, N, p = y3.shape
-    missing = not np.isfinite(y3.sum())  # infinities were refused: NaN marks a gap
+    missing = not all_finite(y3)  # infinities were refused: NaN marks a gap
     if method == "standard" and not (missing and nser > 1):
         observed = ~np.isnan(y3[0]) if missing else np.ones((0, p), dtype=bool)
         cov = covariance_sequence(model, P0, observed, N)

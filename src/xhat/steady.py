@@ -11,6 +11,7 @@ import scipy.linalg
 from . import _filter_kernels
 from ._validate import (
     UNIT_CIRCLE_TOL,
+    all_finite,
     as_batch,
     as_batch_record,
     as_batch_state,
@@ -182,7 +183,7 @@ class Estimator:
 
 
 def _refuse_missing(y: np.ndarray) -> None:
-    if not np.isfinite(y.sum()):
+    if not all_finite(y):
         k = int(np.argwhere(np.isnan(y))[0, -2])
         raise DataError(f"y: missing measurement (NaN) at sample {k}; the steady-state "
                         "estimator has a fixed gain, use kalman_filter for records with gaps")
