@@ -112,3 +112,18 @@ def test_infinite_measurements_and_missing_inputs_name_the_sample(bad):
     for call in calls:
         with pytest.raises(xhat.DataError, match=rf"^{name}\b.*sample 6"):
             call()
+
+
+def test_a_record_with_nothing_observed_is_pure_prediction():
+    model = xhat.tank()
+    y = np.full(20, np.nan)
+    u = np.ones(20)
+    b = xhat.batch_estimate(model, y, u, x0=10.0, P0=0.2)
+    s = xhat.rts_smoother(model, y, u, x0=10.0, P0=0.2)
+    k = xhat.kalman_filter(model, y, u, x0=10.0, P0=0.2)
+    prediction = 10.0 * model.A[0, 0] ** np.arange(21) + model.B[0, 0] * np.concatenate(
+        [[0.0], np.cumsum(model.A[0, 0] ** np.arange(20))[:]])
+    np.testing.assert_allclose(k.predicted_means[:, 0], prediction, rtol=1e-12)
+    np.testing.assert_allclose(b.means, s.means, atol=1e-10)
+    np.testing.assert_allclose(s.means, k.predicted_means, atol=1e-10)
+    assert k.log_likelihood == 0.0

@@ -283,18 +283,27 @@ def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C
         vs = v[s_, :, 0]
         x0s = x0[s_ if sx else 0, 0]
         zk = p0 * x0s
-        for k in range(N):
-            pc = pattern[k]
-            uk = uk_[k]
-            yk = yk_[k]
-            a_k = juk[pc] * uk
-            a_n = jun[pc] * uk
-            if yk == yk:  # not NaN
-                a_k += jyk[pc] * yk
-                a_n += jyn[pc] * yk
-            zk += a_k
-            z[k] = zk
-            zk = a_n - mk[k if k < Kc else Kc] * zk
+        if npat == 1 and (jyk[0] != 0.0 or jyn[0] != 0.0):  # no gaps: one set of weights
+            juk0, jun0, jyk0, jyn0 = juk[0], jun[0], jyk[0], jyn[0]
+            for k in range(N):
+                uk = uk_[k]
+                yk = yk_[k]
+                zk += juk0 * uk + jyk0 * yk
+                z[k] = zk
+                zk = jun0 * uk + jyn0 * yk - mk[k if k < Kc else Kc] * zk
+        else:
+            for k in range(N):
+                pc = pattern[k]
+                uk = uk_[k]
+                yk = yk_[k]
+                a_k = juk[pc] * uk
+                a_n = jun[pc] * uk
+                if yk == yk:  # not NaN
+                    a_k += jyk[pc] * yk
+                    a_n += jyn[pc] * yk
+                zk += a_k
+                z[k] = zk
+                zk = a_n - mk[k if k < Kc else Kc] * zk
         # backward substitution, with the noises and the cost of each step on the way
         xk = dv[N + 1] * zk
         Xs[N] = xk
