@@ -12,44 +12,9 @@ import math
 import numba as nb
 import numpy as np
 
+from ._kernels import spd_inverse
+
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
-
-
-@_jit
-def _spd_inverse(M, out, L):
-    """inv(M) for a symmetric positive definite M via Cholesky; False if not definite."""
-    n = M.shape[0]
-    for j in range(n):
-        d = M[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            return False
-        d = math.sqrt(d)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            s = M[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / d
-    for j in range(n):  # inv(L) in the lower triangle of out
-        out[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, n):
-            s = 0.0
-            for k in range(j, i):
-                s -= L[i, k] * out[k, j]
-            out[i, j] = s / L[i, i]
-    for i in range(n):  # inv(M) = inv(L)' inv(L), kept in L's upper triangle, then copied
-        for j in range(i, n):
-            s = 0.0
-            for k in range(j, n):
-                s += out[k, i] * out[k, j]
-            L[i, j] = s
-    for i in range(n):
-        for j in range(i, n):
-            out[i, j] = L[i, j]
-            out[j, i] = L[i, j]
-    return True
 
 
 CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
@@ -91,7 +56,7 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
                 s = 0.5 * (D[i, j] + D[j, i])
                 D[i, j] = s
                 D[j, i] = s
-        if not _spd_inverse(D, Dinv[slot], L):
+        if math.isnan(spd_inverse(D, n, L, Dinv[slot])):
             return Kc, k
         if last:
             return Kc, -1

@@ -16,50 +16,13 @@ import math
 import numba as nb
 import numpy as np
 
+from ._kernels import spd_inverse
+
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 LOG_2PI = math.log(2.0 * math.pi)
 # Relative change of the predicted covariance below which the recursion counts as converged.
 CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
-
-
-@_jit
-def _chol_inverse(S, no, L, out):
-    """inv(S[:no, :no]) into out[:no, :no] through the Cholesky factor L; log det or NaN."""
-    logdet = 0.0
-    for j in range(no):
-        d = S[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            return math.nan
-        d = math.sqrt(d)
-        L[j, j] = d
-        logdet += 2.0 * math.log(d)
-        for i in range(j + 1, no):
-            s = S[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / d
-    # out = inv(L)' inv(L); first inv(L) into the strict upper part-free buffer out (lower)
-    for j in range(no):
-        out[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, no):
-            s = 0.0
-            for k in range(j, i):
-                s -= L[i, k] * out[k, j]
-            out[i, j] = s / L[i, i]
-    for i in range(no):
-        for j in range(i, no):
-            s = 0.0
-            for k in range(j, no):
-                s += out[k, i] * out[k, j]
-            L[i, j] = s  # reuse the upper triangle of L as scratch for the product
-    for i in range(no):
-        for j in range(i, no):
-            out[i, j] = L[i, j]
-            out[j, i] = L[i, j]
-    return logdet
 
 
 @_jit
@@ -115,7 +78,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for a in range(no):
             for b in range(no):
                 Reo[a, b] = Re[k, obs[a], obs[b]]
-        ld = _chol_inverse(Reo, no, Lw, Rinv)
+        ld = spd_inverse(Reo, no, Lw, Rinv)
         if math.isnan(ld):
             return k, k
         logdet[k] = ld

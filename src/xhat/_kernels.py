@@ -20,41 +20,43 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 
 @_jit
-def _cholesky_inverse(S: np.ndarray, out: np.ndarray) -> float:
-    """Write inv(S) of the symmetric matrix S into out; return log det S, or NaN if not PD."""
-    q = S.shape[0]
-    Lc = np.zeros((q, q))
+def spd_inverse(S, no, L, out):
+    """inv(S[:no, :no]) into out[:no, :no] through the Cholesky factor L (scratch, at least
+    no x no); returns log det S, or NaN when S is not positive definite. No allocation: the
+    one small-matrix inverse every recursion shares."""
     logdet = 0.0
-    for j in range(q):
+    for j in range(no):
         d = S[j, j]
         for k in range(j):
-            d -= Lc[j, k] * Lc[j, k]
+            d -= L[j, k] * L[j, k]
         if not d > 0.0:
             return math.nan
         d = math.sqrt(d)
-        Lc[j, j] = d
+        L[j, j] = d
         logdet += 2.0 * math.log(d)
-        for i in range(j + 1, q):
+        for i in range(j + 1, no):
             s = S[i, j]
             for k in range(j):
-                s -= Lc[i, k] * Lc[j, k]
-            Lc[i, j] = s / d
-    # inv(Lc) by forward substitution, then inv(S) = inv(Lc)' inv(Lc)
-    Li = np.zeros((q, q))
-    for j in range(q):
-        Li[j, j] = 1.0 / Lc[j, j]
-        for i in range(j + 1, q):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    # out = inv(L)' inv(L); first inv(L) into the strict upper part-free buffer out (lower)
+    for j in range(no):
+        out[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, no):
             s = 0.0
             for k in range(j, i):
-                s -= Lc[i, k] * Li[k, j]
-            Li[i, j] = s / Lc[i, i]
-    for i in range(q):
-        for j in range(i, q):
+                s -= L[i, k] * out[k, j]
+            out[i, j] = s / L[i, i]
+    for i in range(no):
+        for j in range(i, no):
             s = 0.0
-            for k in range(j, q):
-                s += Li[k, i] * Li[k, j]
-            out[i, j] = s
-            out[j, i] = s
+            for k in range(j, no):
+                s += out[k, i] * out[k, j]
+            L[i, j] = s  # reuse the upper triangle of L as scratch for the product
+    for i in range(no):
+        for j in range(i, no):
+            out[i, j] = L[i, j]
+            out[j, i] = L[i, j]
     return logdet
 
 
@@ -266,6 +268,9 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
             Ps[N, i, j] = Pp[N, i, j]
     work = np.empty(n)
     obs = np.empty(p, np.int64)
+    Re = np.empty((p, p))
+    Lw = np.empty((p, p))
+    Rinv = np.empty((p, p))
     cross = np.empty((n, n))
     J = np.empty((n, n))
     Pinv = np.empty((n, n))
@@ -284,7 +289,6 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
                     obs[no] = r
                     no += 1
             if no > 0:
-                Re = np.empty((no, no))
                 for a in range(no):
                     for b in range(no):
                         s = R[obs[a], obs[b]]
@@ -292,8 +296,7 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
                             for j in range(n):
                                 s += C[obs[a], i] * Pp[k, i, j] * C[obs[b], j]
                         Re[a, b] = s
-                Rinv = np.empty((no, no))
-                _cholesky_inverse(Re, Rinv)
+                spd_inverse(Re, no, Lw, Rinv)
                 # cross -= P C_o' Re^-1 S_o'
                 for i in range(n):
                     for j in range(n):
@@ -336,67 +339,6 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
             for j in range(n):
                 Ps[k, i, j] = 0.5 * (cross[i, j] + cross[j, i])
     return -1
-
-
-@_jit
-def riccati_step(A, C, Q, R, S, P, observed, out):
-    """One step of the predictor covariance recursion, ``P(k+1|k)`` from ``P(k|k-1)``.
-
-    Only the outputs with ``observed[r]`` true enter. Joseph form, as in ``kalman_step_loop``.
-    Returns False when the innovation covariance is not positive definite.
-    """
-    n = A.shape[0]
-    p = C.shape[0]
-    no = 0
-    obs = np.empty(p, np.int64)
-    for r in range(p):
-        if observed[r]:
-            obs[no] = r
-            no += 1
-    Re = np.empty((no, no))
-    for a in range(no):
-        for b in range(no):
-            s = R[obs[a], obs[b]]
-            for i in range(n):
-                for j in range(n):
-                    s += C[obs[a], i] * P[i, j] * C[obs[b], j]
-            Re[a, b] = s
-    Rinv = np.empty((no, no))
-    if no > 0 and math.isnan(_cholesky_inverse(Re, Rinv)):
-        return False
-    G = np.zeros((n, no))
-    for i in range(n):
-        for b in range(no):
-            s = 0.0
-            for a in range(no):
-                t = S[i, obs[a]]
-                for j in range(n):
-                    for c in range(n):
-                        t += A[i, j] * P[j, c] * C[obs[a], c]
-                s += t * Rinv[a, b]
-            G[i, b] = s
-    F = A.copy()
-    for i in range(n):
-        for b in range(no):
-            for j in range(n):
-                F[i, j] -= G[i, b] * C[obs[b], j]
-    for i in range(n):
-        for j in range(n):
-            s = Q[i, j]
-            for a in range(n):
-                for b in range(n):
-                    s += F[i, a] * P[a, b] * F[j, b]
-            for a in range(no):
-                s -= S[i, obs[a]] * G[j, a] + G[i, a] * S[j, obs[a]]
-                for b in range(no):
-                    s += G[i, a] * R[obs[a], obs[b]] * G[j, b]
-            out[i, j] = s
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = s
-            out[j, i] = s
-    return True
 
 
 @_jit

@@ -136,6 +136,18 @@ def _solve(problem: Any, solver: str, what: str) -> dict[str, Any]:
     }
 
 
+def _definite_solution(V: Any, other: Any, name: str, solver: str, status: str) -> np.ndarray:
+    """The Cholesky factor of the solver's value of the matrix variable V (which must be
+    positive definite), or a SolverError naming the status."""
+    if V.value is None or other.value is None:
+        raise SolverError(f"solver: {solver} returned status {status!r} but no solution")
+    try:
+        return np.linalg.cholesky(0.5 * (V.value + V.value.T))
+    except np.linalg.LinAlgError:
+        raise SolverError(f"solver: {solver} returned a {name} that is not positive definite "
+                          f"(status {status!r})") from None
+
+
 def _kleinman(
     A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, L: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -278,15 +290,7 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     bound = cp.bmat([[X, np.eye(n)], [np.eye(n), Y]])
     problem = cp.Problem(cp.Minimize(cp.trace(X)), [_psd(lmi), _psd(bound)])
     report = _solve(problem, solver, "Riccati LMI")
-    if Y.value is None or W.value is None:
-        raise SolverError(f"solver: {solver} returned status {problem.status!r} but no solution")
-
-    Yv = 0.5 * (Y.value + Y.value.T)
-    try:
-        chol = np.linalg.cholesky(Yv)
-    except np.linalg.LinAlgError:
-        raise SolverError(f"solver: {solver} returned a Y that is not positive definite (status "
-                          f"{problem.status!r})") from None
+    chol = _definite_solution(Y, W, "Y", solver, problem.status)
     Yinv = scipy.linalg.cho_solve((chol, True), np.eye(n))
     raw_P = scale * 0.5 * (Yinv + Yinv.T)
     K = W.value @ Yinv  # u = K x for the dual system
@@ -471,15 +475,7 @@ def robust_gain(
             constraints.append(_psd(cp.bmat([[r_in * X, M], [M.T, r_in * X]])))
     problem = cp.Problem(cp.Minimize(cp.trace(T)), constraints)
     report = _solve(problem, solver, "robust LMI")
-    if X.value is None or G.value is None:
-        raise SolverError(f"solver: {solver} returned status {problem.status!r} but no solution")
-
-    Xv = 0.5 * (X.value + X.value.T)
-    try:
-        chol = np.linalg.cholesky(Xv)
-    except np.linalg.LinAlgError:
-        raise SolverError(f"solver: {solver} returned an X that is not positive definite (status "
-                          f"{problem.status!r})") from None
+    chol = _definite_solution(X, G, "X", solver, problem.status)
     L = scipy.linalg.cho_solve((chol, True), G.value)
     Pn = scipy.linalg.cho_solve((chol, True), np.eye(n))
     Pn = 0.5 * (Pn + Pn.T)  # the bound for the scaled covariances

@@ -158,6 +158,10 @@ class MovingHorizonEstimator:
         self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._sense: dict[int, np.ndarray] = {}
         self._fast: _WindowMap | None = None
+        self._riccati = dict(Pp=np.empty((2, n, n)), Pf=np.empty((1, n, n)),
+                             G=np.empty((1, n, p)), M=np.empty((1, n, p)),
+                             Re=np.empty((1, p, p)), W=np.empty((1, p, p)),
+                             logdet=np.empty(1))
         self._rest_rows: dict[tuple[int, int], np.ndarray] = {}
         self._state_box = self.constraints is not None and (
             self.constraints.x_min is not None or self.constraints.x_max is not None)
@@ -340,10 +344,15 @@ class MovingHorizonEstimator:
             self._P_id[j] = self._P_id[i]
             return
         model = self.model
-        if not _kernels.riccati_step(model.A, model.C, model.Q, model.R, model.S, self._P[i],
-                                     observed, self._P[j]):
+        # one step of the filter's own covariance recursion
+        w = self._riccati
+        _, failed = _filter_kernels.covariance_pass(
+            model.A, model.C, model.Q, model.R, model.S, self._P[i], observed[None], 0, 1,
+            w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
+        if failed >= 0:
             raise NumericalError(f"innovation covariance at sample {t} is not positive "
                                  "definite")
+        self._P[j] = w["Pp"][1]
         change = np.max(np.abs(self._P[j] - self._P[i]))
         if change <= _CONVERGED_RTOL * max(np.max(np.abs(self._P[i])), 1e-300):
             self._P[j] = self._P[i]

@@ -69,13 +69,8 @@ class LinearModel:
         R: Any,
         S: Any = None,
     ) -> None:
-        A = as_matrix(A, "A", (None, None))
-        n = A.shape[0]
-        if A.shape != (n, n):
-            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
-                             f"{A.shape}")
-        B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
-        m = B.shape[1]
+        A, B = _state_matrices(A, B)
+        n, m = B.shape
         C = as_matrix(C, "C", (None, n), vector_as="row")
         p = C.shape[0]
         if p == 0:
@@ -144,13 +139,8 @@ class LinearModel:
         (0.904837418036, 1.903251639281)
         """
         Tf = _positive_scalar(T, "T")
-        Ac = as_matrix(A, "A", (None, None))
-        n = Ac.shape[0]
-        if Ac.shape != (n, n):
-            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
-                             f"{Ac.shape}")
-        Bc = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
-        m = Bc.shape[1]
+        Ac, Bc = _state_matrices(A, B)
+        n, m = Bc.shape
         # exp([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]: the ZOH discretization in one expm.
         block = np.zeros((n + m, n + m))
         block[:n, :n] = Ac
@@ -187,6 +177,17 @@ def tank(
     if kb_f.ndim != 0:
         raise ShapeError(f"kb: expected a number, got an array of shape {kb_f.shape}")
     return LinearModel.from_continuous(-kv_f, float(kb_f), kv_f, T=T, Q=Q, R=R)
+
+
+def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A square A (n, n) and B (n, m), with B = None meaning no inputs."""
+    A = as_matrix(A, "A", (None, None))
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
+                         f"{A.shape}")
+    B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
+    return A, B
 
 
 def _positive_scalar(value: Any, name: str) -> float:
