@@ -5,6 +5,7 @@ import pytest
 from systems import random_model, record
 
 import xhat
+from xhat.kalman import covariance_sequence
 
 FIELDS = ["predicted_means", "predicted_covariances", "filtered_means", "filtered_covariances",
           "gains", "innovation_covariances"]
@@ -123,3 +124,19 @@ def test_ten_million_steps_with_recurring_gaps_keep_valid_covariances():
     assert P[999] == pytest.approx(ss.P[0, 0], rel=1e-12)
     assert P[N - 1] == pytest.approx(ss.P[0, 0], rel=1e-12)
     assert P[1001] > ss.P[0, 0]
+
+
+@pytest.mark.parametrize(("n", "p"), [(1, 1), (4, 2)])
+def test_stopping_the_covariance_recursion_at_convergence_changes_nothing(n, p):
+    """A gap at the very last sample forbids the shortcut: that run is the plain recursion."""
+    rng = np.random.default_rng(n)
+    model = random_model(rng, n, p, 1, radius=0.9)
+    _, y, u = record(model, 3000, seed=1)
+    shortcut = xhat.kalman_filter(model, y, u, x0=np.zeros(n), P0=np.eye(n))
+    assert covariance_sequence(model, np.eye(n), np.ones((0, p), bool), len(y)).K < 500
+    y_plain = y.copy()
+    y_plain[-1] = np.nan
+    plain = xhat.kalman_filter(model, y_plain, u, x0=np.zeros(n), P0=np.eye(n))
+    for f in ("predicted_means", "predicted_covariances", "filtered_means", "gains"):
+        a, b = getattr(shortcut, f)[:-2], getattr(plain, f)[:-2]
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=f)
