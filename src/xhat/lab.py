@@ -262,7 +262,7 @@ def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabRep
         methods.append(MethodResult(name, description, means, cov, predictor, seconds, level))
     drain_truth, drain = _drain_methods(level)
     return LabReport(model, data, filt, steady_state(model), methods, level, seed, drain_truth,
-                     drain, monte_carlo(model, samples, level))
+                     drain, monte_carlo(model, samples, level, seed=seed))
 
 
 def riccati_rows(report: LabReport, digits: int = 4, max_rows: int = 40) -> list[list[float]]:
