@@ -1,0 +1,15 @@
+"""The README's Python examples run as written."""
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_python_blocks_run():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    assert blocks
+    namespace: dict = {}
+    for block in blocks:  # later blocks build on the names of earlier ones
+        exec(compile(block, str(README), "exec"), namespace)
+    assert namespace["design"].L.shape == (1, 1)
