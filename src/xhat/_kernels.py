@@ -246,15 +246,16 @@ def information_assemble(pattern, Hkk, Hnn, Hoff, Ju_next, Jy_next, Ju_k, Jy_k,
 
 
 @_jit
-def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
-    """Rauch-Tung-Striebel backward pass over a forward filter's output.
+def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps):
+    """The Rauch-Tung-Striebel gains and smoothed covariances, which need no data.
 
-    ``x(k|N) = x(k|k) + J[k] (x(k+1|N) - x(k+1|k))`` with
-    ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^-1`` and that covariance
-    ``P(k|k) A' - M[k] S_o'``: the cross term is there because w[k] is correlated with v[k].
-    Returns the first sample whose predicted covariance is singular, or -1.
+    ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^-1``, that covariance being
+    ``P(k|k) A' - M[k] S_o'`` (the cross term is there because w[k] is correlated with v[k]),
+    and ``Ps[k] = P(k|k) + J[k] (Ps[k+1] - P(k+1|k)) J[k]'``. ``y`` is used only for its
+    missing (NaN) pattern. Returns the first sample whose predicted covariance is singular,
+    or -1.
     """
-    N = xf.shape[0]
+    N = Pf.shape[0]
     n = A.shape[0]
     p = C.shape[0]
     has_cross = False
@@ -263,7 +264,6 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
             if S[i, j] != 0.0:
                 has_cross = True
     for i in range(n):
-        xs[N, i] = xp[N, i]
         for j in range(n):
             Ps[N, i, j] = Pp[N, i, j]
     work = np.empty(n)
@@ -272,7 +272,6 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
     Lw = np.empty((p, p))
     Rinv = np.empty((p, p))
     cross = np.empty((n, n))
-    J = np.empty((n, n))
     Pinv = np.empty((n, n))
     dP = np.empty((n, n))
     for k in range(N - 1, -1, -1):
@@ -313,6 +312,7 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
                 Pinv[i, j] = Pp[k + 1, i, j]
         if not _inverse_in_place(Pinv, work):
             return k + 1
+        J = Jk[k]
         for i in range(n):
             for j in range(n):
                 s = 0.0
@@ -320,12 +320,6 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
                     s += cross[i, a] * Pinv[a, j]
                 J[i, j] = s
         for i in range(n):
-            s = xf[k, i]
-            for a in range(n):
-                s += J[i, a] * (xs[k + 1, a] - xp[k + 1, a])
-            work[i] = s
-        for i in range(n):
-            xs[k, i] = work[i]
             for j in range(n):
                 dP[i, j] = Ps[k + 1, i, j] - Pp[k + 1, i, j]
         for i in range(n):
@@ -339,6 +333,25 @@ def rts_backward(A, C, R, S, y, xp, Pp, xf, Pf, xs, Ps):
             for j in range(n):
                 Ps[k, i, j] = 0.5 * (cross[i, j] + cross[j, i])
     return -1
+
+
+@_jit
+def rts_means(J, xp, xf, xs):
+    """The smoothed means of many series, ``x(k|N) = x(k|k) + J[k] (x(k+1|N) - x(k+1|k))``:
+    ``xp`` (S, N+1, n), ``xf`` (S, N, n), ``xs`` (S, N+1, n) out; ``J`` (N, n, n) shared."""
+    nser, N, n = xf.shape
+    t = np.empty(n)
+    for s_ in range(nser):
+        for i in range(n):
+            xs[s_, N, i] = xp[s_, N, i]
+        for k in range(N - 1, -1, -1):
+            for i in range(n):
+                acc = xf[s_, k, i]
+                for a in range(n):
+                    acc += J[k, i, a] * (xs[s_, k + 1, a] - xp[s_, k + 1, a])
+                t[i] = acc
+            for i in range(n):
+                xs[s_, k, i] = t[i]
 
 
 @_jit

@@ -80,24 +80,42 @@ def rts_smoother(
     batch = filt.filtered_means.shape[:-2]
     N, n = filt.filtered_means.shape[-2:]
     flat = int(np.prod(batch, dtype=int))
-    xs = np.empty((flat, N + 1, n))
-    Ps = np.empty((flat, N + 1, n, n))
 
     def series(arr: np.ndarray) -> np.ndarray:
         return arr.reshape(flat, *arr.shape[len(batch):])
 
-    # One backward pass per series (the forward pass above ran them all in one call).
-    innov, xp, xf = (series(a) for a in (filt.innovations, filt.predicted_means,
-                                         filt.filtered_means))
-    Pp, Pf = series(filt.predicted_covariances), series(filt.filtered_covariances)
-    for i in range(flat):
-        yv = np.where(np.isnan(innov[i]), np.nan, 0.0)  # only the missing mask is needed
-        failed = _kernels.rts_backward(model.A, model.C, model.R, model.S, yv, xp[i],
-                                       np.ascontiguousarray(Pp[i]), xf[i],
-                                       np.ascontiguousarray(Pf[i]), xs[i], Ps[i])
-        if failed >= 0:
-            raise NumericalError(
-                f"predicted covariance P({failed}|{failed - 1}) is singular, so the smoother "
-                "gain is undefined; give Q positive definite or P0 positive definite"
-            )
-    return SmootherResult(xs.reshape(*batch, N + 1, n), Ps.reshape(*batch, N + 1, n, n), filt)
+    xp, xf = series(filt.predicted_means), series(filt.filtered_means)
+    xs = np.empty((flat, N + 1, n))
+    Pp, Pf = filt.predicted_covariances, filt.filtered_covariances
+    shared = not batch or Pp.strides[0] == 0  # one covariance sequence for every series
+    if shared:
+        # the gains need no data: once for the batch, then every series in one pass
+        first = (0,) * len(batch)
+        J, Ps = _gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
+        _kernels.rts_means(J, xp, xf, xs)
+        Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
+    else:  # series with different gaps have different covariances
+        Ps_all = np.empty((flat, N + 1, n, n))
+        for i in range(flat):
+            J, Ps_all[i] = _gains(model, series(filt.innovations)[i], series(Pp)[i],
+                                  series(Pf)[i])
+            _kernels.rts_means(J, xp[i:i + 1], xf[i:i + 1], xs[i:i + 1])
+        Ps_out = Ps_all.reshape(*batch, N + 1, n, n)
+    return SmootherResult(xs.reshape(*batch, N + 1, n), Ps_out, filt)
+
+
+def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """The smoother gains J (N, n, n) and smoothed covariances (N+1, n, n) of one series."""
+    N, n = Pf.shape[0], model.n
+    J = np.empty((N, n, n))
+    Ps = np.empty((N + 1, n, n))
+    mask = np.where(np.isnan(innovations), np.nan, 0.0)  # only the gaps matter
+    failed = _kernels.rts_covariances(model.A, model.C, model.R, model.S, mask,
+                                      np.ascontiguousarray(Pp), np.ascontiguousarray(Pf), J, Ps)
+    if failed >= 0:
+        raise NumericalError(
+            f"predicted covariance P({failed}|{failed - 1}) is singular, so the smoother gain "
+            "is undefined; give Q positive definite or P0 positive definite"
+        )
+    return J, Ps
