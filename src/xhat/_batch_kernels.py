@@ -115,10 +115,7 @@ def covariances(Dinv, Mk, Kc, cov):
                 change = max(change, abs(s - cov[k + 1, i, j]))
                 scale = max(scale, abs(s))
         if k > Kc and k < N - 1 and change <= CONVERGED_RTOL * scale:
-            for t in range(Kc, k):
-                for i in range(n):
-                    for j in range(n):
-                        cov[t, i, j] = cov[k, i, j]
+            cov[Kc:k] = cov[k]
             k = Kc - 1
             continue
         k -= 1
