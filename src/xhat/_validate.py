@@ -231,10 +231,7 @@ def as_positive_int(value: Any, name: str, *, minimum: int = 1) -> int:
 
 def model_and_data(model: Any, y: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
     """Check that ``model`` is a LinearModel and normalize one record ``y`` (N, p), ``u`` (N, m)."""
-    from .model import LinearModel  # the model module itself validates through this one
-
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     return as_record(y, u, model.p, model.m, required=model.inputs_required)
 
 
@@ -297,10 +294,7 @@ def as_batch(
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
     """Records with leading batch dimensions: ``y`` (..., N, p) and ``u`` (N, m) shared or
     (..., N, m) per series. Returns ``y`` (S, N, p), ``u`` (1 or S, N, m), the batch shape."""
-    from .model import LinearModel
-
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     return as_batch_record(y, u, model.p, model.m, required=model.inputs_required)
 
 
@@ -328,3 +322,11 @@ def as_batch_state(value: Any, name: str, n: int, batch: tuple[int, ...]) -> np.
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) or "
                          f"{(*batch, n)} but found {arr.shape}")
     return np.ascontiguousarray(arr.reshape(-1, n))
+
+
+def check_model(model: Any) -> None:
+    """Refuse anything but an xhat.LinearModel, naming the argument ``model``."""
+    from .model import LinearModel  # the model module itself validates through this one
+
+    if not isinstance(model, LinearModel):
+        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._validate import UNIT_CIRCLE_TOL, check_detectable, describe
+from ._validate import UNIT_CIRCLE_TOL, check_detectable, check_model, describe
 from .exceptions import NumericalError, ShapeError, SolverError
 from .model import LinearModel
 
@@ -257,8 +257,7 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     """
     import cvxpy as cp
 
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     solver = _as_solver(solver)
     check_detectable(model)
     A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from . import _filter_kernels, _kernels
-from ._validate import as_batch, as_choice, as_covariance, as_positive_int, as_state
+from ._validate import as_batch, as_choice, as_covariance, as_positive_int, as_state, check_model
 from .batch import (
     _prior_information,
     _weights,
@@ -122,8 +122,7 @@ class MovingHorizonEstimator:
 
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
                  arrival: str = "kalman", constraints: Constraints | None = None) -> None:
-        if not isinstance(model, LinearModel):
-            raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+        check_model(model)
         self.model = model
         self.horizon = as_positive_int(horizon, "horizon")
         self.arrival = as_choice(arrival, "arrival", ("kalman", "steady", "fixed"))

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import as_covariance, as_state
-from .exceptions import DataError, ShapeError, XhatError
+from ._validate import as_covariance, as_state, check_model
+from .exceptions import DataError, XhatError
 from .io import _brief, _decode, _quote, _read_bytes, atomic_write
 from .model import LinearModel
 
@@ -253,8 +253,7 @@ def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None
     >>> bool(np.array_equal(model.A, xhat.tank().A)), prior["P0"].tolist()
     (True, [[0.2]])
     """
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     entries: dict[str, np.ndarray] = {"A": model.A}
     if model.m:
         entries["B"] = model.B

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from . import _kernels
-from ._validate import as_inputs, as_positive_int, as_state
+from ._validate import as_inputs, as_positive_int, as_state, check_model
 from .exceptions import ShapeError
 from .model import LinearModel
 
@@ -68,8 +68,7 @@ def simulate(
     >>> data.x.shape, data.y.shape
     ((101, 1), (100, 1))
     """
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     n, m, p = model.n, model.m, model.p
     if isinstance(u, int | np.integer) and not isinstance(u, bool):
         if m:

@@ -17,8 +17,9 @@ from ._validate import (
     as_batch_state,
     as_choice,
     check_detectable,
+    check_model,
 )
-from .exceptions import DataError, NotDetectableError, NumericalError, ShapeError
+from .exceptions import DataError, NotDetectableError, NumericalError
 from .kalman import KalmanResult, _assemble, _Covariances, _means
 from .model import LinearModel
 
@@ -78,8 +79,7 @@ def steady_state(model: LinearModel) -> SteadyState:
     >>> round(float(ss.L[0, 0]), 4), round(float(ss.P[0, 0]), 4)
     (0.3981, 0.4602)
     """
-    if not isinstance(model, LinearModel):
-        raise ShapeError(f"model: expected an xhat.LinearModel, got {type(model).__name__}")
+    check_model(model)
     check_detectable(model)
     A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
     try:
