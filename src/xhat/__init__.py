@@ -4,6 +4,7 @@ from .batch import BatchResult, batch_estimate, batch_problem
 from .constraints import Constraints
 from .exceptions import (
     DataError,
+    InfeasibleError,
     NotDetectableError,
     NumericalError,
     ShapeError,
@@ -35,6 +36,7 @@ __all__ = [
     "Constraints",
     "DataError",
     "Estimator",
+    "InfeasibleError",
     "KalmanResult",
     "LMIDesign",
     "LinearModel",

@@ -1,8 +1,11 @@
 """The exceptions xhat raises.
 
-Every error caused by bad input is an :class:`XhatError`; each subclass is also the builtin
-exception a Python user would expect (``ValueError`` for wrong arguments, ``LinAlgError`` for a
-problem that has no solution), so ``except ValueError`` keeps working.
+Every error caused by the caller's input is an :class:`XhatError` and a ``ValueError``
+(``LinAlgError``, itself a ``ValueError``, for a problem that has no solution or breaks down
+numerically), so ``except ValueError`` catches every one of them: wrong arguments, unusable data,
+an undetectable model, infeasible constraints, an LMI with no solution. Only
+:class:`SolverError` is not a ``ValueError``: it is kept for a genuine breakdown of a solver on a
+well-posed problem, which no change of the input would have avoided.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from numpy.linalg import LinAlgError
 
 __all__ = [
     "DataError",
+    "InfeasibleError",
     "NotDetectableError",
     "NumericalError",
     "ShapeError",
@@ -39,5 +43,10 @@ class NumericalError(XhatError, LinAlgError):
     """A computation broke down numerically (singular innovation covariance, lost definiteness)."""
 
 
+class InfeasibleError(XhatError, ValueError):
+    """The constraints, or the LMIs of a design, admit no solution for the given model and data."""
+
+
 class SolverError(XhatError, RuntimeError):
-    """An optimization solver failed or reported the problem infeasible."""
+    """A solver broke down on a well-posed problem (not caused by the input: every fallback
+    failed too). Infeasible problems raise :class:`InfeasibleError` instead."""
