@@ -12,12 +12,9 @@ import math
 import numba as nb
 import numpy as np
 
-from ._kernels import spd_inverse
+from ._kernels import relative_change, settled, spd_inverse
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
-
-
-CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
 
 
 @_jit
@@ -37,6 +34,7 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     L = np.empty((n, n))
     Kc = N  # until converged, every block has its own slot
     k = 0
+    change = math.inf
     while True:
         last = k == N
         slot = N + 1 if last else k
@@ -68,13 +66,10 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
                     s += Hoff[c, i, a] * Dinv[slot, a, j]
                 Mk[slot, i, j] = s
         if k > max(last_missing, 0) and Kc == N:
-            change = 0.0
-            scale = 0.0
-            for i in range(n):
-                for j in range(n):
-                    change = max(change, abs(Dinv[k, i, j] - Dinv[k - 1, i, j]))
-                    scale = max(scale, abs(Dinv[k, i, j]))
-            if change <= CONVERGED_RTOL * scale:
+            previous = change
+            change = relative_change(Dinv[k], Dinv[k - 1])
+            cycle = relative_change(Dinv[k], Dinv[k - 2]) if k > 1 else math.inf
+            if settled(change, previous, cycle):
                 Kc = k
                 k = N  # every later interior block equals this one; only the last remains
                 continue
@@ -91,6 +86,7 @@ def covariances(Dinv, Mk, Kc, cov):
     N = Mk.shape[0]
     n = Dinv.shape[1]
     T = np.empty((n, n))
+    change = math.inf
     for i in range(n):
         for j in range(n):
             cov[N, i, j] = Dinv[N + 1, i, j]
@@ -103,8 +99,6 @@ def covariances(Dinv, Mk, Kc, cov):
                 for a in range(n):
                     s += cov[k + 1, i, a] * Mk[j_, a, j]
                 T[i, j] = s
-        change = 0.0
-        scale = 0.0
         for i in range(n):
             for j in range(i, n):
                 s = Dinv[j_, i, j]
@@ -112,9 +106,13 @@ def covariances(Dinv, Mk, Kc, cov):
                     s += Mk[j_, a, i] * T[a, j]
                 cov[k, i, j] = s
                 cov[k, j, i] = s
-                change = max(change, abs(s - cov[k + 1, i, j]))
-                scale = max(scale, abs(s))
-        if k > Kc and k < N - 1 and change <= CONVERGED_RTOL * scale:
+        if k > Kc and k < N - 2:
+            previous = change
+            change = relative_change(cov[k], cov[k + 1])
+            done = settled(change, previous, relative_change(cov[k], cov[k + 2]))
+        else:
+            done = False
+        if done:
             cov[Kc:k] = cov[k]
             k = Kc - 1
             continue

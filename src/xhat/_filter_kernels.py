@@ -16,13 +16,11 @@ import math
 import numba as nb
 import numpy as np
 
-from ._kernels import spd_inverse
+from ._kernels import relative_change, settled, spd_inverse
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 LOG_2PI = math.log(2.0 * math.pi)
-# Relative change of the predicted covariance below which the recursion counts as converged.
-CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
 
 
 @_jit
@@ -54,6 +52,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     F = np.empty((n, n))
     T = np.empty((n, n))
     Pn = np.empty((n, n))
+    change = math.inf
     for k in range(cap):
         for i in range(n):
             for j in range(n):
@@ -136,8 +135,6 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                     s -= Go[i, b] * C[obs[b], j]
                 F[i, j] = s
         _sandwich(F, P, T, Pn)
-        change = 0.0
-        scale = 0.0
         for i in range(n):
             for j in range(n):
                 s = Pn[i, j] + Q[i, j]
@@ -148,11 +145,11 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                 T[i, j] = s
         for i in range(n):
             for j in range(n):
-                s = 0.5 * (T[i, j] + T[j, i])
-                change = max(change, abs(s - P[i, j]))
-                scale = max(scale, abs(s))
-                P[i, j] = s
-        if k > last_missing and change <= CONVERGED_RTOL * scale:
+                P[i, j] = 0.5 * (T[i, j] + T[j, i])
+        previous = change
+        change = relative_change(P, Pp[k])
+        cycle = relative_change(P, Pp[k - 1]) if k > 0 else math.inf
+        if k > last_missing and settled(change, previous, cycle):
             for i in range(n):
                 for j in range(n):
                     Pp[k + 1, i, j] = Pp[k, i, j]

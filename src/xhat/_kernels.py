@@ -29,7 +29,7 @@ def spd_inverse(S, no, L, out):
         d = S[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
-        if not d > 0.0:
+        if not 0.0 < d < math.inf:
             return math.nan
         d = math.sqrt(d)
         L[j, j] = d
@@ -58,6 +58,48 @@ def spd_inverse(S, no, L, out):
             out[i, j] = L[i, j]
             out[j, i] = L[i, j]
     return logdet
+
+
+# A recursion whose relative step, times the geometric tail 1 / (1 - ratio) of the steps still
+# to come, is below this has converged: what remains is round-off.
+CONVERGED_RTOL = 8 * np.finfo(np.float64).eps
+
+
+@_jit
+def relative_change(new, old):
+    """``max_ij |new_ij - old_ij| / sqrt(new_ii new_jj)`` of two symmetric semi-definite
+    matrices: each entry's change in the units of its own variances, so that a state of
+    variance 1e-6 next to one of 1e4 is judged on its own scale. A change where the diagonal
+    is zero counts as infinite; no change there counts as none."""
+    n = new.shape[0]
+    worst = 0.0
+    for i in range(n):
+        for j in range(n):
+            d = abs(new[i, j] - old[i, j])
+            if d == 0.0:
+                continue
+            scale = math.sqrt(abs(new[i, i]) * abs(new[j, j]))
+            if not d <= worst * scale:  # d / scale > worst, without dividing by zero
+                worst = d / scale if scale > 0.0 else math.inf
+    return worst
+
+
+@_jit
+def settled(change, previous, cycle):
+    """Whether a contracting recursion has converged to round-off.
+
+    ``change`` and ``previous`` are the relative changes (``relative_change``) of the last two
+    steps, ``cycle`` that between the newest value and the one two steps back. The recursion is
+    done when it repeats exactly (a fixed point, or the period-2 cycle round-off can settle
+    in), or when the sum of the steps still to come, estimated as the geometric tail
+    ``change / (1 - ratio)`` from their ratio, is a few ulps. A slow recursion (a pole at
+    0.999999) thus runs until its remaining drift, not its last step, is negligible.
+    """
+    if change == 0.0 or (cycle == 0.0 and change <= CONVERGED_RTOL):
+        return True
+    if not previous > change:
+        return False
+    return change <= CONVERGED_RTOL * (1.0 - change / previous)
 
 
 @_jit

@@ -12,16 +12,13 @@ from typing import Any
 
 import numpy as np
 
-from .exceptions import DataError, NotDetectableError, ShapeError
+from .exceptions import DataError, ShapeError
 
 # Relative asymmetry accepted (and symmetrized away) in covariances: round-off from products such
 # as A P A' is of order 1e-15; anything far larger is a user error, not round-off.
 SYMMETRY_RTOL = 1e-8
 # Relative tolerance on eigenvalues when deciding semi-definiteness.
 DEFINITE_RTOL = 1e-10
-# A pole this close to the unit circle is treated as on it: a filter that slow is not
-# converging in any useful sense, and the DARE solution is ill-posed there.
-UNIT_CIRCLE_TOL = 1e-9
 
 
 def describe(value: Any) -> str:
@@ -247,46 +244,6 @@ def as_record(
         raise ShapeError(f"Incompatible dimensions of u: expected ({y.shape[0]}, {m}) but "
                          f"found {u.shape}")
     return np.ascontiguousarray(y), np.ascontiguousarray(u)
-
-
-def pbh_rank_deficient(A: np.ndarray, C: np.ndarray, lam: complex) -> bool:
-    """True when ``[lam I - A; C]`` loses rank (mode ``lam`` invisible through C)."""
-    n = A.shape[0]
-    M = np.vstack([lam * np.eye(n) - A, C.astype(complex)])
-    s = np.linalg.svd(M, compute_uv=False)
-    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(C, 2)))
-    return bool(s[-1] <= 1e-10 * scale)
-
-
-def check_detectable(model: Any, name: str = "model", *, noise: bool = True) -> None:
-    """Refuse a model with no stabilizing steady-state estimator, naming the offending mode.
-
-    (A, C) must be detectable and, when ``noise``, no mode on the unit circle may be left
-    undriven by the (decorrelated) process noise.
-    """
-    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
-    # Decorrelate the noises so that the unit-circle test applies to (A_s, Q_s).
-    Rinv_St = np.linalg.solve(R, S.T)
-    A_s = A - S @ np.linalg.solve(R, C)
-    Q_s = Q - S @ Rinv_St
-    for lam in np.linalg.eigvals(A):
-        if abs(lam) >= 1.0 - UNIT_CIRCLE_TOL and pbh_rank_deficient(A, C, lam):
-            raise NotDetectableError(
-                f"{name}: (A, C) is not detectable: the mode {lam:.6g} of A (|.| = {abs(lam):.6g}"
-                ") is not seen by C, so no steady-state estimator can track it"
-            )
-    if not noise:
-        return
-    w, V = np.linalg.eigh(Q_s)
-    G = V[:, w > 1e-12 * max(1.0, float(np.max(np.abs(w))))] * np.sqrt(
-        w[w > 1e-12 * max(1.0, float(np.max(np.abs(w))))]
-    )
-    for lam in np.linalg.eigvals(A_s):
-        if abs(abs(lam) - 1.0) <= 1e-8 and pbh_rank_deficient(A_s.T, G.T, np.conj(lam)):
-            raise NotDetectableError(
-                f"{name}: the mode {lam:.6g} of A lies on the unit circle and is not driven by "
-                "the process noise Q, so the Riccati equation has no stabilizing solution"
-            )
 
 
 def as_batch(

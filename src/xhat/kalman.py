@@ -225,11 +225,26 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
             model.A, model.C, model.Q, model.R, model.S, P0, observed, last, N,
             Pp, Pf, G, M, Re, W, logdet)
         if failed >= 0:
+            check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
             raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
                                  "positive definite; try method='square_root'")
         if K > 0:
+            check_finite(Pp[:K + 1], "the predicted covariance P", _UNSEEN)
             return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
         cap = min(N, 8 * cap)
+
+
+_UNSEEN = ("an unstable mode that the measurements do not see grows without bound; (A, C) "
+           "must be detectable over the record")
+
+
+def check_finite(arr: np.ndarray, what: str, why: str, axis: int = 0) -> None:
+    """Raise NumericalError naming ``what`` and the first sample (index along ``axis``) where
+    ``arr`` overflowed: an overflow is an error, never a result."""
+    if all_finite(arr):
+        return
+    sample = int(np.argwhere(~np.isfinite(np.moveaxis(arr, axis, 0)))[0, 0])
+    raise NumericalError(f"{what} overflowed at sample {sample}: {why}")
 
 
 def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray,

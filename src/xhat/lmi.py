@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._validate import UNIT_CIRCLE_TOL, check_detectable, check_model, describe
+from ._validate import check_model, describe
 from .exceptions import NumericalError, ShapeError, SolverError
 from .model import LinearModel
+from .riccati import UNIT_CIRCLE_TOL, check_detectable
 
 __all__ = ["LMIDesign", "lmi_gain", "robust_gain"]
 

@@ -10,18 +10,17 @@ import scipy.linalg
 
 from . import _filter_kernels
 from ._validate import (
-    UNIT_CIRCLE_TOL,
     all_finite,
     as_batch,
     as_batch_record,
     as_batch_state,
     as_choice,
-    check_detectable,
     check_model,
 )
-from .exceptions import DataError, NotDetectableError, NumericalError
+from .exceptions import DataError, NotDetectableError
 from .kalman import KalmanResult, _assemble, _Covariances, _means
 from .model import LinearModel
+from .riccati import UNIT_CIRCLE_TOL, check_detectable, solve_filter_riccati
 
 __all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
 
@@ -81,13 +80,8 @@ def steady_state(model: LinearModel) -> SteadyState:
     """
     check_model(model)
     check_detectable(model)
-    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
-    try:
-        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R, s=S)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise NotDetectableError(f"model: the filter Riccati equation has no stabilizing "
-                                 f"solution ({exc})") from None
-    P = 0.5 * (P + P.T)
+    A, C, R, S = model.A, model.C, model.R, model.S
+    P = solve_filter_riccati(A, C, model.Q, R, S)
     Re = C @ P @ C.T + R
     L = np.linalg.solve(Re.T, (A @ P @ C.T + S).T).T
     M = np.linalg.solve(Re.T, (P @ C.T).T).T
@@ -99,10 +93,6 @@ def steady_state(model: LinearModel) -> SteadyState:
             f"model: the Riccati solution is not stabilizing (|eig(A - L C)| up to "
             f"{np.max(np.abs(poles)):.6g}); the model has no stationary filter"
         )
-    residual = A @ P @ A.T + Q - (A @ P @ C.T + S) @ L.T - P
-    if np.linalg.norm(residual) > 1e-6 * max(1.0, float(np.linalg.norm(P))):
-        raise NumericalError(f"model: the Riccati solution is inaccurate (relative residual "
-                             f"{np.linalg.norm(residual) / max(1.0, np.linalg.norm(P)):.3g})")
     for arr in (P, L, M, Z, poles):
         arr.setflags(write=False)
     return SteadyState(P, L, M, Z, poles)
