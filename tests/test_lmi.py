@@ -265,14 +265,14 @@ def test_bound_holds_on_the_hull_and_along_a_switching_model():
         assert min_eig(P - Pk) >= -tol
 
 
-def test_no_common_gain_is_a_solver_error():
+def test_no_common_gain_is_an_infeasible_error():
     # c = -1 and c = 1: the hull contains c = 0, where the unstable mode is invisible.
     models = [xhat.LinearModel(1.5, None, c, Q=0.1, R=0.01) for c in (-1.0, 1.0)]
-    with pytest.raises(xhat.SolverError, match="status"):
+    with pytest.raises(xhat.InfeasibleError, match="status"):
         robust_gain(models)
     # |1.5 - 0.5 L| <= 0.8 and |1.5 - 2 L| <= 0.8 have no common solution L.
     models = [xhat.LinearModel(1.5, None, c, Q=0.1, R=0.01) for c in (0.5, 2.0)]
-    with pytest.raises(xhat.SolverError, match="status"):
+    with pytest.raises(xhat.InfeasibleError, match="status"):
         robust_gain(models, radius=0.8)
 
 

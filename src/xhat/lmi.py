@@ -16,6 +16,7 @@ Sign convention: the estimator matrix is ``A - L C`` throughout, as in :mod:`xha
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -24,9 +25,16 @@ import numpy as np
 import scipy.linalg
 
 from ._validate import check_model, describe
-from .exceptions import NumericalError, ShapeError, SolverError
+from .exceptions import InfeasibleError, NumericalError, ShapeError, SolverError
 from .model import LinearModel
-from .riccati import UNIT_CIRCLE_TOL, check_detectable
+from .riccati import (
+    RESIDUAL_RTOL,
+    UNIT_CIRCLE_TOL,
+    balance,
+    check_detectable,
+    newton_polish,
+    rescale,
+)
 
 __all__ = ["LMIDesign", "lmi_gain", "robust_gain"]
 
@@ -43,9 +51,6 @@ CERTIFY_MAX = 1e-4
 # A pole may exceed the requested radius by this (relative) before the design is refused; the
 # LMI itself is solved for a radius smaller by ROBUST_MARGIN.
 RADIUS_RTOL = 1e-6
-# Newton refinement of lmi_gain: stop when the gain changes by less than this (relative).
-REFINE_RTOL = 1e-14
-REFINE_MAXITER = 30
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,16 +122,33 @@ def _psd(M: Any) -> Any:
 
 
 def _solve(problem: Any, solver: str, what: str) -> dict[str, Any]:
-    """Solve and return the solver statistics, or raise SolverError naming the status."""
+    """Solve and return the solver statistics.
+
+    A solver that breaks down (or stops short of optimal) is followed by the other installed
+    LMI solvers before anything is reported: a status of infeasible from any of them is an
+    :class:`~xhat.InfeasibleError` (the LMIs have no solution for these models), and only a
+    breakdown of every one is a :class:`~xhat.SolverError`.
+    """
     import cvxpy as cp
 
-    try:
-        problem.solve(solver=solver)
-    except cp.error.SolverError as exc:
-        raise SolverError(f"solver: {solver} failed on the {what} ({exc})") from None
-    if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-        raise SolverError(f"solver: {solver} returned status {problem.status!r} for the {what}; "
-                          "the LMI has no solution")
+    tried = []
+    for name in [solver] + [s for s in cp.installed_solvers() if s != solver and _handles_sdp(s)]:
+        try:
+            with warnings.catch_warnings():  # an inaccurate status is judged below
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                problem.solve(solver=name)
+        except cp.error.SolverError as exc:
+            tried.append(f"{name} failed ({exc})")
+            continue
+        if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            break
+        if problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE, cp.UNBOUNDED,
+                              cp.UNBOUNDED_INACCURATE):
+            raise InfeasibleError(f"solver: {name} returned status {problem.status!r} for the "
+                                  f"{what}; the LMI has no solution")
+        tried.append(f"{name} returned status {problem.status!r}")
+    else:
+        raise SolverError(f"solver: no solver solved the {what}: " + "; ".join(tried))
     stats = problem.solver_stats
     return {
         "solver": stats.solver_name,
@@ -145,37 +167,32 @@ def _definite_solution(V: Any, other: Any, name: str, solver: str, status: str) 
     try:
         return np.linalg.cholesky(0.5 * (V.value + V.value.T))
     except np.linalg.LinAlgError:
-        raise SolverError(f"solver: {solver} returned a {name} that is not positive definite "
-                          f"(status {status!r})") from None
+        raise InfeasibleError(f"solver: {solver} returned a {name} that is not positive "
+                              f"definite (status {status!r})") from None
 
 
-def _kleinman(
-    A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, L: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Newton's method on the filter DARE (noises uncorrelated), from a stabilizing gain ``L``.
+def _refine(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, L: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Newton's method on the filter DARE (noises uncorrelated) from a stabilizing gain ``L``:
+    one Kleinman step (the covariance of ``L``), then the Newton corrections of
+    :func:`xhat.riccati.newton_polish`, which converge to round-off."""
+    Acl = A - L @ C
+    if _spectral_radius(Acl) >= 1.0 - UNIT_CIRCLE_TOL:
+        raise NumericalError("model: the LMI gain does not stabilize A - L C, so it cannot "
+                             "be refined; the LMI solution is too inaccurate")
+    P = scipy.linalg.solve_discrete_lyapunov(Acl, Q + L @ R @ L.T)
+    P, err, steps = newton_polish(A, C, Q, R, np.zeros_like(L), 0.5 * (P + P.T))
+    if not err <= RESIDUAL_RTOL:
+        raise NumericalError(f"model: the Newton refinement of the LMI gain did not converge "
+                             f"(relative residual {err:.3g})")
+    L = np.linalg.solve(C @ P @ C.T + R, C @ P @ A.T).T
+    return P, L, steps + 1
 
-    Each step solves ``P = (A - L C) P (A - L C)' + Q + L R L'`` for the covariance of the current
-    gain and takes the Kalman gain of that covariance; the iteration converges quadratically to
-    the stabilizing solution from any stabilizing start.
-    """
-    scale = max(1.0, float(np.linalg.norm(L)))
-    previous = np.inf
-    for it in range(1, REFINE_MAXITER + 1):
-        Acl = A - L @ C
-        if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1.0 - UNIT_CIRCLE_TOL:
-            raise NumericalError("model: the LMI gain does not stabilize A - L C, so it cannot "
-                                 "be refined; the LMI solution is too inaccurate")
-        P = scipy.linalg.solve_discrete_lyapunov(Acl, Q + L @ R @ L.T)
-        P = 0.5 * (P + P.T)
-        L_new = np.linalg.solve(C @ P @ C.T + R, C @ P @ A.T).T
-        change = float(np.linalg.norm(L_new - L))
-        L = L_new
-        # Converged, or stalled at round-off (a Newton step that no longer halves the change).
-        if change <= REFINE_RTOL * scale or (change <= 1e-9 * scale and change > 0.5 * previous):
-            return P, L, it
-        previous = change
-    raise NumericalError(f"model: the Newton refinement of the LMI gain did not converge in "
-                         f"{REFINE_MAXITER} iterations (last change {change:.3g})")
+
+def _in_units(m: LinearModel, tx: np.ndarray, ty: np.ndarray) -> LinearModel:
+    """The model (without inputs, which no LMI needs) in the units ``tx x``, ``ty y``."""
+    A, C, Q, R, S = rescale(m.A, m.C, m.Q, m.R, m.S, tx, ty)
+    return LinearModel(A, None, C, Q=Q, R=R, S=S)
 
 
 def _spectral_radius(M: np.ndarray) -> float:
@@ -231,9 +248,10 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     -------
     LMIDesign
         ``L`` and ``P`` refined. ``report`` holds the solver statistics and ``optimal_value``
-        (``trace(X)``, close to ``trace(P)``), ``raw_L`` and ``raw_P`` (the LMI's own
-        answer; ``raw_gain_source`` says ``"W Y^-1"``, or ``"Kalman gain of Y^-1"`` in the rare
-        case that the solver's gain did not stabilize), ``raw_riccati_slack`` (smallest
+        (``trace(raw_P)``, the LMI's optimum in the model's units), ``raw_L`` and ``raw_P``
+        (the LMI's own answer; ``raw_gain_source`` says ``"W Y^-1"``, or ``"Kalman gain of
+        Y^-1"`` in the rare case that the solver's gain did not stabilize),
+        ``raw_riccati_slack`` (smallest
         eigenvalue of ``P - Ric(P)`` at the raw P, relative to ``|P|``: the Riccati inequality
         holds up to the solver's tolerance),
         ``refinement_iterations``, ``refinement_gain_change`` (``|L - raw_L|``) and
@@ -243,8 +261,10 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     ------
     NotDetectableError
         When the model has no stabilizing steady-state estimator.
+    InfeasibleError
+        When the solvers report the LMI infeasible.
     SolverError
-        When the solver fails or reports the LMI infeasible.
+        When every installed LMI solver breaks down.
 
     Examples
     --------
@@ -261,7 +281,11 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     check_model(model)
     solver = _as_solver(solver)
     check_detectable(model)
-    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
+    # Solve in the model's own units (states balanced, outputs at unit noise, by powers of
+    # two), where the solver's tolerance means the same for every state; P and L are moved
+    # back exactly at the end.
+    tx, ty = balance(model.A, model.C, model.Q, model.R)
+    A, C, Q, R, S = rescale(model.A, model.C, model.Q, model.R, model.S, tx, ty)
     n, p = model.n, model.p
     # Decorrelate: w - S R^-1 v is uncorrelated with v.
     SRinv = np.linalg.solve(R, S.T).T
@@ -306,17 +330,21 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
         C @ raw_P @ C.T + R, C @ raw_P @ A_s.T)
     slack = float(np.linalg.eigvalsh(0.5 * ((raw_P - ric) + (raw_P - ric).T))[0])
 
-    P, L_s, iterations = _kleinman(A_s, C, Q_s, R, raw_L_s)
+    P, L_s, iterations = _refine(A_s, C, Q_s, R, raw_L_s)
     L = L_s + SRinv
+    slack /= max(float(np.linalg.norm(raw_P, 2)), np.finfo(float).tiny)
+    # back to the user's units: P -> Tx^-1 P Tx^-1, L -> Tx^-1 L Ty
+    P, raw_P = (X_ / tx[:, None] / tx[None, :] for X_ in (P, raw_P))
+    L, raw_L = (G_ / tx[:, None] * ty[None, :] for G_ in (L, raw_L))
     norm_P = max(float(np.linalg.norm(P, 2)), np.finfo(float).tiny)
     for arr in (P, L, raw_P, raw_L):
         arr.setflags(write=False)
     report.update(
-        optimal_value=float(problem.value) * scale,
+        optimal_value=float(np.trace(raw_P)),
         raw_L=raw_L,
         raw_gain_source=source,
         raw_P=raw_P,
-        raw_riccati_slack=slack / max(float(np.linalg.norm(raw_P, 2)), np.finfo(float).tiny),
+        raw_riccati_slack=slack,
         refinement_iterations=iterations,
         refinement_gain_change=float(np.linalg.norm(L - raw_L, 2)),
         refinement_covariance_change=float(np.linalg.norm(P - raw_P, 2)) / norm_P,
@@ -401,7 +429,7 @@ def robust_gain(
     ``(N_i, P - A_cl,i P A_cl,i')``, ``N_i = [I, -L] Theta_i [I, -L]'``) for which every vertex
     inequality holds exactly. ``c - 1`` is reported; it is normally 0. A solution that cannot be
     certified this way (the solver's "optimal" on an LMI that is in fact infeasible, where X
-    drifts to 0) raises SolverError.
+    drifts to 0) raises InfeasibleError.
 
     **Pole region.** With ``radius = r``, the LMIs ``[[r X, X A_i - G C_i], [*, r X]] >= 0``
     (with the same X) put every eigenvalue of ``A_i - L C_i`` in the disk ``|z| <= r``, for
@@ -430,9 +458,10 @@ def robust_gain(
     ------
     NotDetectableError
         When some vertex is not detectable.
+    InfeasibleError
+        When the LMIs are infeasible (no common gain exists, or not with these poles).
     SolverError
-        When the LMIs are infeasible (no common gain exists, or not with these poles) or the
-        solver fails.
+        When every installed LMI solver breaks down.
 
     Examples
     --------
@@ -450,6 +479,11 @@ def robust_gain(
     models = _as_vertices(models)
     radius = _as_radius(radius)
     solver = _as_solver(solver)
+    # Solve in the units of the polytope's centre (balanced states, unit output noise, powers
+    # of two), so that the solver's tolerance means the same for every state; moved back
+    # exactly at the end.
+    tx, ty = balance(*(np.mean([getattr(m, k) for m in models], axis=0) for k in "ACQR"))
+    models = [_in_units(m, tx, ty) for m in models]
     n, p = models[0].n, models[0].p
     thetas = [np.block([[m.Q, m.S], [m.S.T, m.R]]) for m in models]
     scale = max(float(np.linalg.norm(t, 2)) for t in thetas)
@@ -479,16 +513,27 @@ def robust_gain(
     L = scipy.linalg.cho_solve((chol, True), G.value)
     Pn = scipy.linalg.cho_solve((chol, True), np.eye(n))
     Pn = 0.5 * (Pn + Pn.T)  # the bound for the scaled covariances
+    if len(models) == 1 and radius is None:
+        # One model: the LMI is the Riccati LMI, whose optimum is the Kalman gain; polish it
+        # to round-off (the covariance of that gain is then its own exact bound).
+        m = models[0]
+        SRinv = np.linalg.solve(m.R, m.S.T).T
+        Q_s = m.Q - SRinv @ m.S.T
+        Pn, L_s, _ = _refine(m.A - SRinv @ m.C, m.C, 0.5 * (Q_s + Q_s.T), m.R, L - SRinv)
+        L, Pn = L_s + SRinv, Pn / scale
     P, c, slacks, radii = _certify(models, thetas, scale, Pn, L, solver, str(problem.status))
     if radius is not None and np.max(radii) > radius * (1.0 + RADIUS_RTOL):
         i = int(np.argmax(radii))
-        raise SolverError(f"solver: {solver} returned status {problem.status!r}, but the gain puts "
-                          f"a pole of models[{i}] at |z| = {radii[i]:.9g} > radius = {radius}: "
-                          "the pole-region LMIs are infeasible or nearly so")
+        raise InfeasibleError(
+            f"solver: {solver} returned status {problem.status!r}, but the gain puts a pole of "
+            f"models[{i}] at |z| = {radii[i]:.9g} > radius = {radius}: the pole-region LMIs are "
+            "infeasible or nearly so")
+    P = P / tx[:, None] / tx[None, :]
+    L = L / tx[:, None] * ty[None, :]
     for arr in (P, L, slacks, radii):
         arr.setflags(write=False)
     report.update(
-        optimal_value=float(problem.value) * scale,
+        optimal_value=float(np.trace(P)),
         certificate_scale=c - 1.0,
         vertex_slack=slacks,
         spectral_radii=radii,
@@ -519,15 +564,16 @@ def _certify(
             # c E >= N  <=>  c >= the largest eigenvalue of the pencil (N, E), E > 0.
             top = float(scipy.linalg.eigh(N, E, eigvals_only=True)[-1])
         except np.linalg.LinAlgError:
-            raise SolverError(f"solver: {solver} returned status {status!r}, but its solution "
-                              f"is no covariance bound for models[{i}] (P - A_cl P A_cl' is not "
-                              "positive definite): the LMIs are infeasible, no common gain "
-                              "exists (with these poles)") from None
+            raise InfeasibleError(
+                f"solver: {solver} returned status {status!r}, but its solution is no "
+                f"covariance bound for models[{i}] (P - A_cl P A_cl' is not positive definite): "
+                "the LMIs are infeasible, no common gain exists (with these poles)") from None
         c = max(c, top * (1.0 + 8 * np.finfo(float).eps))
     if c - 1.0 > CERTIFY_MAX:
-        raise SolverError(f"solver: {solver} returned status {status!r}, but its solution meets "
-                          f"the covariance inequalities only after scaling P by {c:.6g}: too "
-                          "inaccurate (the LMIs are infeasible or nearly so)")
+        raise InfeasibleError(
+            f"solver: {solver} returned status {status!r}, but its solution meets the covariance "
+            f"inequalities only after scaling P by {c:.6g}: too inaccurate (the LMIs are "
+            "infeasible or nearly so)")
     P = scale * c * Pn
     P = 0.5 * (P + P.T)
     norm_P = float(np.linalg.norm(P, 2))

@@ -215,9 +215,10 @@ def newton_polish(A, C, Q, R, S, P):
 
     It stops on the size of the correction, not of the residual: for a slow filter (poles near
     1) a residual of one ulp still moves P by ``1 / (1 - |pole|^2)`` ulps. Returns the polished
-    ``P`` and its relative residual.
+    ``P``, its relative residual and the number of corrections applied.
     """
     previous = np.inf
+    steps = 0
     for _ in range(NEWTON_MAXITER):
         res, F = _residual(A, C, Q, R, S, P)
         if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
@@ -229,9 +230,10 @@ def newton_polish(A, C, Q, R, S, P):
             break  # stalled at round-off: this correction is noise
         P = P + dP
         previous = step
+        steps += 1
         if step <= 4 * _EPS:
             break
-    return P, relative_error(_residual(A, C, Q, R, S, P)[0], P)
+    return P, relative_error(_residual(A, C, Q, R, S, P)[0], P), steps
 
 
 def solve_filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray,
@@ -261,7 +263,7 @@ def solve_filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndar
     t2[live] = power_of_two(1.0 / np.sqrt(d[live]))
     As, Cs, Qs, Rs, Ss = rescale(As, Cs, Qs, Rs, Ss, t2, np.ones_like(ty))
     Ps = t2[:, None] * (0.5 * (P1 + P1.T)) * t2[None, :]
-    Ps, err = newton_polish(As, Cs, Qs, Rs, Ss, Ps)
+    Ps, err, _ = newton_polish(As, Cs, Qs, Rs, Ss, Ps)
     if not err <= RESIDUAL_RTOL:
         raise NumericalError(f"model: the Riccati solution is inaccurate (relative residual "
                              f"{err:.3g})")
