@@ -91,7 +91,7 @@ def test_constrained_batch_matches_cvxpy(constraints):
     np.testing.assert_allclose(b.means, X.value, atol=1e-6)
     assert b.cost == pytest.approx(full.value, rel=1e-7)
     assert b.covariances is None
-    assert b.status in ("Solved", "AlmostSolved")
+    assert b.status == "solved"  # the exact KKT point, verified
     # the constraint holds and binds somewhere (otherwise the case tests nothing)
     unconstrained = batch_estimate(model, y, data.u, x0=10.0, P0=0.2)
     assert np.max(np.abs(unconstrained.means - b.means)) > 1e-3
@@ -123,7 +123,7 @@ def test_long_record_is_linear_time():
 def test_bad_input():
     model = xhat.tank()
     y, u = np.ones(10), np.ones(10)
-    with pytest.raises(xhat.SolverError, match=r"[Ii]nfeasible"):
+    with pytest.raises(xhat.InfeasibleError, match=r"constraints: infeasible"):
         batch_estimate(model, y, u, x0=10.0, P0=0.2,
                        constraints=Constraints(x_min=0.0, G=[[1.0]], h=[-1.0]))
     with pytest.raises(xhat.XhatError, match="x_min, x_max"):

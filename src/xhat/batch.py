@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _kernels
+from . import _batch_kernels, _kernels, _qp
 from ._validate import all_finite, as_batch, as_batch_state, as_covariance, as_state, model_and_data
 from .constraints import Constraints
-from .exceptions import NumericalError, ShapeError, SolverError
+from .exceptions import NumericalError, ShapeError
 from .model import LinearModel
 
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
@@ -213,27 +213,14 @@ def block_tridiagonal_matrix(Hd: np.ndarray, Hs: np.ndarray) -> sp.csc_matrix:
 
 
 def _solve_qp(H: sp.csc_matrix, rhs: np.ndarray, A: sp.csr_matrix, lower: np.ndarray,
-              upper: np.ndarray) -> tuple[np.ndarray, str]:
-    """min X'HX - 2 rhs'X s.t. lower <= A X <= upper, by Clarabel."""
-    import clarabel
+              upper: np.ndarray, n: int = 1) -> tuple[np.ndarray, str]:
+    """min X'HX - 2 rhs'X s.t. lower <= A X <= upper over the stacked states (n per time).
 
-    hi = np.isfinite(upper)
-    lo = np.isfinite(lower)
-    Ac = sp.vstack([A[hi], -A[lo]], format="csc")
-    b = np.concatenate([upper[hi], -lower[lo]])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
-    settings.tol_feas = 1e-10
-    cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
-    solver = clarabel.DefaultSolver(sp.triu(2.0 * H, format="csc"), -2.0 * rhs.ravel(),
-                                    Ac, b, cones, settings)
-    sol = solver.solve()
-    status = str(sol.status)
-    if status not in ("Solved", "AlmostSolved"):
-        raise SolverError(f"constraints: the constrained full-information QP was not solved; "
-                          f"Clarabel reports {status}")
-    return np.asarray(sol.x), status
+    Exact: the KKT system of the optimal active set, verified (see ``_qp``); Clarabel and
+    OSQP only find that set when a cheap active-set iteration does not.
+    """
+    return _qp.solve(H, rhs, A, lower, upper,
+                     where=lambda j: f"state {j // n}, component {j % n}")
 
 
 def batch_estimate(
@@ -333,11 +320,11 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
 
 def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
                  P0inv: np.ndarray, constraints: Constraints) -> BatchResult:
-    """One series with constraints: the sparse QP by Clarabel."""
+    """One series with constraints: the sparse QP, solved exactly (``_solve_qp``)."""
     form = information_form(model, y, u, x0, P0inv)
     A, lower, upper = constraints.rows(model, y, u)
     H = block_tridiagonal_matrix(form.Hd, form.Hs)
-    flat, status = _solve_qp(H, form.rhs, A, lower, upper)
+    flat, status = _solve_qp(H, form.rhs, A, lower, upper, model.n)
     X = flat.reshape(-1, model.n)
     w, v = residuals(model, X, y, u)
     cost = full_information_cost(form, model, X, y, u, x0, P0inv)

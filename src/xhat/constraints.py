@@ -14,17 +14,25 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._validate import as_matrix, as_real_array
-from .exceptions import ShapeError
+from .exceptions import InfeasibleError, ShapeError
 
 __all__ = ["Constraints"]
 
 
 def _bound(value: Any, name: str) -> np.ndarray | None:
+    """A lower (``*_min``) or upper (``*_max``) bound: -inf below and +inf above mean "open";
+    the other infinity would admit no estimate at all and is refused, like NaN."""
     if value is None:
         return None
     arr = as_real_array(value, name, allow_inf=True)
     if arr.ndim > 1:
         raise ShapeError(f"{name}: expected a scalar or a vector, got shape {arr.shape}")
+    impossible = np.inf if name.endswith("_min") else -np.inf
+    if np.any(arr == impossible):
+        where = "" if arr.ndim == 0 else f" at index {int(np.argmax(arr == impossible))}"
+        open_side = "-inf" if impossible > 0 else "inf"
+        raise InfeasibleError(f"{name}: expected finite values or {open_side} (no bound), got "
+                              f"{impossible}{where}, which no estimate satisfies")
     return arr
 
 
@@ -36,13 +44,16 @@ class Constraints:
     ----------
     x_min, x_max : float or (n,) array_like, optional
         Box on every estimated state ``xhat[k]``; a scalar applies to every component, and
-        ``-inf``/``inf`` leaves a side open.
+        ``-inf`` (lower) or ``inf`` (upper) leaves a side open. ``x_min = inf``,
+        ``x_max = -inf``, NaN and ``x_min > x_max`` admit no estimate and are refused
+        (:class:`InfeasibleError`); ``x_min == x_max`` pins a component.
     w_min, w_max : float or (n,) array_like, optional
         Box on the estimated process noise ``xhat[k+1] - A xhat[k] - B u[k]``.
     v_min, v_max : float or (p,) array_like, optional
         Box on the estimated measurement noise ``y[k] - C xhat[k] - D u[k]``.
     G, h : (q, n) and (q,) array_like, optional
-        ``G xhat[k] <= h`` at every time.
+        ``G xhat[k] <= h`` at every time. A row with ``h = inf`` constrains nothing and is
+        dropped; ``h = -inf`` (or a zero row with ``h < 0``) is refused.
 
     Examples
     --------
@@ -73,10 +84,21 @@ class Constraints:
                              f"{'G' if h is None else 'h'}")
         if G is not None:
             G = as_matrix(G, "G", (None, None), vector_as="row")
-            h = as_real_array(h, "h").reshape(-1)
+            h = as_real_array(h, "h", allow_inf=True).reshape(-1)
             if h.shape != (G.shape[0],):
                 raise ShapeError(f"Incompatible dimensions of h: expected ({G.shape[0]},) but "
                                  f"found {h.shape}")
+            if np.any(h == -np.inf):
+                raise InfeasibleError(f"h: expected finite values or inf (no constraint), got "
+                                      f"-inf at index {int(np.argmax(h == -np.inf))}, which "
+                                      "no estimate satisfies")
+            empty = ~np.any(G != 0, axis=1) & (h < 0)
+            if empty.any():
+                i = int(np.argmax(empty))
+                raise InfeasibleError(f"G, h: row {i} of G is zero, so it asks 0 <= h[{i}] = "
+                                      f"{h[i]}, which no estimate satisfies")
+            keep = np.isfinite(h)  # a row with h = inf constrains nothing
+            G, h = (G[keep], h[keep]) if keep.any() else (None, None)
         object.__setattr__(self, "G", G)
         object.__setattr__(self, "h", h)
         for lo, hi in (("x_min", "x_max"), ("w_min", "w_max"), ("v_min", "v_max")):
@@ -88,8 +110,8 @@ class Constraints:
                     raise ShapeError(f"{lo}, {hi}: incompatible shapes {a.shape} and "
                                      f"{b.shape}") from None
                 if bad:
-                    raise ShapeError(f"{lo}, {hi}: infeasible bounds, {lo} = {a} exceeds "
-                                     f"{hi} = {b}")
+                    raise InfeasibleError(f"{lo}, {hi}: infeasible bounds, {lo} = {a} exceeds "
+                                          f"{hi} = {b}")
 
     @property
     def is_empty(self) -> bool:
