@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from systems import random_model, record
 
 import xhat
@@ -45,7 +47,7 @@ def _ill_conditioned():
 def test_square_root_survives_where_the_standard_form_breaks_down():
     model = _ill_conditioned()
     data = xhat.simulate(model, 200, np.ones(3), seed=1)
-    with pytest.raises(xhat.NumericalError, match="innovation covariance"):
+    with pytest.raises(xhat.NumericalError, match="square_root"):
         xhat.kalman_filter(model, data.y, x0=np.zeros(3), P0=1e12 * np.eye(3))
     r = xhat.kalman_filter(model, data.y, x0=np.zeros(3), P0=1e12 * np.eye(3),
                            method="square_root")
@@ -57,13 +59,58 @@ def test_square_root_survives_where_the_standard_form_breaks_down():
 
 
 def test_huge_prior_with_precise_sensor_stays_positive_semidefinite():
+    # The Joseph form stays semi-definite here but its variances are up to 75 % wrong (checked
+    # against a 60-digit recursion): it must say so, and the square-root form is exact.
     model = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=np.zeros((2, 2)), R=1e-12)
     data = xhat.simulate(model, 100, np.ones(2), seed=1)
-    for method in ("standard", "square_root"):
-        r = xhat.kalman_filter(model, data.y, x0=np.zeros(2), P0=1e12 * np.eye(2),
-                               method=method)
-        _assert_valid_covariances(r.predicted_covariances, rtol=1e-9)
-        np.testing.assert_allclose(r.filtered_means[-1], data.x[-2], atol=1e-4)
+    with pytest.raises(xhat.NumericalError, match=r"lost definiteness at sample 1.*square_root"):
+        xhat.kalman_filter(model, data.y, x0=np.zeros(2), P0=1e12 * np.eye(2))
+    r = xhat.kalman_filter(model, data.y, x0=np.zeros(2), P0=1e12 * np.eye(2),
+                           method="square_root")
+    _assert_valid_covariances(r.predicted_covariances, rtol=1e-9)
+    np.testing.assert_allclose(r.filtered_means[-1], data.x[-2], atol=1e-4)
+    exact = _exact_covariances(model, 1e12 * np.eye(2), 100)
+    sd = np.sqrt(np.einsum("kii,kjj->kij", exact, exact))
+    assert np.max(np.abs(r.predicted_covariances - exact) / sd) < 1e-12
+
+
+def _exact_covariances(model, P0, N):
+    """The predicted covariances P[0..N] by the plain recursion in 60-digit arithmetic."""
+    import mpmath as mp
+
+    with mp.workdps(60):
+        A, C, Q, R, P = (mp.matrix(np.asarray(x).tolist()) for x in
+                         (model.A, model.C, model.Q, model.R, P0))
+        out = []
+        for _ in range(N + 1):
+            out.append(np.array(P.tolist(), dtype=float))
+            M = P * C.T * mp.inverse(C * P * C.T + R)
+            P = A * (P - M * C * P) * A.T + Q
+    return np.array(out)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_standard_form_never_returns_a_covariance_it_lost(seed):
+    """Huge priors, almost exact sensors, Q = 0: the standard recursion either raises (naming
+    the square-root form) or its variances are right to 1e-6 against a 60-digit recursion."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 4))
+    p = int(rng.integers(1, n + 1))
+    A = rng.normal(size=(n, n))
+    A *= 0.95 / max(abs(np.linalg.eigvals(A)))
+    model = xhat.LinearModel(A, None, rng.normal(size=(p, n)), Q=np.zeros((n, n)),
+                             R=10.0 ** -rng.uniform(0, 14) * np.eye(p))
+    P0 = 10.0 ** rng.uniform(0, 14) * np.eye(n)
+    y = rng.normal(size=(12, p))
+    exact = np.diagonal(_exact_covariances(model, P0, 12), axis1=1, axis2=2)
+    try:
+        r = xhat.kalman_filter(model, y, x0=np.zeros(n), P0=P0)
+    except xhat.NumericalError as exc:
+        assert "square_root" in str(exc)
+    else:
+        got = np.diagonal(r.predicted_covariances, axis1=1, axis2=2)
+        assert np.max(np.abs(got - exact) / exact) < 1e-6
 
 
 def test_long_run_keeps_covariances_valid_and_lands_on_the_dare():

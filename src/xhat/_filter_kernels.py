@@ -21,6 +21,11 @@ from ._kernels import relative_change, settled, spd_inverse
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 LOG_2PI = math.log(2.0 * math.pi)
+# A variance smaller than this fraction of the terms it was summed from has lost all but about
+# six of its digits to cancellation (eps / 1e-6): the standard recursion is no longer to be
+# trusted and the square-root form is needed.
+EPS = np.finfo(np.float64).eps
+LOST_RTOL = EPS / 1e-6
 
 
 @_jit
@@ -35,7 +40,8 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     ``cap = len(logdet) <= N`` steps; ``K = -1`` means convergence was not reached within
     ``cap`` (call again with more room). ``observed`` is (N, p) bool, or (0, p) when nothing is
     missing; ``failed`` is the sample whose innovation covariance is not positive definite,
-    or -1.
+    ``-2 - k`` when a variance of step k lost its accuracy to cancellation (or its sign), or
+    -1.
     """
     n = A.shape[0]
     p = C.shape[0]
@@ -50,6 +56,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     Mo = np.empty((n, p))
     Go = np.empty((n, p))
     F = np.empty((n, n))
+    E = np.empty((n, n))
     T = np.empty((n, n))
     Pn = np.empty((n, n))
     change = math.inf
@@ -114,9 +121,12 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             for j in range(n):
                 s = 1.0 if i == j else 0.0
+                e = s
                 for b in range(no):
                     s -= Mo[i, b] * C[obs[b], j]
+                    e += abs(Mo[i, b] * C[obs[b], j])
                 F[i, j] = s
+                E[i, j] = e
         _sandwich(F, P, T, Pn)
         for i in range(n):
             for j in range(n):
@@ -128,12 +138,32 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             for j in range(n):
                 Pf[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+        # The Joseph form is exact to first order in an error dM of the gain, but not to
+        # second: dM Re dM', with |dM| ~ eps cond(Re) |M| (cond estimated from the diagonals).
+        top = 0.0
+        top_inv = 0.0
+        for a in range(no):
+            top = max(top, Reo[a, a])
+            top_inv = max(top_inv, Rinv[a, a])
+        gain_error = (EPS * top * top_inv) ** 2
+        for i in range(n):
+            size = _sandwich_size(E, F, P, i)
+            second = 0.0
+            for a in range(no):
+                for b in range(no):
+                    size += abs(Mo[i, a] * R[obs[a], obs[b]] * Mo[i, b])
+                    second += abs(Mo[i, a] * Reo[a, b] * Mo[i, b])
+            if not Pf[k, i, i] >= LOST_RTOL * size + gain_error * second / 1e-6:
+                return k, -2 - k
         for i in range(n):
             for j in range(n):
                 s = A[i, j]
+                e = abs(s)
                 for b in range(no):
                     s -= Go[i, b] * C[obs[b], j]
+                    e += abs(Go[i, b] * C[obs[b], j])
                 F[i, j] = s
+                E[i, j] = e
         _sandwich(F, P, T, Pn)
         for i in range(n):
             for j in range(n):
@@ -146,6 +176,14 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             for j in range(n):
                 P[i, j] = 0.5 * (T[i, j] + T[j, i])
+        for i in range(n):
+            size = _sandwich_size(E, F, Pp[k], i) + abs(Q[i, i])
+            for a in range(no):
+                size += 2.0 * abs(S[i, obs[a]] * Go[i, a])
+                for b in range(no):
+                    size += abs(Go[i, a] * R[obs[a], obs[b]] * Go[i, b])
+            if not P[i, i] >= LOST_RTOL * size:
+                return k, -2 - k
         previous = change
         change = relative_change(P, Pp[k])
         cycle = relative_change(P, Pp[k - 1]) if k > 0 else math.inf
@@ -160,6 +198,21 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                     Pp[k + 1, i, j] = P[i, j]
             return k + 1, -1
     return -1, -1
+
+
+@_jit
+def _sandwich_size(E, F, P, i):
+    """``(E |P| |F|')_ii``, ``E`` the sizes of the terms each entry of F was summed from: it
+    bounds the rounding error of ``(F P F')_ii`` (a small multiple of eps times this),
+    including what F itself lost to cancellation (``I - M C`` when M C is nearly I)."""
+    n = F.shape[0]
+    s = 0.0
+    for a in range(n):
+        t = 0.0
+        for b in range(n):
+            t += abs(P[a, b]) * abs(F[i, b])
+        s += E[i, a] * t
+    return s
 
 
 @_jit

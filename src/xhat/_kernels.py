@@ -78,7 +78,7 @@ def relative_change(new, old):
             d = abs(new[i, j] - old[i, j])
             if d == 0.0:
                 continue
-            scale = math.sqrt(abs(new[i, i]) * abs(new[j, j]))
+            scale = math.sqrt(abs(new[i, i])) * math.sqrt(abs(new[j, j]))  # no overflow
             if not d <= worst * scale:  # d / scale > worst, without dividing by zero
                 worst = d / scale if scale > 0.0 else math.inf
     return worst

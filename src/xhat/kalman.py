@@ -228,6 +228,12 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
             check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
             raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
                                  "positive definite; try method='square_root'")
+        if failed <= -2:
+            raise NumericalError(
+                f"the covariance recursion lost definiteness at sample {-2 - failed}: a "
+                "variance came out negative or below the round-off of the terms it is made of "
+                "(a prior far larger than the noise, or an almost noise-free sensor); use "
+                "method='square_root', which propagates a factor of P and cannot")
         if K > 0:
             check_finite(Pp[:K + 1], "the predicted covariance P", _UNSEEN)
             return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
@@ -244,6 +250,8 @@ def check_finite(arr: np.ndarray, what: str, why: str, axis: int = 0) -> None:
     if all_finite(arr):
         return
     sample = int(np.argwhere(~np.isfinite(np.moveaxis(arr, axis, 0)))[0, 0])
+    if axis != 0 and arr.shape[axis] > 1:
+        sample = max(sample - 1, 0)  # means[k + 1] overflows at sample k
     raise NumericalError(f"{what} overflowed at sample {sample}: {why}")
 
 
@@ -259,7 +267,20 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
     kernel = _filter_kernels.means_pass_scalar if scalar else _filter_kernels.means_pass
     kernel(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W, cov.logdet, cov.K,
            y3, u3, x03, xp, xf, innov, loglik, True)
+    check_estimates(xp, loglik)
     return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
+
+
+_TOO_LARGE = ("the inputs, measurements or prior mean x0 are too large for floating point "
+              "with this model; rescale the units")
+
+
+def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None) -> None:
+    """Refuse means (S, N+1, n) that overflowed, and a log-likelihood that did (an innovation
+    so large that its square is infinite), naming the first sample."""
+    check_finite(means, "the state estimate", _TOO_LARGE, axis=-2)
+    if loglik is not None and not all_finite(loglik):
+        raise NumericalError(f"the log-likelihood overflowed: {_TOO_LARGE}")
 
 
 def expand(compact: np.ndarray, total: int) -> np.ndarray:
@@ -317,8 +338,11 @@ def _square_root_run(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
         psd_factor(P0), xp, Pp, xf, Pf, gains, innov, innov_cov,
     )
     if failed >= 0:
+        check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
         raise NumericalError(f"innovation covariance at sample {failed} is numerically "
                              "singular even in square-root form")
+    check_finite(Pp, "the predicted covariance P", _UNSEEN)
+    check_estimates(xp, np.array([loglik]))
     return KalmanResult(xp, Pp, xf, Pf, gains, innov, innov_cov, float(loglik))
 
 

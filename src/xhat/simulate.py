@@ -10,6 +10,7 @@ import numpy as np
 from . import _kernels
 from ._validate import as_inputs, as_positive_int, as_state, check_model
 from .exceptions import ShapeError
+from .kalman import check_finite
 from .model import LinearModel
 
 __all__ = ["Trajectory", "simulate"]
@@ -103,4 +104,8 @@ def simulate(
     x = np.empty((N + 1, n))
     y = np.empty((N, p))
     _kernels.lti_simulate(model.A, Bw, model.C, Dw, np.hstack([u, w, v]), x0, x, y)
+    check_finite(x, "the simulated state", "the inputs or x0 are too large for floating point "
+                 "with this model, or the model is unstable over this many samples")
+    check_finite(y, "the simulated output", "the inputs or states are too large for floating "
+                 "point with this model")
     return Trajectory(x, y, u, w, v)

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import _kernels
 from .exceptions import NumericalError
-from .kalman import KalmanResult, confidence_bounds, kalman_filter
+from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
 from .model import LinearModel
 
 __all__ = ["SmootherResult", "rts_smoother"]
@@ -101,6 +101,7 @@ def rts_smoother(
                                   series(Pf)[i])
             _kernels.rts_means(J, xp[i:i + 1], xf[i:i + 1], xs[i:i + 1])
         Ps_out = Ps_all.reshape(*batch, N + 1, n, n)
+    check_estimates(xs)
     return SmootherResult(xs.reshape(*batch, N + 1, n), Ps_out, filt)
 
 
