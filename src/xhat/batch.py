@@ -20,6 +20,7 @@ from . import _batch_kernels, _kernels, _qp
 from ._validate import all_finite, as_batch, as_batch_state, as_covariance, as_state, model_and_data
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError
+from .kalman import check_estimates
 from .model import LinearModel
 
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
@@ -313,6 +314,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"],
                          stack["Jy_k"], W, Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv,
                          y3, u3, x03, X, w, v, cost)
+    check_estimates(X, cost)
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
     return BatchResult(X, w, v, cost, cov, "solved")
