@@ -1,5 +1,9 @@
 """Bad input gets a clear error at every public entry: the type, and the argument's name."""
 
+import dataclasses
+from decimal import Decimal
+from fractions import Fraction
+
 import numpy as np
 import pytest
 
@@ -185,10 +189,214 @@ def test_options_are_checked():
 def test_infeasible_constraints_are_named():
     infeasible = xhat.Constraints(x_min=1.0, G=[[1.0, 0.0]], h=[0.0])
     err = _check(lambda: xhat.batch_estimate(MODEL, Y, U, x0=X0, P0=P0, constraints=infeasible),
-                 "constraints", RuntimeError)
-    assert isinstance(err, xhat.SolverError)
+                 "constraints", ValueError)
+    assert isinstance(err, xhat.InfeasibleError)
     mhe = xhat.MovingHorizonEstimator(MODEL, 3, x0=X0, P0=P0, constraints=infeasible)
-    _check(lambda: mhe.update(Y[0], U[0]), "constraints", RuntimeError)
+    err = _check(lambda: mhe.update(Y[0], U[0]), "constraints", ValueError)
+    assert isinstance(err, xhat.InfeasibleError)
     _check(lambda: xhat.Constraints(v_min=1.0, v_max=0.0), "v_min, v_max", ValueError)
     _check(lambda: xhat.Constraints(w_min=[0.0, 1.0], w_max=[1.0, 0.5]), "w_min, w_max",
            ValueError)
+
+
+# -- hostile values: whatever the caller passes, an XhatError that names the argument -----------
+
+class _RaisingArray:
+    """An array-like whose conversion fails with the given exception."""
+
+    def __init__(self, exc):
+        self.exc = exc
+
+    def __array__(self, dtype=None, copy=None):
+        raise self.exc
+
+
+def _replace_first(value, item):
+    """``value`` as nested Python lists with its first entry replaced by ``item``."""
+    rows = np.asarray(value, dtype=object).tolist()
+    target = rows
+    while isinstance(target[0], list):
+        target = target[0]
+    target[0] = item
+    return rows
+
+
+def _masked_first(value):
+    data = np.array(value, dtype=float)
+    data[(0,) * data.ndim] = 1e6  # the placeholder under the mask, far off
+    mask = np.zeros(data.shape, bool)
+    mask[(0,) * data.ndim] = True
+    return np.ma.masked_array(data, mask=mask)
+
+
+def _longdouble_first(value):
+    arr = np.asarray(value, dtype=np.longdouble)
+    arr[(0,) * arr.ndim] = np.longdouble("1e4000")
+    return arr
+
+
+# (make the hostile version of a good value, whether a measurement y may take it as missing)
+HOSTILE = {
+    "int_10**400": (lambda v: _replace_first(v, 10**400), False),
+    "scalar_10**400": (lambda v: 10**400, False),
+    "decimal_1e400": (lambda v: _replace_first(v, Decimal("1e400")), False),
+    "longdouble_1e4000": (_longdouble_first, False),
+    "float_1e308": (lambda v: _replace_first(v, 1e308), False),
+    "string_entry": (lambda v: _replace_first(v, "1.0"), False),
+    "complex_entry": (lambda v: _replace_first(v, 1 + 2j), False),
+    "ragged": (lambda v: [[1.0, 2.0], [3.0]], False),
+    "array_raises": (lambda v: _RaisingArray(RuntimeError("no array today")), False),
+    "array_memory": (lambda v: _RaisingArray(MemoryError()), False),
+    "too_large_to_convert": (lambda v: np.broadcast_to(np.True_, (10**14, *np.shape(v)[1:])),
+                             False),
+    "none_entry": (lambda v: _replace_first(v, None), True),
+    "masked_entry": (_masked_first, True),
+}
+GOOD = dict(y=Y, u=U, x0=X0, P0=P0)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+@pytest.mark.parametrize("slot", ["y", "u", "x0", "P0"])
+@pytest.mark.parametrize("hostile", HOSTILE)
+def test_hostile_values_give_an_xhat_error_naming_the_argument(entry, slot, hostile):
+    if slot == "P0" and entry not in USES_P0:
+        return
+    make, missing = HOSTILE[hostile]
+    args = dict(m=MODEL) | GOOD | {slot: make(GOOD[slot])}
+    if slot == "y" and missing:  # a missing measurement, like NaN: same outcome as NaN
+        nan = dict(m=MODEL) | GOOD | {"y": np.where(np.arange(10)[:, None] + np.arange(2) == 0,
+                                                    np.nan, Y)}
+        _same_outcome(lambda: ENTRIES[entry](**args), lambda: ENTRIES[entry](**nan))
+        return
+    err = _check(lambda: ENTRIES[entry](**args), slot, ValueError)
+    if hostile == "too_large_to_convert":
+        assert "memory" in str(err) and "TB" in str(err)
+
+
+def _same_outcome(call, reference):
+    try:
+        expected = reference()
+    except xhat.XhatError as exc:
+        with pytest.raises(type(exc), match="y"):
+            call()
+        return
+    _assert_same(call(), expected)
+
+
+def _assert_same(a, b):
+    if dataclasses.is_dataclass(a):
+        for f in dataclasses.fields(a):
+            _assert_same(getattr(a, f.name), getattr(b, f.name))
+    elif isinstance(a, tuple | list):
+        for x, z in zip(a, b, strict=True):
+            _assert_same(x, z)
+    elif isinstance(a, np.ndarray | float | int | np.floating) or a is None:
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(A=[[10**400, 0.0], [0.0, 1.0]]), "A"),
+        (dict(A=np.array([[np.longdouble("1e4000"), 0.0], [0.0, 1.0]])), "A"),
+        (dict(B=[[Decimal("-1e400")], [0.0]]), "B"),
+        (dict(C=np.ma.masked_array(np.eye(2), mask=[[0, 1], [0, 0]])), "C"),
+        (dict(D=[[None], [1.0]]), "D"),
+        (dict(Q=_RaisingArray(RuntimeError("broken"))), "Q"),
+        (dict(R=_RaisingArray(MemoryError())), "R"),
+        (dict(R=[[1.0, 0.0], [0.0]]), "R"),
+        (dict(S=[[1.0, "x"], [0.0, 0.0]]), "S"),
+        (dict(A=10**400), "A"),
+        (dict(A=np.zeros((0, 0)), B=None, C=np.zeros((2, 0)), Q=np.zeros((0, 0))), "A"),
+    ],
+    ids=["A_int", "A_longdouble", "B_decimal", "C_masked", "D_none", "Q_raises", "R_memory",
+         "R_ragged", "S_text", "A_scalar_int", "no_states"],
+)
+def test_hostile_model_matrices(kwargs, name):
+    test_bad_models(kwargs, name)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_empty_batches_are_refused(entry):
+    _check(lambda: ENTRIES[entry](MODEL, np.ones((0, 10, 2)), U, X0, P0), "y", ValueError)
+    _check(lambda: ENTRIES[entry](MODEL, np.ones((3, 0, 10, 2)), U, X0, P0), "y", ValueError)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_a_huge_initial_state_is_blamed_on_x0(entry):
+    err = _check(lambda: ENTRIES[entry](MODEL, Y, U, np.array([1e308, 0.0]), P0), "x0",
+                 ValueError)
+    assert "Q" not in str(err) and "ill-conditioned" not in str(err)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_huge_measurements_and_inputs_are_named(entry):
+    y = Y.copy()
+    y[4, 1] = -1e300
+    assert "sample 4" in str(_check(lambda: ENTRIES[entry](MODEL, y, U, X0, P0), "y",
+                                    ValueError))
+    u = U.copy()
+    u[2, 0] = 1e200
+    assert "sample 2" in str(_check(lambda: ENTRIES[entry](MODEL, Y, u, X0, P0), "u",
+                                    ValueError))
+
+
+def test_shape_messages_list_each_shape_once():
+    err = _check(lambda: xhat.kalman_filter(MODEL, Y, U, x0=np.zeros((3, 2)), P0=P0), "x0",
+                 ValueError)
+    assert "expected (2,) but" in str(err)
+    err = _check(lambda: xhat.kalman_filter(MODEL, Y, np.ones((3, 10, 1)), x0=X0, P0=P0), "u",
+                 ValueError)
+    assert "expected (10, 1) to match" in str(err)
+    # with a batch, both shapes are accepted and both are listed
+    err = _check(lambda: xhat.kalman_filter(MODEL, np.ones((4, 10, 2)), U, x0=np.zeros((3, 2)),
+                                            P0=P0), "x0", ValueError)
+    assert "expected (2,) or (4, 2) but" in str(err)
+
+
+@pytest.mark.parametrize("level", ["0.95", b"0.95", True, np.True_, 0.5 + 0j,
+                                   np.complex128(0.5), None, [0.9], np.array([0.9]),
+                                   float("nan")],
+                         ids=["str", "bytes", "bool", "np_bool", "complex", "np_complex",
+                              "none", "list", "array_1d", "nan"])
+def test_a_level_is_a_real_number(level):
+    r = xhat.kalman_filter(MODEL, Y, U, x0=X0, P0=P0)
+    _check(lambda: r.interval(level), "level", ValueError)
+    s = xhat.rts_smoother(MODEL, Y, U, x0=X0, P0=P0)
+    _check(lambda: s.interval(level), "level", ValueError)
+
+
+def test_real_number_levels_of_every_kind_are_accepted():
+    r = xhat.kalman_filter(MODEL, Y, U, x0=X0, P0=P0)
+    expected = r.interval(0.9)
+    for level in (np.float32(0.9), np.array(0.9), Decimal("0.9"), Fraction(9, 10)):
+        np.testing.assert_allclose(r.interval(level), expected, rtol=1e-6)
+
+
+def test_options_must_be_strings():
+    _check(lambda: xhat.kalman(MODEL, form=np.array(["delayed", "current"])), "form", ValueError)
+    _check(lambda: xhat.kalman_filter(MODEL, Y, U, x0=X0, P0=P0, method=["standard"]), "method",
+           ValueError)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_masked_inputs_and_states_are_refused_with_the_index(entry):
+    u = np.ma.masked_array(U, mask=np.arange(10)[:, None] == 3)
+    assert "(3, 0)" in str(_check(lambda: ENTRIES[entry](MODEL, Y, u, X0, P0), "u", ValueError))
+    x0 = np.ma.masked_array(X0, mask=[False, True])
+    err = _check(lambda: ENTRIES[entry](MODEL, Y, U, x0, P0), "x0", ValueError)
+    assert isinstance(err, xhat.DataError) and "(1,)" in str(err)
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_masked_measurements_are_missing(entry):
+    rng = np.random.default_rng(4)
+    mask = rng.random(Y.shape) < 0.2
+    y = np.ma.masked_array(Y + rng.standard_normal(Y.shape), mask=mask)
+    y_nan = np.where(mask, np.nan, y.data)
+    y.data[mask] = 1e6  # the placeholders under the mask must not be used
+    _same_outcome(lambda: ENTRIES[entry](MODEL, y, U, X0, P0),
+                  lambda: ENTRIES[entry](MODEL, y_nan, U, X0, P0))
+    # a mask with nothing masked is plain data
+    _same_outcome(lambda: ENTRIES[entry](MODEL, np.ma.masked_array(Y), U, X0, P0),
+                  lambda: ENTRIES[entry](MODEL, Y, U, X0, P0))

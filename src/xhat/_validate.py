@@ -7,7 +7,11 @@ was expected and what was given.
 
 from __future__ import annotations
 
+import math
+import numbers
+import reprlib
 from collections.abc import Sequence
+from decimal import Decimal
 from typing import Any
 
 import numpy as np
@@ -19,13 +23,27 @@ from .exceptions import DataError, ShapeError
 SYMMETRY_RTOL = 1e-8
 # Relative tolerance on eigenvalues when deciding semi-definiteness.
 DEFINITE_RTOL = 1e-10
+# Largest magnitude of a data value (state, measurement, input): every estimator weighs squared
+# residuals, so a value whose square overflows float64 cannot enter its cost or likelihood. This
+# is the floating-point range, not a tuning threshold.
+LARGEST = math.sqrt(np.finfo(np.float64).max)
+
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = 60
+_REPR.maxlong = 40
 
 
 def describe(value: Any) -> str:
-    """A short description of a value for an error message."""
+    """A short description of a value for an error message (bounded, and never raising)."""
     if isinstance(value, np.ndarray):
         return f"an array of shape {value.shape} and dtype {value.dtype}"
-    return f"{type(value).__name__} {value!r}"[:120]
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**20:
+        return f"int of about {'-' if value < 0 else ''}10**{math.log10(abs(value)):.0f}"
+    try:
+        text = _REPR.repr(value)
+    except Exception:  # a broken __repr__ must not hide the real error
+        text = "(unprintable)"
+    return f"{type(value).__name__} {text}"[:120]
 
 
 def all_finite(arr: np.ndarray) -> bool:
@@ -38,27 +56,26 @@ def all_finite(arr: np.ndarray) -> bool:
 
 def as_real_array(
     value: Any, name: str, *, allow_nan: bool = False, allow_inf: bool = False,
-    copy: bool = True,
+    copy: bool = True, mask_missing: bool | None = None,
 ) -> np.ndarray:
     """Convert to a float64 array; reject complex and non-numeric data, and NaN and infinity
-    unless allowed. With ``copy=False`` a float64 array is used as it is (long records)."""
+    unless allowed. With ``copy=False`` a float64 array is used as it is (long records).
+
+    Masked entries of a ``numpy.ma`` array are missing values: they become NaN when
+    ``mask_missing`` (by default, when NaN is allowed) and are refused otherwise; the
+    placeholders under the mask are never used as data. In an object array, None (and pandas'
+    NA) is missing in the same way. Numbers beyond the float64 range (``10**400``,
+    ``Decimal("1e400")``, a long double) are refused, never rounded to infinity, and running out
+    of memory while converting is a DataError that gives the size.
+    """
     if value is None:
         raise ShapeError(f"{name}: expected a real array, got None")
     if type(value) is np.ndarray and value.dtype == np.float64:
-        arr = value.copy() if copy else value  # the common case, without the type checks
+        arr = _copy(value, name) if copy else value  # the common case, without the type checks
     elif isinstance(value, float | int) and not isinstance(value, bool):
-        arr = np.array(value, dtype=np.float64)
+        arr = np.array(_to_float(value, name, ()), dtype=np.float64)
     else:
-        try:
-            arr = np.asarray(value)
-        except Exception as exc:  # ragged lists and the like
-            raise ShapeError(f"{name}: expected a real array, got {describe(value)} "
-                             f"({exc})") from None
-        if arr.dtype.kind == "c":
-            raise ShapeError(f"{name}: expected real values, got complex {arr.dtype}")
-        if arr.dtype.kind not in "biuf":
-            raise ShapeError(f"{name}: expected a real array, got {describe(value)}")
-        arr = np.array(arr, dtype=np.float64, copy=copy or None)
+        arr = _converted(value, name, allow_nan if mask_missing is None else mask_missing, copy)
     if allow_nan and allow_inf:
         return arr
     if all_finite(arr):
@@ -68,6 +85,117 @@ def as_real_array(
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise DataError(f"{name}: expected finite values, got {arr[where]} at index {where}")
     return arr
+
+
+def _converted(value: Any, name: str, missing: bool, copy: bool) -> np.ndarray:
+    """Anything array-like as a new (or, with ``copy=False``, possibly shared) float64 array."""
+    mask = None
+    if isinstance(value, np.ma.MaskedArray):
+        mask = np.ma.getmaskarray(value)
+        if not mask.any():
+            mask = None
+        elif not missing:
+            where = tuple(int(i) for i in np.argwhere(mask)[0])
+            raise DataError(f"{name}: masked (missing) entry at index {where}; {name} cannot "
+                            "have missing values")
+        value = np.ma.getdata(value)
+    try:
+        arr = np.asarray(value)
+    except MemoryError:
+        raise DataError(f"{name}: not enough memory to convert {describe(value)} to an "
+                        "array") from None
+    except Exception as exc:  # ragged lists, a failing __array__ and the like
+        raise ShapeError(f"{name}: expected a real array, got {describe(value)} "
+                         f"({_REPR.repr(str(exc))[1:-1]})") from None
+    if arr.dtype.kind == "O":
+        out = _from_objects(arr, name, missing)
+    elif arr.dtype.kind == "c":
+        raise ShapeError(f"{name}: expected real values, got complex {arr.dtype}")
+    elif arr.dtype.kind not in "biuf":
+        raise ShapeError(f"{name}: expected a real array, got {describe(value)}")
+    else:
+        try:
+            with np.errstate(over="ignore"):  # a long double beyond float64: checked below
+                out = np.array(arr, dtype=np.float64, copy=copy or mask is not None or None)
+        except MemoryError:
+            raise DataError(f"{name}: not enough memory for a float64 array of shape "
+                            f"{arr.shape} ({_bytes(arr.size * 8)})") from None
+        if arr.dtype.kind == "f" and arr.dtype.itemsize > 8 and not all_finite(out):
+            beyond = np.isinf(out) & ~np.isinf(arr)
+            if beyond.any():
+                where = tuple(int(i) for i in np.argwhere(beyond)[0])
+                raise DataError(f"{name}: expected finite values, got {arr[where]!s} at "
+                                f"index {where}, beyond the float64 range")
+    if mask is not None:
+        out[mask] = np.nan
+    return out
+
+
+def _copy(arr: np.ndarray, name: str) -> np.ndarray:
+    try:
+        return arr.copy()
+    except MemoryError:
+        raise DataError(f"{name}: not enough memory to copy an array of shape {arr.shape} "
+                        f"({_bytes(arr.size * 8)})") from None
+
+
+def _bytes(count: int) -> str:
+    for unit in ("bytes", "kB", "MB", "GB", "TB"):
+        if count < 1000 or unit == "TB":
+            return f"{count:.4g} {unit}"
+        count /= 1000
+    return ""  # pragma: no cover
+
+
+def _from_objects(arr: np.ndarray, name: str, missing: bool) -> np.ndarray:
+    """An object array (Python ints, Decimals, None, ...) as float64, entry by entry."""
+    try:
+        out = np.empty(arr.shape)
+    except MemoryError:
+        raise DataError(f"{name}: not enough memory for a float64 array of shape {arr.shape} "
+                        f"({_bytes(arr.size * 8)})") from None
+    for where, item in np.ndenumerate(arr):
+        if item is None or _is_pandas_na(item):
+            if not missing:
+                raise DataError(f"{name}: missing value ({describe(item)}) at index {where}; "
+                                f"{name} cannot have missing values")
+            out[where] = np.nan
+        elif isinstance(item, bool | np.bool_):
+            out[where] = float(item)
+        elif isinstance(item, numbers.Real | Decimal):
+            out[where] = _to_float(item, name, where)
+        else:
+            raise ShapeError(f"{name}: expected real numbers, got {describe(item)} at index "
+                             f"{where}")
+    return out
+
+
+def _is_pandas_na(item: Any) -> bool:
+    # pandas' NA marks a missing value; recognized by type so that pandas stays optional
+    kind = type(item)
+    return kind.__name__ in ("NAType", "NaTType") and kind.__module__.startswith("pandas")
+
+
+def _to_float(item: Any, name: str, where: tuple[int, ...]) -> float:
+    """A real number as a float; one beyond the float64 range is an error, not infinity."""
+    at = f" at index {where}" if where else ""
+    try:
+        with np.errstate(over="ignore"):
+            value = float(item)
+    except OverflowError:
+        value = math.inf
+    except (TypeError, ValueError):  # a signalling Decimal NaN, a broken __float__
+        raise ShapeError(f"{name}: expected real numbers, got {describe(item)}{at}") from None
+    if math.isinf(value) and not _is_infinite(item):
+        raise DataError(f"{name}: expected finite values, got {describe(item)}{at}, beyond the "
+                        f"float64 range (largest {np.finfo(np.float64).max:.4g})")
+    return value
+
+
+def _is_infinite(item: Any) -> bool:
+    if isinstance(item, float | np.floating):
+        return bool(np.isinf(item))
+    return isinstance(item, Decimal) and item.is_infinite()
 
 
 def as_matrix(
@@ -153,7 +281,36 @@ def as_state(value: Any, name: str, n: int) -> np.ndarray:
     if arr.shape != (n,):
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) but found "
                          f"{arr.shape}")
+    refuse_huge(arr, name)
     return arr
+
+
+def squares_fit(arr: np.ndarray) -> bool:
+    """Whether the sum of squares is finite, in one pass: then there is no NaN, no infinity and
+    no entry above ``LARGEST`` (otherwise the caller looks closer)."""
+    flat = arr.reshape(-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = float(np.dot(flat, flat))
+    return math.isfinite(total)
+
+
+def refuse_huge(arr: np.ndarray, name: str, where: str = "index") -> None:
+    """Refuse a data value whose square overflows float64 (NaN and infinity pass here).
+
+    ``where="sample"`` reports the position as sample and component of an (..., N, k) record.
+    """
+    if squares_fit(arr):
+        return
+    with np.errstate(invalid="ignore"):
+        huge = np.abs(arr) > LARGEST
+    if not huge.any():
+        return
+    idx = tuple(int(i) for i in np.argwhere(huge)[0])
+    at = (f"sample {idx[-2]} (component {idx[-1]})" if where == "sample" and len(idx) >= 2
+          else f"index {idx}")
+    raise DataError(f"{name}: value {arr[idx]:.4g} at {at} is too large: its square overflows "
+                    f"float64, and the estimators weigh squared residuals (magnitudes up to "
+                    f"{LARGEST:.3g} are usable; rescale the units)")
 
 
 def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
@@ -171,10 +328,12 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
         )
     if arr.shape[-2] == 0:
         raise ShapeError(f"{name}: expected at least one sample, got {arr.shape}")
-    if not all_finite(arr) and np.isinf(arr).any():
-        idx = np.argwhere(np.isinf(arr))[0]
-        raise DataError(f"{name}: infinite value at sample {int(idx[-2])} (component "
-                        f"{int(idx[-1])}); use NaN for a missing measurement")
+    if not squares_fit(arr):  # NaN (missing), infinity, or a value too large
+        if np.isinf(arr).any():
+            idx = np.argwhere(np.isinf(arr))[0]
+            raise DataError(f"{name}: infinite value at sample {int(idx[-2])} (component "
+                            f"{int(idx[-1])}); use NaN for a missing measurement")
+        refuse_huge(arr, name, "sample")
     return arr
 
 
@@ -185,24 +344,32 @@ def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.
             raise ShapeError(f"{name}: expected inputs of shape ({N}, {m}) since the model's B "
                              "or D is nonzero, got None")
         return np.zeros((N, m))
-    arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False)
+    arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False, mask_missing=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({N}, {m}) but found "
                          f"{arr.shape}")
-    if not all_finite(arr):
-        idx = np.argwhere(~np.isfinite(arr))[0]
-        raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample {int(idx[-2])} "
-                        f"(component {int(idx[-1])}); inputs cannot be missing")
+    if not squares_fit(arr):
+        if not all_finite(arr):
+            idx = np.argwhere(~np.isfinite(arr))[0]
+            raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample "
+                            f"{int(idx[-2])} (component {int(idx[-1])}); inputs cannot be "
+                            "missing")
+        refuse_huge(arr, name, "sample")
     return arr
 
 
 def as_probability(level: Any, name: str = "level") -> float:
-    """A probability strictly between 0 and 1."""
+    """A probability strictly between 0 and 1: a real number (a 0-d real array will do), not a
+    string, a bool or a complex number."""
+    if isinstance(level, np.ndarray) and level.ndim == 0 and level.dtype.kind in "iuf":
+        level = level[()]
+    if isinstance(level, bool | np.bool_) or not isinstance(level, numbers.Real | Decimal):
+        raise ShapeError(f"{name}: expected a number in (0, 1), got {describe(level)}")
     try:
         value = float(level)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ShapeError(f"{name}: expected a number in (0, 1), got {describe(level)}") from None
     if not 0.0 < value < 1.0:
         raise ShapeError(f"{name}: expected a number in (0, 1), got {value}")
@@ -211,7 +378,7 @@ def as_probability(level: Any, name: str = "level") -> float:
 
 def as_choice(value: Any, name: str, choices: Sequence[str]) -> str:
     """One of a fixed set of strings."""
-    if value not in choices:
+    if not isinstance(value, str) or value not in choices:
         raise ShapeError(f"{name}: expected one of {', '.join(map(repr, choices))}, got "
                          f"{value!r}")
     return str(value)
@@ -261,10 +428,12 @@ def as_batch_record(
     """``as_batch`` for given sizes: ``y`` (S, N, p), ``u`` (1 or S, N, m), batch shape."""
     y = as_outputs(y, p)
     batch, N = y.shape[:-2], y.shape[-2]
+    if 0 in batch:
+        raise ShapeError(f"y: expected at least one series, got an empty batch: shape {y.shape}")
     u = as_inputs(u, m, N, required=required)
     if u.ndim > 2 and u.shape[:-2] != batch:
-        raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) or "
-                         f"{(*batch, N, m)} to match y, but found {u.shape}")
+        raise ShapeError(f"Incompatible dimensions of u: expected "
+                         f"{_one_of((N, m), (*batch, N, m))} to match y, but found {u.shape}")
     y3 = np.ascontiguousarray(y.reshape(-1, N, p))
     u3 = np.ascontiguousarray(u.reshape(int(np.prod(u.shape[:-2], dtype=int)), N, m))
     return y3, u3, batch
@@ -276,9 +445,15 @@ def as_batch_state(value: Any, name: str, n: int, batch: tuple[int, ...]) -> np.
     if arr.ndim <= 1 or (arr.ndim == 2 and not batch and 1 in arr.shape):
         return as_state(arr, name, n).reshape(1, n)
     if arr.shape != (*batch, n):
-        raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) or "
-                         f"{(*batch, n)} but found {arr.shape}")
+        raise ShapeError(f"Incompatible dimensions of {name}: expected "
+                         f"{_one_of((n,), (*batch, n))} but found {arr.shape}")
+    refuse_huge(arr, name)
     return np.ascontiguousarray(arr.reshape(-1, n))
+
+
+def _one_of(*shapes: tuple[int, ...]) -> str:
+    """The distinct shapes, in order, as "(2,)" or "(2,) or (3, 2)"."""
+    return " or ".join(dict.fromkeys(str(tuple(s)) for s in shapes))
 
 
 def check_model(model: Any) -> None:

@@ -45,7 +45,8 @@ class ConsistencyTest:
     """A consistency statistic with its acceptance bounds.
 
     Array fields have the shape of the statistic; a scalar statistic has float (or int) fields.
-    Entries with no data behind them are NaN and take no part in the decision.
+    Entries with no data behind them are NaN and take no part in the decision; a statistic with
+    data behind it that is not a number counts as outside and fails the test.
 
     Attributes
     ----------
@@ -70,7 +71,8 @@ class ConsistencyTest:
         The most statistics that may fall outside while the whole set stays consistent: the
         ``confidence`` quantile of Binomial(number tested, 1 - confidence). Zero for a scalar.
     passed : bool
-        ``outside <= allowed``. For a scalar statistic, simply whether it is inside its bounds.
+        ``outside <= allowed``, and no tested statistic is NaN. For a scalar statistic, simply
+        whether it is inside its bounds.
         The count is binomial when the statistics are independent (lags of a white sequence,
         independent components); per-time statistics from the same runs are correlated in time,
         which makes the decision somewhat stricter than ``confidence`` says.
@@ -271,6 +273,10 @@ def whiteness(
     e = e.reshape(-1, N, p)
     observed = ~np.isnan(e)
     e0 = np.where(observed, e, 0.0)
+    # rho is scale-free: dividing each component by its largest magnitude keeps every product
+    # below 1, so innovations of any finite size give the same rho without overflow
+    top = np.max(np.abs(e0), axis=(0, 1))
+    e0 = e0 / np.where(top > 0, top, 1.0)
     n0 = observed.sum(axis=(0, 1))
     den = np.sum(e0 * e0, axis=(0, 1))
     num = np.empty((lags, p))
@@ -286,7 +292,8 @@ def whiteness(
     if not ok.any():
         raise DataError("innovations: no component has observed, nonzero values to correlate")
     z = float(norm.isf(0.5 * (1.0 - confidence)))
-    return _result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs, confidence)
+    return _result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs, confidence,
+                   ok)
 
 
 def coverage(
@@ -422,13 +429,18 @@ def _whiten(values: Any, covariances: Any, vname: str, cname: str) -> tuple[np.n
             sub = flat_S[r][:, k][:, :, k]
             sub_L = np.linalg.cholesky(sub)  # a principal sub-matrix of a definite matrix
             z[np.ix_(r, k)] = np.linalg.solve(sub_L, flat_v[np.ix_(r, k)][..., None])[..., 0]
+    if np.isinf(z).any():
+        where = tuple(int(i) for i in np.argwhere(np.isinf(z.reshape(v.shape)))[0])
+        raise DataError(f"{vname}: the whitened value L^-1 e overflows float64 at index {where} "
+                        f"(L L' = {cname}); the values are far outside their covariances")
     return z.reshape(v.shape), n
 
 
 def _cholesky(S: np.ndarray, name: str) -> np.ndarray:
     """Cholesky factors of a stack of symmetric matrices, naming the first bad one."""
     scale = np.max(np.abs(S), axis=(-2, -1))
-    asym = np.max(np.abs(S - np.swapaxes(S, -1, -2)), axis=(-2, -1))
+    with np.errstate(over="ignore"):  # an infinite asymmetry is reported as such
+        asym = np.max(np.abs(S - np.swapaxes(S, -1, -2)), axis=(-2, -1))
     bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -474,7 +486,12 @@ def _quadratic_test(name: str, z: np.ndarray, vname: str, axis: Any, method: str
     confidence = as_probability(confidence, "confidence")
     method = as_choice(method, "method", _METHODS)
     observed = ~np.isnan(z)
-    values = np.sum(np.where(observed, z * z, 0.0), axis=-1)
+    with np.errstate(over="ignore"):
+        values = np.sum(np.where(observed, z * z, 0.0), axis=-1)
+    if np.isinf(values).any():
+        where = tuple(int(i) for i in np.argwhere(np.isinf(values))[0])
+        raise DataError(f"{vname}: the normalized square e' inv(P) e overflows float64 at "
+                        f"sample {where}; the values are far outside their covariances")
     dof = observed.sum(axis=-1).astype(np.float64)
     counts = (dof > 0).astype(np.float64)
     axes = _axes(axis, values.ndim, vname)
@@ -506,7 +523,11 @@ def _pooled(
     ``counts`` 1 when used. ``exact(count, mean, a)`` gives the bounds for independent samples.
     """
     a = 1.0 - confidence
-    total = np.asarray(np.sum(values, axis=axes))
+    with np.errstate(over="ignore"):
+        total = np.asarray(np.sum(values, axis=axes))
+    if np.isinf(total).any():
+        raise DataError(f"{vname}: the sum of the {name} values overflows float64; the values "
+                        "are far outside their covariances")
     mean = np.asarray(np.sum(means, axis=axes))
     count = np.asarray(np.sum(counts, axis=axes))
     ok = count > 0
@@ -527,10 +548,15 @@ def _pooled(
             raise ShapeError(f"method: 'replicates' needs at least 2 runs with data along axis "
                              f"0 of {vname}, got shape {values.shape}")
         n_runs = np.maximum(runs, 2)
-        centre = np.sum(np.where(used, dev, 0.0), axis=0) / np.maximum(runs, 1)
-        spread = np.sum(np.where(used, (dev - centre) ** 2, 0.0), axis=0) / (n_runs - 1)
-        half = student_t.isf(a / 2, n_runs - 1) * np.sqrt(n_runs * spread)
-        lo, hi = (mean - half) / safe, (mean + half) / safe
+        # the spread in units of the largest deviation, so that its squares cannot overflow
+        dev = np.where(used, dev, 0.0)
+        top = np.max(np.abs(dev), axis=0)
+        top = np.where(top > 0, top, 1.0)
+        d = dev / top
+        centre = np.sum(d, axis=0) / np.maximum(runs, 1)
+        spread = np.sum(np.where(used, (d - centre) ** 2, 0.0), axis=0) / (n_runs - 1)
+        half = student_t.isf(a / 2, n_runs - 1) * np.sqrt(n_runs * spread) * (top / safe)
+        lo, hi = mean / safe - half, mean / safe + half
         ok = ok & (runs >= 2)
     lo = np.where(ok, np.clip(lo, *clip), np.nan)
     hi = np.where(ok, np.clip(hi, *clip), np.nan)
@@ -538,14 +564,19 @@ def _pooled(
     if not ok.any():
         raise DataError(f"{vname}: no observed samples to test")
     dof = np.rint(count if trials_as_dof else mean * ok).astype(np.int64)
-    return _result(name, statistic, lo, hi, expected, dof, confidence)
+    return _result(name, statistic, lo, hi, expected, dof, confidence, ok)
 
 
 def _result(name: str, statistic: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-            expected: np.ndarray, dof: np.ndarray, confidence: float) -> ConsistencyTest:
-    tested = ~(np.isnan(statistic) | np.isnan(lower) | np.isnan(upper))
-    outside = int(np.sum(tested & ((statistic < lower) | (statistic > upper))))
+            expected: np.ndarray, dof: np.ndarray, confidence: float,
+            tested: np.ndarray) -> ConsistencyTest:
+    """The decision over the ``tested`` entries (those with data behind them): a NaN among them,
+    in the statistic or its bounds, counts as outside and fails the test."""
+    tested = np.asarray(tested, dtype=bool)
+    inside = (statistic >= lower) & (statistic <= upper)  # False where anything is NaN
+    outside = int(np.sum(tested & ~inside))
     allowed = _allowed(int(tested.sum()), confidence)
+    undecided = bool(np.any(tested & (np.isnan(statistic) | np.isnan(lower) | np.isnan(upper))))
 
     def out(arr: np.ndarray, kind: type) -> Any:
         arr = np.asarray(arr)
@@ -565,7 +596,7 @@ def _result(name: str, statistic: np.ndarray, lower: np.ndarray, upper: np.ndarr
         confidence=confidence,
         outside=outside,
         allowed=allowed,
-        passed=outside <= allowed,
+        passed=outside <= allowed and not undecided,
     )
 
 

@@ -186,6 +186,8 @@ def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
     if A.shape != (n, n):
         raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
                          f"{A.shape}")
+    if n == 0:
+        raise ShapeError(f"A: expected at least one state, got shape {A.shape}")
     B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
     return A, B
 

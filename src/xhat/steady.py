@@ -15,9 +15,11 @@ from ._validate import (
     as_batch_record,
     as_batch_state,
     as_choice,
+    as_matrix,
+    as_positive_int,
     check_model,
 )
-from .exceptions import DataError, NotDetectableError
+from .exceptions import DataError, NotDetectableError, ShapeError
 from .kalman import KalmanResult, _assemble, _Covariances, _means
 from .model import LinearModel
 from .riccati import UNIT_CIRCLE_TOL, check_detectable, solve_filter_riccati
@@ -106,6 +108,9 @@ class Estimator:
     ``form="delayed"`` the state and the state output are ``x(k|k-1)``; for ``"current"`` the
     outputs are ``y(k|k)`` and ``x(k|k)``.
 
+    :func:`kalman` builds one; one built directly is validated like a model (shapes consistent
+    with ``n_inputs``, finite entries, ``form`` one of the two) and keeps read-only copies.
+
     Attributes
     ----------
     A, B, C, D : arrays
@@ -132,6 +137,36 @@ class Estimator:
     form: str
     n_inputs: int
     inputs_required: bool
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.A, "A", (None, None))
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
+                             f"{A.shape}")
+        if n == 0:
+            raise ShapeError(f"A: expected at least one state, got shape {A.shape}")
+        m = as_positive_int(self.n_inputs, "n_inputs", minimum=0)
+        B = as_matrix(self.B, "B", (n, None))
+        p = B.shape[1] - m
+        if p < 1:
+            raise ShapeError(f"n_inputs: expected fewer than the {B.shape[1]} columns of B (the "
+                             f"input [u; y] holds m inputs and at least one output), got {m}")
+        arrays = dict(A=A, B=B, C=as_matrix(self.C, "C", (p + n, n)),
+                      D=as_matrix(self.D, "D", (p + n, m + p)),
+                      L=as_matrix(self.L, "L", (n, p)), P=as_matrix(self.P, "P", (n, n)),
+                      M=as_matrix(self.M, "M", (n, p)), Z=as_matrix(self.Z, "Z", (n, n)))
+        form = as_choice(self.form, "form", ("delayed", "current"))
+        if not isinstance(self.inputs_required, bool | np.bool_):
+            raise ShapeError(f"inputs_required: expected a bool, got "
+                             f"{type(self.inputs_required).__name__}")
+        for key, value in arrays.items():
+            value = np.ascontiguousarray(value)
+            value.setflags(write=False)
+            object.__setattr__(self, key, value)
+        object.__setattr__(self, "form", form)
+        object.__setattr__(self, "n_inputs", m)
+        object.__setattr__(self, "inputs_required", bool(self.inputs_required))
 
     def simulate(self, u: Any, y: Any, x0: Any) -> np.ndarray:
         """Run the estimator on a record, like MATLAB's ``lsim(KEST, [u y], x1)``.
