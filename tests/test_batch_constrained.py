@@ -203,6 +203,20 @@ def test_clipping_where_it_is_provably_optimal():
     assert np.all(b.means == 0.0) and b.status == "solved"
 
 
+def test_pinned_states_and_rows_on_pinned_states():
+    # x_min == x_max pins every state: the answer is the pin, bitwise; the rows on w then
+    # involve no free state at all, and decide only whether the pin is feasible
+    model = xhat.tank()
+    y, u = np.full(20, 1.5), np.ones(20)
+    w = 1.0 - model.A[0, 0] - model.B[0, 0]     # the process noise of the pinned trajectory
+    c = xhat.Constraints(x_min=1.0, x_max=1.0, w_min=w - 0.1, w_max=w + 0.1)
+    b = xhat.batch_estimate(model, y, u, x0=10.0, P0=0.2, constraints=c)
+    assert np.all(b.means == 1.0) and b.status == "solved"
+    with pytest.raises(xhat.InfeasibleError, match="constraints"):
+        xhat.batch_estimate(model, y, u, x0=10.0, P0=0.2,
+                            constraints=xhat.Constraints(x_min=1.0, x_max=1.0, w_max=w - 0.1))
+
+
 def test_unstable_model_with_a_far_bound_always_solves():
     # used to fail on about a quarter of these records (Clarabel: DualInfeasible)
     model = xhat.LinearModel([[2.0]], None, [[1.0]], Q=1.0, R=1.0)

@@ -20,8 +20,9 @@ The steps, cheapest first, each one only when the one before did not give a veri
    its largest violation, its active set polished by the same iteration;
 6. OSQP (ADMM with its own polish) likewise.
 
-A problem that has no feasible point raises :class:`InfeasibleError` (with a certificate checked
-or two solvers agreeing); :class:`SolverError` only when every route broke down.
+A problem that has no feasible point raises :class:`InfeasibleError` (a contradiction found in
+presolve, Clarabel's certificate of infeasibility checked here, or OSQP's verdict when Clarabel
+gave none); :class:`SolverError` only when every route broke down.
 """
 
 from __future__ import annotations
@@ -74,11 +75,13 @@ class _Scaled:
 @dataclass(frozen=True, eq=False)
 class _Point:
     """A candidate: scaled states, bound multipliers ``nu`` and row multipliers ``mu`` with
-    ``H Xs - rhs + A' mu + nu = 0`` (``nu`` zero on free variables)."""
+    ``H Xs - rhs + A' mu + nu = 0`` (``nu`` zero on free variables); ``held`` marks the rows
+    held at a side in the KKT system."""
 
     x: np.ndarray
     nu: np.ndarray
     mu: np.ndarray
+    held: np.ndarray
 
 
 def _pow2(v: np.ndarray) -> np.ndarray:
@@ -208,7 +211,9 @@ def _kkt(P: _Scaled, fix_lo: np.ndarray, fix_hi: np.ndarray, act_lo: np.ndarray,
     x = np.zeros(P.H.shape[0])
     x[fix_lo] = P.xlo[fix_lo]
     x[fix_hi] = P.xhi[fix_hi]
-    act = act_lo | act_hi
+    # a row whose variables are all fixed has no say in the KKT system (and would make it
+    # singular): it is left out, and checked like an inactive row
+    act = (act_lo | act_hi) & (abs(P.A) @ free.astype(float) > 0)
     rows = np.flatnonzero(act)
     if not rows.size:
         got = _bounded_minimizer(P, x, free)
@@ -216,7 +221,7 @@ def _kkt(P: _Scaled, fix_lo: np.ndarray, fix_hi: np.ndarray, act_lo: np.ndarray,
             return None
         nu = P.rhs - P.H @ got
         nu[free] = 0.0
-        return _Point(got, nu, np.zeros(P.A.shape[0]))
+        return _Point(got, nu, np.zeros(P.A.shape[0]), act)
     Hf = P.H[:, free]
     b1 = P.rhs[free] - (P.H[:, fixed] @ x[fixed])[free] if fixed.any() else P.rhs[free]
     H_FF = sp.csc_matrix(Hf[free])
@@ -233,7 +238,7 @@ def _kkt(P: _Scaled, fix_lo: np.ndarray, fix_hi: np.ndarray, act_lo: np.ndarray,
     mu[rows] = z[nf:]
     nu = P.rhs - P.H @ x - P.A.T @ mu
     nu[free] = 0.0
-    return _Point(x, nu, mu)
+    return _Point(x, nu, mu, act)
 
 
 def _tolerances(P: _Scaled, x: np.ndarray, scale: float) -> tuple[float, float]:
@@ -271,7 +276,7 @@ def _active_set(P: _Scaled, fix_lo: np.ndarray, fix_hi: np.ndarray, act_lo: np.n
         v_lo, v_hi, r_lo, r_hi, r = _violations(P, pt.x, tol_p)
         v_lo &= free
         v_hi &= free
-        act = act_lo | act_hi
+        act = pt.held
         held = np.where(act_lo, P.lo, P.hi)
         if np.any(act & (np.abs(r - held) > tol_p + _TOL * np.abs(held))):
             return None  # the active rows contradict each other or the fixed bounds
@@ -372,6 +377,7 @@ def _osqp(P: _Scaled, xu: np.ndarray):
     y = np.asarray(res.y)
     x = np.asarray(res.x)
     r = rows @ x
+    # the largest violation is the unit of the shifted problem, so 1 is its own scale
     scale = max(1.0, float(np.max(np.abs(x), initial=0.0)))
     near_lo = np.abs(r - lo) <= 1e-6 * scale
     near_hi = np.abs(r - hi) <= 1e-6 * scale
@@ -381,11 +387,41 @@ def _osqp(P: _Scaled, xu: np.ndarray):
 def solve(H: sp.spmatrix, rhs: np.ndarray, A: sp.spmatrix, lower: np.ndarray,
           upper: np.ndarray, where: Callable[[int], str] = lambda j: f"variable {j}"
           ) -> tuple[np.ndarray, str]:
-    """``min X'HX - 2 rhs'X`` s.t. ``lower <= A X <= upper``; returns ``(X, status)``.
+    """``min X'HX - 2 rhs'X`` s.t. ``lower <= A X <= upper``, exactly.
 
-    ``status`` is "solved" for a point whose KKT conditions were verified (the exact
-    minimizer), else the status of the solver whose approximate answer is returned.
-    ``where(j)`` names variable j in error messages.
+    Parameters
+    ----------
+    H : (K, K) sparse matrix
+        Symmetric positive definite and banded (block tridiagonal in full information).
+    rhs : (K,) array
+    A : (r, K) sparse matrix
+    lower, upper : (r,) arrays
+        ``-inf``/``inf`` where a side is open.
+    where : callable, optional
+        ``where(j)`` names variable j in error messages.
+
+    Returns
+    -------
+    X : (K,) array
+    status : str
+        "solved" for a point whose KKT conditions were verified (the exact minimizer), else
+        "<solver>: <its status>" for the approximate answer of the solver that found one.
+
+    Raises
+    ------
+    InfeasibleError
+        No X satisfies the constraints.
+    SolverError
+        Every route broke down on a feasible problem.
+
+    Examples
+    --------
+    >>> import numpy as np, scipy.sparse as sp
+    >>> H = sp.csc_matrix([[2.0, -1.0], [-1.0, 2.0]])
+    >>> x, status = solve(H, np.array([1.0, 1.0]), sp.csr_matrix([[1.0, 0.0]]),
+    ...                   np.array([-np.inf]), np.array([0.5]))
+    >>> x.tolist(), status      # x0 = 0.5 exactly; x1 = (1 + 0.5) / 2
+    ([0.5, 0.75], 'solved')
     """
     P = _presolve(H, np.asarray(rhs, dtype=float).ravel(), A, lower, upper, where)
     xu = _bounded_minimizer(P, np.zeros(len(P.xlo)), np.ones(len(P.xlo), dtype=bool))
