@@ -15,12 +15,9 @@ settings.register_profile("ci", derandomize=True)
 if os.environ.get("CI"):
     settings.load_profile("ci")
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference"
+DATA = Path(__file__).resolve().parent / "data"  # copied from shared/reference (data/README.md)
 
 
 @pytest.fixture(scope="session")
 def lab_reference() -> dict:
-    path = SHARED / "lab_tank.json"
-    if not path.is_file():
-        pytest.skip(f"reference file {path} not present")
-    return json.loads(path.read_text())
+    return json.loads((DATA / "lab_tank.json").read_text())

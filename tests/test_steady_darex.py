@@ -25,8 +25,7 @@ import pytest
 
 import xhat
 
-REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
-REFERENCE_FILE = REFERENCE_DIR / "darex_cases.json"
+REFERENCE_FILE = Path(__file__).resolve().parent / "data" / "darex_cases.json"
 
 EPS = float(np.finfo(float).eps)
 # Relative eigenvalue tolerance for deciding "indefinite Q" / "singular R" from the stored data;
@@ -54,20 +53,9 @@ EXTRA_RESIDUAL_RTOL = 1e-13
 FILTER_NAME = {"A": "A", "B": "C", "Q": "Q", "R": "R", "S": "S"}
 
 
-def _load() -> dict[str, Any] | None:
-    if not REFERENCE_FILE.is_file():
-        return None
-    return json.loads(REFERENCE_FILE.read_text())
-
-
-DATA = _load()
-MISSING_REASON = f"DAREX reference data not found at {REFERENCE_FILE}"
-if DATA is None:
-    CASES: list[Any] = [pytest.param(None, id="darex-missing",
-                                     marks=pytest.mark.skip(reason=MISSING_REASON))]
-else:
-    CASES = [pytest.param(case, id=case["id"])
-             for case in DATA["cases"] + DATA["extra_cases_not_in_scipy"]]
+DATA = json.loads(REFERENCE_FILE.read_text())
+CASES = [pytest.param(case, id=case["id"])
+         for case in DATA["cases"] + DATA["extra_cases_not_in_scipy"]]
 
 
 def _array(value: Any) -> np.ndarray | None:
@@ -145,8 +133,6 @@ def _mentions(message: str, name: str) -> bool:
 
 
 def test_reference_file_covers_the_collection():
-    if DATA is None:
-        pytest.skip(MISSING_REASON)
     cases = DATA["cases"] + DATA["extra_cases_not_in_scipy"]
     ids = [c["id"] for c in cases]
     assert len(ids) == len(set(ids))
@@ -256,8 +242,6 @@ def _check_solved(case: dict[str, Any]) -> None:
 
 
 def _case(case_id: str) -> dict[str, Any]:
-    if DATA is None:
-        pytest.skip(MISSING_REASON)
     for case in DATA["cases"] + DATA["extra_cases_not_in_scipy"]:
         if case["id"] == case_id:
             return case

@@ -405,14 +405,15 @@ def _lower_factor(M):
 
 @_jit
 def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
-                     xp, Pp, xf, Pf, gains, innov, innov_cov):
+                     xp, Pp, xf, Pf, gains, innov, innov_cov, factor_out):
     """The Kalman filter propagating Cholesky-like factors of the covariances (array form).
 
     ``F`` (p+n, p+n) satisfies ``F F' = [[R, S'], [S, Q]]``. Per step the pre-array
     ``[[C_o P^1/2, F_v,o], [A P^1/2, F_w]]`` is triangularized by QR into
     ``[[Re^1/2, 0], [Kbar, P+^1/2]]``: the covariance is never formed by subtraction, so it stays
     positive semi-definite whatever the conditioning. Same outputs and return convention as
-    ``kalman_step_loop``.
+    ``kalman_step_loop``; ``factor_out`` (n, n) receives the last factor ``P[N]^1/2``, so that a
+    long record can be run in pieces without ever forming P.
     """
     N, p = y.shape
     n = A.shape[0]
@@ -524,4 +525,5 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
         xp[N, i] = x[i]
         for j in range(n):
             Pp[N, i, j] = 0.5 * (P[i, j] + P[j, i])
+            factor_out[i, j] = Ps[i, j]
     return loglik, -1

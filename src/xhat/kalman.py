@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels
+from . import _filter_kernels, _kernels, _memory
 from ._validate import (
     all_finite,
     as_batch,
@@ -175,21 +175,72 @@ def kalman_filter(
     store = as_choice(store, "store", ("all", "means"))
     nser, N, p = y3.shape
     missing = not all_finite(y3)  # infinities were refused: NaN marks a gap
+    _require_memory(n, p, nser, N, store, shared=not missing or nser == 1)
     if method == "standard" and not (missing and nser > 1):
         observed = ~np.isnan(y3[0]) if missing else np.ones((0, p), dtype=bool)
-        cov = covariance_sequence(model, P0, observed, N)
-        return _assemble(_means(model, cov, y3, u3, x03, store), cov, batch, N, store)
+        return _standard_run(model, P0, observed, y3, u3, x03, store, batch)
     # Series with different gaps have different covariances: one run each.
     runs = []
     for i in range(nser):
         yi, ui, xi = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3, x03[min(i, len(x03) - 1)]
         if method == "standard":
-            cov = covariance_sequence(model, P0, ~np.isnan(yi[0]), N)
-            runs.append(_assemble(_means(model, cov, yi, ui, xi[None], store), cov, (), N,
-                                  store))
+            runs.append(_standard_run(model, P0, ~np.isnan(yi[0]), yi, ui, xi[None], store, ()))
         else:
-            runs.append(_square_root_run(model, yi[0], ui[0], xi, P0))
+            runs.append(_square_root_run(model, yi[0], ui[0], xi, P0, store))
     return _stack(runs, batch)
+
+
+# Covariance buffers of a record whose covariance does not converge are filled this many bytes at
+# a time when only the means are kept, so that memory stays bounded by the outputs.
+PIECE_BYTES = 1 << 26
+
+
+def _piece(n: int, p: int) -> int:
+    return max(64, PIECE_BYTES // (8 * (2 * n * n + 2 * n * p + 2 * p * p + 2 * n + p + 1)))
+
+
+def _require_memory(n: int, p: int, nser: int, N: int, store: str, *, shared: bool) -> None:
+    """Refuse up front a run whose outputs (and, with store='all', covariances) cannot fit."""
+    means = 8.0 * nser * (2 * N + 1) * n
+    if store == "means":
+        _memory.require(means, "y", f"the estimates of {nser} series x {N} samples",
+                        "split the record or the batch")
+        return
+    per_step = 8.0 * (2 * n * n + n * p + p * p) * (1 if shared else nser)
+    _memory.require(means + 8.0 * nser * N * p + per_step * (N + 1), "store",
+                    f"keeping every covariance of {nser} series x {N} samples (store='all')",
+                    "use store='means' for long records")
+
+
+def _standard_run(model: LinearModel, P0: np.ndarray, observed: np.ndarray, y3: np.ndarray,
+                  u3: np.ndarray, x03: np.ndarray, store: str, batch: tuple[int, ...]
+                  ) -> KalmanResult:
+    """Series sharing one observation pattern: one covariance recursion, one means pass (or,
+    when only the means are kept and the covariance does not converge early, both in pieces)."""
+    N = y3.shape[1]
+    piece = _piece(model.n, model.p)
+    if store == "all" or N <= piece:
+        cov = covariance_sequence(model, P0, observed, N)
+        return _assemble(_means(model, cov, y3, u3, x03, store), cov, batch, N, store)
+    nser, n = y3.shape[0], model.n
+    xp = np.empty((nser, N + 1, n))
+    xf = np.empty((nser, N, n))
+    loglik = np.zeros(nser)
+    P, x, start = P0, x03, 0
+    while start < N:
+        stop = min(N, start + piece)
+        obs = observed[start:stop] if observed.size else observed
+        cov = covariance_sequence(model, P, obs, stop - start)
+        if cov.K < stop - start and not (observed.size and not observed[stop:].all()):
+            stop = N  # converged, and nothing is missing later: the gains hold to the end
+        part = _means(model, cov, np.ascontiguousarray(y3[:, start:stop]),
+                      np.ascontiguousarray(u3[:, start:stop]), x, "means")
+        xp[:, start:stop + 1] = part["xp"]
+        xf[:, start:stop] = part["xf"]
+        loglik += part["loglik"]
+        P, x, start = cov.Pp[-1], np.ascontiguousarray(part["xp"][:, -1]), stop
+    means = dict(xp=xp, xf=xf, innov=np.empty((nser, 0, model.p)), loglik=loglik)
+    return _assemble(means, cov, batch, N, store)
 
 
 @dataclass(frozen=True, eq=False)
@@ -322,27 +373,42 @@ def _assemble(means: dict[str, np.ndarray], cov: _Covariances, batch: tuple[int,
 
 
 def _square_root_run(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
-                     P0: np.ndarray) -> KalmanResult:
+                     P0: np.ndarray, store: str = "all") -> KalmanResult:
+    """One series by the array algorithm; with store='means' in pieces, carrying the factor."""
     n, p = model.n, model.p
     N = y.shape[0]
-    xp = np.empty((N + 1, n))
-    Pp = np.empty((N + 1, n, n))
-    xf = np.empty((N, n))
-    Pf = np.empty((N, n, n))
-    gains = np.empty((N, n, p))
-    innov = np.empty((N, p))
-    innov_cov = np.empty((N, p, p))
     noise = psd_factor(np.block([[model.R, model.S.T], [model.S, model.Q]]))
-    loglik, failed = _kernels.sqrt_kalman_loop(
-        model.A, model.B, model.C, model.D, noise, y, np.ascontiguousarray(u), x0,
-        psd_factor(P0), xp, Pp, xf, Pf, gains, innov, innov_cov,
-    )
-    if failed >= 0:
-        check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
-        raise NumericalError(f"innovation covariance at sample {failed} is numerically "
-                             "singular even in square-root form")
-    check_finite(Pp, "the predicted covariance P", _UNSEEN)
-    check_estimates(xp, np.array([loglik]))
+    keep = store == "all"
+    piece = N if keep else min(N, _piece(n, p))
+    xp = np.empty((N + 1, n))
+    xf = np.empty((N, n))
+    bufs = [np.empty(s) for s in ((piece + 1, n, n), (piece, n, n), (piece, n, p), (piece, p),
+                                  (piece, p, p))]
+    factor, x = psd_factor(P0), x0
+    loglik, start = 0.0, 0
+    while start < N:
+        stop = min(N, start + piece)
+        L = stop - start
+        xpp, xfp = np.empty((L + 1, n)), np.empty((L, n))
+        Pp, Pf, gains, innov, innov_cov = (b[:L + 1] if i == 0 else b[:L]
+                                           for i, b in enumerate(bufs))
+        last_factor = np.empty((n, n))
+        part, failed = _kernels.sqrt_kalman_loop(
+            model.A, model.B, model.C, model.D, noise, y[start:stop],
+            np.ascontiguousarray(u[start:stop]), x, factor, xpp, Pp, xfp, Pf, gains, innov,
+            innov_cov, last_factor)
+        if failed >= 0:
+            check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
+            raise NumericalError(f"innovation covariance at sample {start + failed} is "
+                                 "numerically singular even in square-root form")
+        check_finite(Pp, "the predicted covariance P", _UNSEEN)
+        xp[start:stop + 1], xf[start:stop] = xpp, xfp
+        loglik += part
+        x, factor, start = xpp[-1].copy(), last_factor, stop
+    check_estimates(xp[None], np.array([loglik]))
+    if not keep:
+        return KalmanResult(xp, None, xf, None, None, None, None, float(loglik))
+    Pp, Pf, gains, innov, innov_cov = bufs
     return KalmanResult(xp, Pp, xf, Pf, gains, innov, innov_cov, float(loglik))
 
 
