@@ -432,3 +432,215 @@ def test_write_model_checks_the_prior(tmp_path):
     with pytest.raises(xhat.ShapeError, match="P0"):
         write_model(tmp_path / "m.json", xhat.tank(), P0=-1.0)
     assert not list(tmp_path.iterdir())
+
+
+# --------------------------------------------------- hostile files: devices, FIFOs, links
+root_only = pytest.mark.skipif(os.geteuid() != 0, reason="device nodes need root")
+
+
+def _device(path, minor):
+    """A private copy of /dev/null (1, 3) or /dev/full (1, 7): never the real ones, which the
+    code before this test renamed regular files over."""
+    os.mknod(path, stat.S_IFCHR | 0o666, os.makedev(1, minor))
+    return path
+
+
+def test_atomic_write_through_a_symlink_replaces_the_file_and_keeps_the_link(tmp_path):
+    (tmp_path / "real").mkdir()
+    real = tmp_path / "real" / "out.txt"
+    real.write_text("old")
+    real.chmod(0o640)
+    link = tmp_path / "out.txt"
+    link.symlink_to(os.path.join("real", "out.txt"))  # relative, as ln -s makes them
+    assert atomic_write(link, lambda fh: fh.write("new")) == link
+    assert link.is_symlink() and real.read_text() == "new"
+    assert stat.S_IMODE(real.stat().st_mode) == 0o640
+    dangling = tmp_path / "new.txt"
+    dangling.symlink_to(tmp_path / "real" / "made.txt")
+    atomic_write(dangling, lambda fh: fh.write("made"))
+    assert dangling.is_symlink() and (tmp_path / "real" / "made.txt").read_text() == "made"
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+@root_only
+def test_atomic_write_to_a_character_device_writes_through(tmp_path):
+    null, full = _device(tmp_path / "null", 3), _device(tmp_path / "full", 7)
+    write_estimates(null, np.ones((3, 1)))
+    write_record(null, Record(u=np.ones((2, 1)), y=np.ones((2, 1))))
+    write_model(null, xhat.tank())
+    with pytest.raises(OSError, match="No space left on device"):
+        write_estimates(full, np.ones((3, 1)))
+    assert stat.S_ISCHR(null.stat().st_mode) and stat.S_ISCHR(full.stat().st_mode)
+    assert sorted(os.listdir(tmp_path)) == ["full", "null"]
+
+
+def _through_fifo(fifo, write):
+    """What ``write(fifo)`` sends through a FIFO to a reader that was there first (so that
+    opening it to write does not wait)."""
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        os.set_blocking(reader, True)
+        write(fifo)
+        received = b""
+        while chunk := os.read(reader, 1 << 16):  # EOF once the writer has closed
+            received += chunk
+    finally:
+        os.close(reader)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+    return received
+
+
+def test_atomic_write_to_a_fifo_writes_through_whole_content(tmp_path):
+    rec = Record(u=np.ones((3, 1)), y=np.arange(3.0)[:, None])
+    received = _through_fifo(tmp_path / "pipe.csv", lambda path: write_record(path, rec))
+    assert received.decode().splitlines() == ["u1,y1", "1.0,0.0", "1.0,1.0", "1.0,2.0"]
+    # savemat seeks back over what it wrote: fine, since the content is complete first
+    received = _through_fifo(tmp_path / "pipe.mat", lambda path: write_record(path, rec))
+    (tmp_path / "copy.mat").write_bytes(received)
+    np.testing.assert_array_equal(read_record(tmp_path / "copy.mat").y, rec.y)
+    assert sorted(os.listdir(tmp_path)) == ["copy.mat", "pipe.csv", "pipe.mat"]
+
+
+def test_atomic_write_to_a_fifo_writes_nothing_when_the_writer_fails(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        def fail(fh):
+            fh.write("half")
+            raise RuntimeError("stop")
+
+        with pytest.raises(RuntimeError, match="stop"):
+            atomic_write(fifo, fail)
+        assert os.read(reader, 100) == b""  # nothing sent, no writer left
+    finally:
+        os.close(reader)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+@root_only
+def test_atomic_write_refuses_directories_and_block_devices(tmp_path):
+    with pytest.raises(xhat.DataError, match="is a directory; expected a file name"):
+        atomic_write(tmp_path, lambda fh: fh.write("x"))
+    block = tmp_path / "disk"
+    os.mknod(block, stat.S_IFBLK | 0o600, os.makedev(7, 250))  # never opened
+    with pytest.raises(xhat.DataError, match="disk: is a block device; expected a file name"):
+        atomic_write(block, lambda fh: fh.write("x"))
+    assert stat.S_ISBLK(block.stat().st_mode)
+
+
+@root_only
+def test_readers_refuse_devices_before_reading(tmp_path):
+    # /dev/zero or /dev/urandom would never end; a null device shows the check without risk
+    null = _device(tmp_path / "null.csv", 3)
+    for read, what in ((read_record, "data"), (read_inputs, "input"), (read_model, "model")):
+        with pytest.raises(xhat.DataError, match=rf"null\.csv: is a character device, not an? "
+                                                 rf"{what} file; xhat reads regular files only"):
+            read(null)
+
+
+def test_readers_refuse_files_over_the_size_limit(tmp_path, monkeypatch):
+    import xhat.io as xio
+    import xhat.modelfile as xmf
+
+    text = "u1,y1\n1,2\n1,3\n"
+    path = tmp_path / "d.csv"
+    path.write_text(text)
+    monkeypatch.setattr(xio, "MAX_RECORD_BYTES", len(text))
+    assert read_record(path).y.shape == (2, 1)  # the limit itself is allowed
+    monkeypatch.setattr(xio, "MAX_RECORD_BYTES", len(text) - 1)
+    for read in (read_record, read_inputs):
+        with pytest.raises(xhat.DataError, match=rf"d\.csv: the \w+ file has {len(text)} bytes; "
+                                                 rf"xhat reads at most {len(text) - 1}"):
+            read(path)
+    big = tmp_path / "big.json"
+    with open(big, "wb") as fh:  # sparse: costs no disk, and must cost no reading either
+        fh.truncate(xmf.MAX_MODEL_BYTES + 1)
+    with pytest.raises(xhat.DataError, match=r"big\.json: the model file has \d+ bytes; xhat "
+                                             r"reads at most 67108864 \(64 MiB\)"):
+        read_model(big)
+
+
+# ----------------------------------------------------------- MATLAB: the inflation budget
+def test_unrelated_compressed_variables_are_never_inflated(tmp_path, monkeypatch):
+    import tracemalloc
+
+    import xhat._matfile as xmat
+
+    data = np.hstack([np.ones((5, 1)), np.arange(5.0)[:, None], np.ones((5, 1))])
+    # 30 MB of zeros compress to about 30 kB: a small file that inflated costs 30 MB
+    path = _mat(tmp_path / "bomb.mat", {"junk": np.zeros(3_750_000), "data": data,
+                                        "more": np.zeros((1000, 1000))}, do_compression=True)
+    assert path.stat().st_size < 100_000
+    tracemalloc.start()
+    try:
+        rec = read_record(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    np.testing.assert_array_equal(np.hstack([rec.u, rec.x, rec.y]), data)
+    assert peak < 2_000_000  # the code before inflated (and copied) all 38 MB
+    monkeypatch.setattr(xmat, "MAX_MAT_BYTES", 100_000)  # far below what junk inflates to
+    np.testing.assert_array_equal(read_record(path).y, data[:, 2:])
+    np.testing.assert_array_equal(read_inputs(path), data[:, :1])
+
+
+def test_a_wanted_variable_beyond_the_budget_is_a_data_error(tmp_path, monkeypatch):
+    import xhat._matfile as xmat
+
+    monkeypatch.setattr(xmat, "MAX_MAT_BYTES", 10_000)
+    path = _mat(tmp_path / "big.mat", {"data": np.ones((500, 3))}, do_compression=True)
+    with pytest.raises(xhat.DataError, match=r"big\.mat: variable 'data' inflates to \d+ bytes, "
+                                             r"more than the 10000 bytes xhat inflates"):
+        read_record(path)
+    # the budget is for the whole file: three variables of 4 kB each do not fit in 10 kB
+    path = _mat(tmp_path / "three.mat", {"u": np.ones((500, 1)), "x": np.ones((500, 1)),
+                                         "y": np.ones((500, 1))}, do_compression=True)
+    with pytest.raises(xhat.DataError, match=r"three\.mat: .*more than the 10000 bytes"):
+        read_record(path)
+    monkeypatch.setattr(xmat, "MAX_MAT_BYTES", 13_000)
+    assert read_record(path).y.shape == (500, 1)
+
+
+def test_mat_names_of_unread_variables_still_appear_in_messages(tmp_path):
+    path = _mat(tmp_path / "d.mat", {"volume": np.ones((3, 1)), "note": "text"},
+                do_compression=True)
+    with pytest.raises(xhat.DataError, match="found 'note', 'volume'"):
+        read_record(path)
+    path = _mat(tmp_path / "d4.mat", {"volume": np.ones((3, 1))}, format="4")
+    with pytest.raises(xhat.DataError, match="found 'volume'"):
+        read_record(path)
+
+
+# --------------------------------------------------------------- numbers are ASCII decimal
+@pytest.mark.parametrize("cell", ["١٢", "１２", "1_000", "\u00a012", "1\u20092", "٣.٥"])
+def test_csv_numbers_in_other_notations_are_refused_by_cell(tmp_path, cell):
+    path = tmp_path / "d.csv"
+    path.write_text(f"u1,y1\n1,2\n1,{cell}\n", encoding="utf-8")
+    with pytest.raises(xhat.DataError, match=r"d\.csv: line 3, column 'y1': not a number: .*"
+                                             r"ASCII digits 0-9") as info:
+        read_record(path)
+    assert repr(cell) in str(info.value)
+    path.write_text(f"u1,y1\n{cell},2\n", encoding="utf-8")
+    with pytest.raises(xhat.DataError, match=r"line 2, column 'u1': not a number"):
+        read_inputs(path)
+
+
+def test_csv_ascii_numbers_in_every_form(tmp_path):
+    path = tmp_path / "d.csv"
+    path.write_text("u1,y1\n+1,-.5\n 1. ,1E3\n1,\tNaN \n1e-2,nan\n-0,-2.5e+1\n")
+    rec = read_record(path)
+    np.testing.assert_array_equal(rec.u[:, 0], [1.0, 1.0, 1.0, 0.01, -0.0])
+    np.testing.assert_array_equal(rec.y[:, 0], [-0.5, 1000.0, np.nan, np.nan, -25.0])
+
+
+def test_model_json_numbers_are_ascii_already(tmp_path):
+    # JSON's grammar has ASCII digits only (the json module's C scanner keeps to it), and a
+    # number in a string is a string: a guard that this stays so.
+    path = _model_file(tmp_path, '{"A": 0.9, "C": ١, "Q": 1, "R": 1}')
+    with pytest.raises(xhat.DataError, match=r"line 1, column 17: invalid JSON"):
+        read_model(path)
+    path = _model_file(tmp_path, '{"A": 0.9, "C": "12", "Q": 1, "R": 1}')
+    with pytest.raises(xhat.DataError, match=r"C: expected a number or a matrix .*got a string"):
+        read_model(path)

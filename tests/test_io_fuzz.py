@@ -299,3 +299,41 @@ def test_every_key_alone_is_checked(tmp_path, key):
     path.write_text(json.dumps(VALID_MODEL | {key: {"not": "a matrix"}}))
     with pytest.raises(xhat.DataError, match=rf"m\.json: line \d+: {key}: expected"):
         read_model(path)
+
+
+# ------------------------------------------------------------------- ASCII decimal numbers
+_NUMBERISH = st.text(alphabet=st.sampled_from(list("0123456789+-.eEnaifty_ \t")), max_size=12)
+
+
+@FUZZ
+@given(text=st.one_of(_NUMBERISH, st.text(max_size=8)))
+def test_decimal_is_float_restricted_to_ascii(text):
+    """The one number parser takes exactly what float() takes of ASCII text without '_', and
+    nothing else (float() alone also takes '1_000', '١٢', '１２' and Unicode spaces)."""
+    from xhat.io import _decimal
+
+    core = text.strip(" \t\n\r\x0b\x0c")
+    try:
+        expected = float(core) if core.isascii() and "_" not in core else None
+    except ValueError:
+        expected = None
+    try:
+        value = _decimal(text)
+    except ValueError as exc:
+        assert expected is None
+        assert bool(str(exc)) == (not core.isascii() or "_" in core)  # the hint, when it helps
+        return
+    assert expected is not None
+    assert value == expected or (math.isnan(value) and math.isnan(expected))
+
+
+@FUZZ
+@given(digits=st.text(alphabet=st.characters(categories=["Nd"]), min_size=1, max_size=4))
+def test_csv_cells_of_any_script_digits_are_ascii_or_refused(tmp_path, digits):
+    path = tmp_path / "d.csv"
+    path.write_text(f"u1,y1\n1,{digits}\n", encoding="utf-8")
+    if digits.isascii():
+        assert read_record(path).y[0, 0] == float(digits)
+    else:
+        with pytest.raises(xhat.DataError, match=r"line 2, column 'y1': not a number"):
+            read_record(path)

@@ -10,9 +10,12 @@
 Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
 for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
 line and exit code 2 for a bad command line, and ``xhat: error: internal error: ...`` with exit
-code 3 for anything else, which is a bug. No traceback reaches the user. Inputs are never
-written to; an output is written to a temporary file beside it and renamed, only after the
-computation succeeded, so a failed run leaves no output and no temporary file.
+code 3 for anything else, which is a bug. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143,
+each after one line. No traceback reaches the user. Inputs are never written to and must be
+regular files; an output is written to a temporary file beside it and renamed, only after the
+computation succeeded, so a failed or interrupted run leaves no output and no temporary file. An
+output that is a character device or a FIFO (``--out /dev/stdout``) is written through instead,
+and the summary line then goes to stderr. Numbers in options are ASCII decimal.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from __future__ import annotations
 import argparse
 import os
 import secrets
+import signal
+import stat
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -30,12 +35,15 @@ from typing import Any
 import numpy as np
 
 from .exceptions import DataError, NumericalError, ShapeError, XhatError
+from .io import _decimal, _hint
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
 EXIT_INTERNAL = 3
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 METHODS = ("kalman", "steady", "smoother", "batch", "mhe")
 ARRIVALS = ("kalman", "steady", "fixed")
@@ -58,29 +66,40 @@ def _option(convert: Callable[[str], Any], accept: Callable[[Any], bool],
             expected: str) -> Callable[[str], Any]:
     """An argparse type: ``convert`` the text and check it, or say what was expected."""
     def parse(text: str) -> Any:
+        hint = ""
         try:
             value = convert(text)
-        except ValueError:
-            value = None
+        except ValueError as exc:
+            value, hint = None, _hint(exc)
         if value is None or not accept(value):
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}{hint}")
         return value
 
     return parse
 
 
-_probability = _option(float, lambda v: 0.0 < v < 1.0, "a number in (0, 1)")
-_positive_int = _option(int, lambda v: v >= 1, "a positive integer")
-_nonnegative_int = _option(int, lambda v: v >= 0, "an integer >= 0")
+def _integer(text: str) -> int:
+    return int(_decimal(text, integer=True))
+
+
+def _is_level(value: float) -> bool:
+    # The bounds use the normal quantile of (1 + level) / 2, infinite once that rounds to 1.
+    return 0.0 < value < 1.0 and 0.5 + 0.5 * value < 1.0
+
+
+_probability = _option(_decimal, _is_level, "a number in (0, 1), not 1 to within round-off")
+_any_int = _option(_integer, lambda v: True, "an integer")  # its range is the command's to check
+_positive_int = _option(_integer, lambda v: v >= 1, "a positive integer")
+_nonnegative_int = _option(_integer, lambda v: v >= 0, "an integer >= 0")
 
 
 def _numbers(text: str) -> np.ndarray:
     """One finite number, or several separated by commas (one per component)."""
     try:
-        values = np.array([float(part) for part in text.split(",")])
-    except ValueError:
+        values = np.array([_decimal(part) for part in text.split(",")])
+    except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected a number or comma-separated numbers, got "
-                                         f"{text!r}") from None
+                                         f"{text!r}{_hint(exc)}") from None
     if not np.isfinite(values).all():
         raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
     return values
@@ -119,8 +138,8 @@ def _parser() -> _Parser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     lab = sub.add_parser("lab", help="run the whole optimal-estimation lab on the tank")
     lab.add_argument("--out", default="xhat-lab", help="output folder (default xhat-lab)")
-    lab.add_argument("--seed", type=_nonnegative_int, default=5, help="seed of the data")
-    lab.add_argument("--samples", type=_positive_int, default=100, help="number of samples N")
+    lab.add_argument("--seed", type=_any_int, default=5, help="seed of the data")
+    lab.add_argument("--samples", type=_any_int, default=100, help="number of samples N")
     lab.add_argument("--level", type=_probability, default=0.95, help="confidence level")
     lab.add_argument("--no-plots", action="store_true", help="do not draw the pictures")
 
@@ -178,15 +197,33 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def _output(out: str, inputs: dict[str, str | None]) -> Path:
-    """The output path, refused when it is a folder or one of the inputs."""
+    """The output path, refused when it is one of the inputs, a folder or another file that is
+    neither a regular file, a character device nor a FIFO."""
+    from .io import _output_target
+
     target = Path(out)
     for option, value in inputs.items():
         if value is not None and _same_file(target, Path(value)):
             raise XhatError(f"--out {out}: the same file as {option} {value}; xhat never "
                             "overwrites an input")
-    if target.is_dir():
-        raise XhatError(f"--out {out}: is a directory; expected a file name")
+    try:
+        _output_target(target)
+    except DataError as exc:
+        raise DataError(f"--out {exc}") from None
     return target
+
+
+def _is_stdout(path: Path) -> bool:
+    """Whether ``path`` is the standard output (``/dev/stdout``, or what it is redirected to)."""
+    try:
+        return os.path.samestat(os.fstat(sys.stdout.fileno()), os.stat(path))
+    except (OSError, ValueError, AttributeError):  # no real stdout (captured), no such file
+        return False
+
+
+def _report(line: str, out: Path) -> None:
+    """The summary line, on stderr when the output itself went to stdout."""
+    print(line, file=sys.stderr if _is_stdout(out) else sys.stdout)
 
 
 def _write(target: Path, write: Callable[[Path], object]) -> None:
@@ -225,9 +262,25 @@ def _vector(values: np.ndarray, option: str, n: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ commands
-def _lab(args: argparse.Namespace) -> None:
-    from .lab import format_report, run_lab, write_lab
+_LAB_OPTIONS = {"seed": "--seed", "samples": "--samples", "level": "--level"}
 
+
+def _lab(args: argparse.Namespace) -> None:
+    from .io import _kind
+    from .lab import _check_arguments, format_report, run_lab, write_lab
+
+    try:
+        _check_arguments(args.seed, args.samples, args.level)
+    except XhatError as exc:  # "samples: expected ...": the option, not the library, is wrong
+        name, _, rest = str(exc).partition(": ")
+        raise _UsageError(f"xhat lab: argument {_LAB_OPTIONS.get(name, name)}: {rest}") from None
+    try:
+        mode = os.stat(args.out).st_mode
+    except (OSError, ValueError):
+        mode = None  # a new folder, or one write_lab will fail to make and say why
+    if mode is not None and not stat.S_ISDIR(mode):
+        raise DataError(f"--out {args.out}: is {_kind(mode)}; expected a folder for the lab's "
+                        "files")
     report = run_lab(seed=args.seed, samples=args.samples, level=args.level)
     print(format_report(report))
     written = write_lab(report, args.out, plots=not args.no_plots)
@@ -279,8 +332,8 @@ def _simulate(args: argparse.Namespace) -> None:
         raise NumericalError(f"{args.model}: the simulation overflows (the model is unstable "
                              f"over {len(u)} samples); use fewer samples")
     _write(out, lambda t: write_record(t, Record(u=traj.u, y=traj.y, x=traj.x[:-1])))
-    print(f"xhat: simulated {len(u)} samples of {args.model} (n={n}, m={m}, p={model.p}, "
-          f"seed {seed}); wrote {out}")
+    _report(f"xhat: simulated {len(u)} samples of {args.model} (n={n}, m={m}, p={model.p}, "
+            f"seed {seed}); wrote {out}", out)
 
 
 @dataclass(frozen=True)
@@ -419,7 +472,7 @@ def _estimate(args: argparse.Namespace) -> None:
     if record.x is not None:
         rmse = float(np.sqrt(np.mean((result.means[:-1] - record.x) ** 2)))
         summary.append(f"rmse {rmse:.6g} against {_span('x', model.n)}")
-    print("; ".join(summary) + f"; wrote {out}")
+    _report("; ".join(summary) + f"; wrote {out}", out)
 
 
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
@@ -433,6 +486,15 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C: every temporary file
+    is removed on the way out (``atomic_write`` cleans up on any exception)."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``xhat`` command; returns the exit code.
 
@@ -444,8 +506,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        0 on success, 1 for bad input, 2 for a bad command line, 3 for an internal error.
+        0 on success, 1 for bad input, 2 for a bad command line, 3 for an internal error,
+        130 when interrupted (SIGINT, Ctrl-C), 143 when terminated (SIGTERM).
+
+    Examples
+    --------
+    >>> from xhat.cli import main
+    >>> main(["lab", "--samples", "1"])
+    2
     """
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread: signals cannot be handled here
+        return _main(argv)
+    try:
+        return _main(argv)
+    finally:  # None: a handler not set from Python, which cannot be put back but as the default
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     try:
         with warnings.catch_warnings():
             # Floating-point trouble is an error, not a second line on stderr; other warnings
@@ -465,13 +545,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"xhat: error: {where}{_one_line(exc.strerror or str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
+    except MemoryError:
+        print("xhat: error: not enough memory; use fewer samples or a smaller model",
+              file=sys.stderr)
+        return EXIT_FAILURE
     except RuntimeWarning as exc:
         print(f"xhat: error: numerical failure ({_one_line(str(exc))}); rescale the model or "
               "the data", file=sys.stderr)
         return EXIT_FAILURE
+    except _Terminated:
+        print("xhat: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         print("xhat: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except SystemExit as exc:  # --help, --version
         return exc.code if isinstance(exc.code, int) else 0
     except Exception as exc:

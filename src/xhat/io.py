@@ -1,10 +1,18 @@
 """Files: records (CSV with a header, MATLAB ``.mat``) and estimates (CSV).
 
 Outputs are written whole or not at all: to a temporary file beside the target, flushed, then
-renamed over it (:func:`atomic_write`, which the model files and pictures use too). The record
-readers never raise anything but a :class:`~xhat.DataError` for a bad file, whatever its bytes.
-Every message names the file and, where there is one, the line and the column (in a MATLAB
-file, the variable, row and column).
+renamed over it (:func:`atomic_write`, which the model files and pictures use too). A symbolic
+link is followed (the file it points to is replaced, not the link); a character device or a FIFO
+(``/dev/null``, ``/dev/stdout``, a named pipe) is written through, once the content is complete;
+anything else that is not a regular file is refused.
+
+The readers read only regular files, of at most :data:`MAX_RECORD_BYTES` (a record) and
+:data:`xhat.modelfile.MAX_MODEL_BYTES` (a model): a device (``/dev/zero``), a FIFO or a larger
+file is refused before it is read. Numbers are ASCII decimal (``12``, ``-1.5e3``, ``nan``):
+``float()`` alone would also take ``1_000``, ``١٢`` or ``１２``. The record readers never raise
+anything but a :class:`~xhat.DataError` for a bad file, whatever its bytes. Every message names
+the file and, where there is one, the line and the column (in a MATLAB file, the variable, row
+and column).
 
 MATLAB files are parsed by the private module ``xhat._matfile`` (not by ``scipy.io.loadmat``,
 which can crash the interpreter on a corrupt file); this module makes records of their
@@ -20,9 +28,11 @@ import json
 import math
 import os
 import re
+import shutil
 import stat
+import string
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +51,9 @@ __all__ = [
     "write_json",
     "write_record",
 ]
+
+MAX_RECORD_BYTES = 2 << 30  # largest record (CSV or MATLAB) or input file read (2 GiB)
+_SPOOL_BYTES = 1 << 24  # output for a device or FIFO is held in memory up to this, then on disk
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,14 +95,76 @@ def _new_file_mode(target: Path) -> int:
         return 0o666 & ~umask
 
 
+_KINDS = ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"))
+
+
+def _kind(mode: int) -> str:
+    """What kind of file ``mode`` (``st_mode``) is, for a message."""
+    return next((name for test, name in _KINDS if test(mode)), "an unknown kind of file")
+
+
+def _is_stream(mode: int) -> bool:
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
+
+
+def _output_target(path: str | os.PathLike[str]) -> tuple[Path, bool]:
+    """Where an output named ``path`` goes, and whether it is a stream (a character device or
+    a FIFO, written through) rather than a file (replaced by a rename).
+
+    A symbolic link resolves to the file it points to, which is what gets replaced; a missing
+    file is a new regular file. Anything else (a directory, a block device, a socket) is a
+    :class:`~xhat.DataError`. Other failures of ``stat`` (a loop of links, no permission) are
+    the ``OSError`` itself.
+    """
+    target = Path(path)
+    try:
+        mode = os.stat(target).st_mode
+    except FileNotFoundError:
+        return Path(os.path.realpath(target)), False
+    except ValueError as exc:  # a NUL byte in the name
+        raise DataError(f"{target!r}: not a usable file name ({exc})") from None
+    if stat.S_ISREG(mode):
+        return Path(os.path.realpath(target)), False
+    if _is_stream(mode):
+        return target, True
+    raise DataError(f"{target}: is {_kind(mode)}; expected a file name")
+
+
+def _write_through(target: Path, write: Callable[[Any], None], binary: bool) -> None:
+    """Complete the content first (so that a failing ``write`` sends nothing, and writers that
+    seek, such as ``scipy.io.savemat``, work), then copy it to the device or FIFO. Opening a
+    FIFO waits for a reader, as a shell redirection does."""
+    with tempfile.SpooledTemporaryFile(max_size=_SPOOL_BYTES) as spool:
+        if binary:
+            write(spool)
+        else:
+            text = _io.TextIOWrapper(spool, encoding="utf-8", newline="")
+            try:
+                write(text)
+            finally:
+                text.detach()  # flushes; the spool stays open
+        spool.seek(0)
+        fd = os.open(target, os.O_WRONLY | os.O_NOCTTY | os.O_CLOEXEC)
+        with open(fd, "wb") as out:
+            mode = os.fstat(fd).st_mode
+            if not _is_stream(mode):  # replaced since it was looked at
+                raise DataError(f"{target}: is now {_kind(mode)}; not written")
+            shutil.copyfileobj(spool, out, 1 << 20)
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
                  binary: bool = False) -> Path:
     """Write a file through ``write(handle)`` so that it appears whole or not at all.
 
     The content goes to a temporary file beside the target, is flushed to disk and renamed over
-    the target. If ``write`` raises, the temporary file is removed, the target is left as it
-    was, and the exception propagates. A replaced file keeps its permissions; a new one gets
-    those the umask allows.
+    the target. If ``write`` raises (or the process is interrupted), the temporary file is
+    removed, the target is left as it was, and the exception propagates. A replaced file keeps
+    its permissions; a new one gets those the umask allows. A symbolic link is followed: the
+    file it points to is replaced, the link stays. A character device or a FIFO (``/dev/null``,
+    ``/dev/stdout``, a named pipe) is written through, with no rename, once ``write`` has
+    finished; a write error there (``/dev/full``) is an ``OSError``.
 
     Parameters
     ----------
@@ -103,7 +178,14 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
     Returns
     -------
     pathlib.Path
-        The target.
+        ``path``.
+
+    Raises
+    ------
+    DataError
+        When ``path`` is a directory, a block device or a socket.
+    OSError
+        When the file cannot be written.
 
     Examples
     --------
@@ -112,11 +194,16 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
     >>> xio.atomic_write(target, lambda fh: fh.write("whole")).read_text()
     'whole'
     """
-    target = Path(path)
+    target, stream = _output_target(path)
+    if stream:
+        _write_through(target, write, binary)
+        return Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     mode = _new_file_mode(target)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.", suffix=".tmp", dir=target.parent)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.", suffix=".tmp",
+                                   dir=target.parent)
         options: dict[str, Any] = {} if binary else {"newline": "", "encoding": "utf-8"}
         with os.fdopen(fd, "wb" if binary else "w", **options) as fh:
             write(fh)
@@ -125,9 +212,10 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None], *,
         os.chmod(tmp, mode)
         os.replace(tmp, target)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
-    return target
+    return Path(path)
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
@@ -267,17 +355,72 @@ def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
 
 
 # ------------------------------------------------------------------------- reading: common
-def _read_bytes(src: Path, what: str) -> bytes:
+def _size(count: int) -> str:
+    return f"{count / 2**30:g} GiB" if count >= 2**30 else f"{count / 2**20:g} MiB"
+
+
+def _check_input(src: Path, what: str, info: os.stat_result, limit: int) -> None:
+    a = "an" if what[0] in "aeiou" else "a"
+    if stat.S_ISDIR(info.st_mode):
+        raise DataError(f"{src}: is a directory, not {a} {what} file")
+    if not stat.S_ISREG(info.st_mode):
+        raise DataError(f"{src}: is {_kind(info.st_mode)}, not {a} {what} file; xhat reads "
+                        "regular files only (save it to a file first)")
+    if info.st_size > limit:
+        raise DataError(f"{src}: the {what} file has {info.st_size} bytes; xhat reads at most "
+                        f"{limit} ({_size(limit)})")
+
+
+def _read_at_most(fh: Any, size: int, limit: int) -> bytes:
+    """At most ``limit + 1`` bytes: the ``size`` the file has at once, then, should it grow
+    meanwhile, in pieces."""
+    chunks, total, ask = [], 0, min(size, limit) + 1
+    while total <= limit:
+        ask = min(ask, limit + 1 - total)
+        chunk = fh.read(ask)
+        chunks.append(chunk)
+        total += len(chunk)
+        if len(chunk) < ask:  # the end of the file
+            break
+        ask = 1 << 24
+    return b"".join(chunks)
+
+
+def _unreadable(src: Path, what: str, exc: OSError) -> DataError:
+    if isinstance(exc, FileNotFoundError):
+        return DataError(f"{src}: no such {what} file")
+    return DataError(f"{src}: cannot read the {what} file ({exc.strerror or exc})")
+
+
+def _read_bytes(src: Path, what: str, limit: int) -> bytes:
+    """The content of a regular file of at most ``limit`` bytes, else a DataError naming it.
+
+    A device or a FIFO is refused before it is opened (``/dev/zero`` never ends; a FIFO without
+    a writer would block), and it is opened without blocking and checked again, in case it was
+    replaced in between; no more than ``limit + 1`` bytes are read, even from a growing file.
+    """
     try:
-        return src.read_bytes()
-    except FileNotFoundError:
-        raise DataError(f"{src}: no such {what} file") from None
-    except IsADirectoryError:
-        raise DataError(f"{src}: is a directory, not a {what} file") from None
+        info = os.stat(src)
     except OSError as exc:
-        raise DataError(f"{src}: cannot read the {what} file ({exc.strerror or exc})") from None
+        raise _unreadable(src, what, exc) from None
     except ValueError as exc:  # a NUL byte in the name
         raise DataError(f"{src!r}: not a usable file name ({exc})") from None
+    _check_input(src, what, info, limit)
+    try:
+        fh = open(os.open(src, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC), "rb")
+    except OSError as exc:
+        raise _unreadable(src, what, exc) from None
+    with fh:
+        info = os.fstat(fh.fileno())
+        _check_input(src, what, info, limit)
+        try:
+            raw = _read_at_most(fh, info.st_size, limit)
+        except OSError as exc:
+            raise _unreadable(src, what, exc) from None
+    if len(raw) > limit:
+        raise DataError(f"{src}: the {what} file has more than {limit} bytes; xhat reads at "
+                        f"most {limit} ({_size(limit)})")
+    return raw
 
 
 def _decode(src: Path, raw: bytes) -> str:
@@ -294,6 +437,32 @@ def _decode(src: Path, raw: bytes) -> str:
         line = raw.count(b"\n", 0, exc.start) + 1
         raise DataError(f"{src}: line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x}); "
                         "save the file as UTF-8") from None
+
+
+# --------------------------------------------------------------------------------- numbers
+# ASCII decimal numbers, as the CSV readers and the command line's options take them. float() and
+# int() alone also take "1_000", other scripts' digits ("١٢", "１２") and Unicode spaces: a
+# number written so is a mistake (or a different number) to refuse, not to guess.
+_SPACES = string.whitespace
+_DECIMAL = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:e[+-]?[0-9]+)?|nan|inf(?:inity)?)",
+                      re.ASCII | re.IGNORECASE)
+_INTEGER = re.compile(r"[+-]?[0-9]{1,4000}", re.ASCII)
+_DIGITS_HINT = "numbers are written with the ASCII digits 0-9, without '_' separators"
+
+
+def _decimal(text: str, *, integer: bool = False) -> float | int:
+    """The ASCII decimal number ``text`` (blanks around it allowed) as a float, or with
+    ``integer`` as an int; else ``ValueError``, whose message is a hint for the user when the
+    text looks like a number in another notation (and empty otherwise)."""
+    core = text.strip(_SPACES)
+    if (_INTEGER if integer else _DECIMAL).fullmatch(core):
+        return int(core) if integer else float(core)
+    foreign = not core.isascii() or "_" in core
+    raise ValueError(_DIGITS_HINT if foreign else "")
+
+
+def _hint(exc: ValueError) -> str:
+    return f" ({exc})" if str(exc) else ""
 
 
 # ----------------------------------------------------------------------------- reading: CSV
@@ -370,15 +539,16 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
             raise DataError(f"{src}: line {line}: expected {ncol} values ({','.join(names)}), "
                             f"found {len(row)}{hint}")
         for j, cell in enumerate(row):
-            text = cell.strip()
+            text = cell.strip(_SPACES)
             where = f"{src}: line {line}, column {names[j]!r}"
             if not text:
                 value = math.nan
             else:
                 try:
-                    value = float(text)
-                except ValueError:
-                    raise DataError(f"{where}: not a number: {_quote(text)}") from None
+                    value = _decimal(text)
+                except ValueError as exc:
+                    raise DataError(f"{where}: not a number: {_quote(text)}"
+                                    f"{_hint(exc)}") from None
             if kinds[j] == "y":
                 if math.isinf(value):
                     raise DataError(f"{where}: infinite value {_quote(text)}; leave the cell "
@@ -409,9 +579,18 @@ def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str]) -> None
                             f"{col[i]}{hint}")
 
 
+# The variables a record, or an input sequence, is read from (the only ones decoded).
+def _record_variables(names: Collection[str]) -> tuple[str, ...]:
+    return ("y", "u", "x") if "y" in names else ("data",)
+
+
+def _input_variables(names: Collection[str]) -> tuple[str, ...]:
+    return ("u",) if "u" in names else ("data",)
+
+
 def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
               p: int | None) -> Record:
-    variables = _mat_variables(src, raw)
+    variables = _mat_variables(src, raw, _record_variables)
     if "y" in variables:
         y = _mat_matrix(src, variables, "y", p)
         N = y.shape[0]
@@ -464,7 +643,11 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
 
     MATLAB (v4, v6, v7; not v7.3): either variables ``u``, ``y`` (and ``x``), one row per sample
     (a row vector is read as a series), or the lab's single matrix ``data = [u x y]`` (or
-    ``[u y]``), split by the sizes ``n``, ``m``, ``p`` (default 1 each).
+    ``[u y]``), split by the sizes ``n``, ``m``, ``p`` (default 1 each). Other variables are
+    not decoded, and no more than ``xhat._matfile.MAX_MAT_BYTES`` are inflated in all.
+
+    The file must be a regular file (not a device or a FIFO) of at most
+    :data:`MAX_RECORD_BYTES`; CSV numbers are ASCII decimal.
 
     Parameters
     ----------
@@ -495,7 +678,7 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     ((2, 1), [1.5, nan], 'line 3')
     """
     src = Path(path)
-    raw = _read_bytes(src, "data")
+    raw = _read_bytes(src, "data", MAX_RECORD_BYTES)
     if src.suffix.lower() == ".mat":
         return _read_mat(src, raw, n=n, m=m, p=p)
     table = _csv_table(src, raw, need="y")
@@ -536,9 +719,9 @@ def read_inputs(path: str | os.PathLike[str], *, m: int | None = None) -> np.nda
     [[1.0, 0.0], [1.0, 0.5]]
     """
     src = Path(path)
-    raw = _read_bytes(src, "input")
+    raw = _read_bytes(src, "input", MAX_RECORD_BYTES)
     if src.suffix.lower() == ".mat":
-        variables = _mat_variables(src, raw)
+        variables = _mat_variables(src, raw, _input_variables)
         if "u" in variables:
             u = _mat_matrix(src, variables, "u", m)
             name, labels = "u", _columns("u", u)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import diagnostics
+from ._validate import as_positive_int, as_probability
 from .batch import batch_estimate
 from .constraints import Constraints
 from .diagnostics import ConsistencyTest
@@ -234,6 +235,15 @@ def _timed(fn: Callable[[], tuple], repeats: int = 5) -> tuple[tuple, float]:
     return out, float(np.median(times))
 
 
+def _check_arguments(seed: object, samples: object, level: object) -> tuple[int, int, float]:
+    """The arguments of :func:`run_lab`, checked before anything runs, each error naming its
+    argument: a seed >= 0, at least two samples (the whiteness test of the innovations needs
+    one lag) and a level in (0, 1)."""
+    return (as_positive_int(seed, "seed", minimum=0),
+            as_positive_int(samples, "samples", minimum=2),
+            as_probability(level, "level"))
+
+
 def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabReport:
     """Run every estimator of the lab on simulated tank data.
 
@@ -242,9 +252,14 @@ def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabRep
     seed : int
         Seed of the data.
     samples : int
-        N, number of samples.
+        N, number of samples, at least 2.
     level : float
         Confidence level of the bounds.
+
+    Raises
+    ------
+    ShapeError
+        For a bad argument, naming it (``"samples: expected an integer >= 2, got 1"``).
 
     Examples
     --------
@@ -253,6 +268,7 @@ def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabRep
     >>> [m.name for m in report.methods][:3]
     ['kalman', 'steady', 'estimator']
     """
+    seed, samples, level = _check_arguments(seed, samples, level)
     model = tank()
     data = simulate(model, np.ones(samples), X1, seed=seed)
     filt = kalman_filter(model, data.y, data.u, x0=X1, P0=P1)

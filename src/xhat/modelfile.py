@@ -29,6 +29,9 @@ from .model import LinearModel
 __all__ = ["read_model", "write_model"]
 
 MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0")
+# Largest model file read (64 MiB): room for the dense matrices of about a thousand states
+# written with all their digits, far less than a record may need.
+MAX_MODEL_BYTES = 1 << 26
 _REQUIRED = ("A", "C", "Q", "R")
 
 
@@ -119,7 +122,8 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     and ``B`` are continuous-time and are discretized exactly, by
     :meth:`LinearModel.from_continuous`); ``x0``, ``P0`` (optional prior mean and covariance of
     ``x[0]``). A matrix is a list of rows, a vector a list of numbers, a scalar system may use
-    plain numbers. Any other key is an error.
+    plain numbers (JSON numbers: ASCII digits only). Any other key is an error. The file must be
+    a regular file of at most :data:`MAX_MODEL_BYTES`.
 
     Parameters
     ----------
@@ -152,7 +156,7 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     (0.904837, ['P0', 'x0'])
     """
     src = Path(path)
-    text = _decode(src, _read_bytes(src, "model"))
+    text = _decode(src, _read_bytes(src, "model", MAX_MODEL_BYTES))
     if not text.strip():
         raise DataError(f"{src}: the model file is empty; expected a JSON object with keys "
                         "A, C, Q, R (and B, D, S, T, x0, P0)")
