@@ -485,6 +485,26 @@ def _cases():
         (lambda: coverage(x, lo, hi, axis=1), "axis"),
         (lambda: coverage(x[None], lo[None], hi[None], method="replicates"), "method"),
         (lambda: coverage(np.full(10, np.nan), lo, hi), "truth"),
+        # values that overflow, and values that are not numbers
+        (lambda: nees(e + 1e200, P), "errors"),
+        (lambda: nees(e + 1.0, np.array(P) * 1e-310), "errors"),
+        (lambda: nis(e + 1e160, P, axis=None), "innovations"),
+        (lambda: nees(np.full((3, 5, 2), 1e200), P, axis=(0, 1), method="replicates"),
+         "errors"),
+        (lambda: nees(np.full((300, 2), 1e153), np.eye(2), axis=None), "errors"),
+        (lambda: nees([[10**400, 0.0]], np.eye(2)), "errors"),
+        (lambda: nis(e, np.full((5, 2, 2), 10**400)), "innovation_covariances"),
+        (lambda: nees(e, np.ma.masked_array(P, mask=np.eye(2, dtype=bool) * np.ones((5, 1, 1),
+                                                                                bool))),
+         "covariances"),
+        (lambda: nees(e, [[1e308, -1e308], [1e308, 1e308]]), "covariances"),
+        (lambda: whiteness([[1.0], ["x"], [2.0]], lags=1), "innovations"),
+        (lambda: nees(e, P, confidence="0.95"), "confidence"),
+        (lambda: nis(e, P, confidence=True), "confidence"),
+        (lambda: whiteness(np.ones((10, 1)), confidence=np.complex128(0.5)), "confidence"),
+        (lambda: coverage(x, lo, hi, level="0.9"), "level"),
+        (lambda: coverage(x, lo, hi, level=np.array([0.9])), "level"),
+        (lambda: coverage(x, lo, hi, method=["exact"]), "method"),
     ]
 
 
@@ -503,3 +523,76 @@ def test_bad_arguments_are_value_errors():
         coverage(np.zeros(3), -np.ones(3), np.ones(3), level=1.5)
     with pytest.raises(ValueError, match="positive definite"):
         nees(np.zeros((2, 1)), [[[1.0]], [[0.0]]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Overflow and NaN: never a pass
+
+
+def _ar1(rng, N, phi=0.6):
+    e = np.empty(N)
+    e[0] = rng.standard_normal()
+    for k in range(1, N):
+        e[k] = phi * e[k - 1] + rng.standard_normal()
+    return e
+
+
+@pytest.mark.parametrize("scale", [1e-200, 1e160, 1e300])
+def test_whiteness_is_the_same_at_any_scale(scale):
+    rng = np.random.default_rng(8)
+    e = np.column_stack([_ar1(rng, 400), rng.standard_normal(400)])
+    reference = whiteness(e, lags=5)
+    t = whiteness(e * scale, lags=5)
+    np.testing.assert_allclose(t.statistic, reference.statistic, rtol=1e-12)
+    assert not np.isnan(t.statistic).any()
+    assert not t.passed and t.outside == reference.outside >= 3  # component 0 is correlated
+
+
+def test_a_single_huge_innovation_is_not_an_overflow():
+    e = np.random.default_rng(2).standard_normal((300, 1))
+    e[7] = 1e300
+    t = whiteness(e, lags=4)
+    assert np.isfinite(t.statistic).all()
+    np.testing.assert_allclose(t.statistic, 0.0, atol=1e-12)  # one sample dominates every sum
+
+
+def test_replicates_bounds_of_huge_deviations_are_finite():
+    # per-run deviations of about 1e200: their squares overflow, the bounds do not
+    e = np.zeros((3, 2))
+    e[0, 0] = 1e100
+    t = nees(e, 1.0, axis=(0, 1), method="replicates")
+    half = student_t.isf(0.025, 2) * 1e200 / 6  # spread 1/3 in units of 1e200, 3 runs, 6 samples
+    assert t.statistic == pytest.approx(1e200 / 6, rel=1e-12)
+    assert t.upper == pytest.approx(1.0 + half, rel=1e-12) and np.isfinite(t.upper)
+    assert t.lower == 0.0
+
+
+def test_a_nan_statistic_with_data_behind_it_fails():
+    # the decision itself: whatever produced it, a NaN that is not "no data" cannot pass
+    from xhat.diagnostics import _result
+
+    stat, lo, hi = np.array([0.1, np.nan, 0.0]), np.full(3, -1.0), np.full(3, 1.0)
+    dof = np.ones(3, dtype=np.int64)
+    t = _result("whiteness", stat, lo, hi, np.zeros(3), dof, 0.5, np.ones(3, bool))
+    assert not t.passed and t.outside == 1
+    t = _result("whiteness", stat, lo, hi, np.zeros(3), dof, 0.5, np.array([True, False, True]))
+    assert t.passed and t.outside == 0  # a NaN without data takes no part
+    t = _result("NEES", np.array(1.0), np.array(np.nan), np.array(2.0), np.array(1.0),
+                np.array(1), 0.95, np.array(True))
+    assert not t.passed
+
+
+def test_masked_entries_are_missing_values():
+    rng = np.random.default_rng(3)
+    e = rng.standard_normal((50, 2))
+    mask = rng.random(e.shape) < 0.2
+    masked = np.ma.masked_array(np.where(mask, 1e6, e), mask=mask)
+    with_nan = np.where(mask, np.nan, e)
+    P = np.eye(2) * 1.3
+    for f in (lambda v: nis(v, P, axis=None), lambda v: nees(v, P), lambda v: whiteness(v, lags=3)):
+        a, b = f(masked), f(with_nan)
+        np.testing.assert_array_equal(a.statistic, b.statistic)
+        np.testing.assert_array_equal(a.dof, b.dof)
+    t = coverage(np.ma.masked_array(np.zeros(4), mask=[0, 0, 0, 1]), -np.ones(4), np.ones(4),
+                 axis=None)
+    assert t.dof == 3

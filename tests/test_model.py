@@ -86,3 +86,22 @@ def test_round_off_asymmetry_is_symmetrized():
 def test_from_continuous_rejects_bad_sample_time():
     with pytest.raises(xhat.XhatError, match="T"):
         xhat.LinearModel.from_continuous(-1.0, 1.0, 1.0, T=0.0, Q=1.0, R=1.0)
+
+
+def test_a_model_without_states_is_refused_naming_A():
+    A = np.zeros((0, 0))
+    with pytest.raises(xhat.ShapeError, match=r"A: expected at least one state"):
+        xhat.LinearModel(A, None, np.zeros((1, 0)), Q=np.zeros((0, 0)), R=1.0)
+    with pytest.raises(xhat.ShapeError, match=r"A: expected at least one state"):
+        xhat.LinearModel.from_continuous(A, None, np.zeros((1, 0)), T=1.0, Q=np.zeros((0, 0)),
+                                         R=1.0)
+
+
+def test_model_entries_beyond_float64_are_refused_naming_the_matrix():
+    with pytest.raises(xhat.DataError, match=r"A: expected finite values, got int of about "
+                                             r"10\*\*400 at index \(0, 0\)"):
+        xhat.LinearModel([[10**400]], None, 1.0, Q=1.0, R=1.0)
+    with pytest.raises(xhat.DataError, match=r"kb: expected finite values"):
+        xhat.tank(kb=10**400)
+    with pytest.raises(xhat.DataError, match=r"T: expected finite values"):
+        xhat.LinearModel.from_continuous(-1.0, 1.0, 1.0, T=10**400, Q=1.0, R=1.0)
