@@ -241,6 +241,19 @@ def _check_solved(case: dict[str, Any]) -> None:
         )
 
 
+@pytest.mark.parametrize("case", [c for c in CASES if not _why_invalid(c.values[0])])
+def test_darex_solution_to_1e_10(case):
+    """Every solvable case to 1e-10 relative (max norm) against its tightest reference, whatever
+    its conditioning (scipy alone misses this on scipy_dare_17 by 2e-8 and on the badly scaled
+    cases by 1e-13..1e-12): the solve is balanced and Newton-polished."""
+    mats = _matrices(case)
+    model = xhat.LinearModel(mats["A"].T, None, mats["B"].T, Q=mats["Q"], R=mats["R"],
+                             S=mats["S"])
+    X = xhat.steady_state(model).P
+    _, X_ref, slack = _reference_solutions(case)[0]
+    assert float(np.abs(X - X_ref).max() / np.abs(X_ref).max()) <= 1e-10 + slack
+
+
 def _case(case_id: str) -> dict[str, Any]:
     for case in DATA["cases"] + DATA["extra_cases_not_in_scipy"]:
         if case["id"] == case_id:

@@ -240,34 +240,55 @@ def _fmt(shape: Sequence[int | None]) -> str:
 def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> np.ndarray:
     """A symmetric positive semi-definite (or definite) ``(n, n)`` matrix.
 
-    Asymmetry up to ``SYMMETRY_RTOL`` relative to the largest entry is round-off and is averaged
-    away; more than that is an error.
+    Symmetry and definiteness are judged in the matrix's own units: entry ``(i, j)`` against
+    ``sqrt(M_ii M_jj)``, and the eigenvalues of the correlation matrix ``D^-1 M D^-1``
+    (``D = sqrt(diag M)``), so that ``diag(1e10, 1)`` is as definite as the identity and a
+    verdict does not change when the states are rescaled. Asymmetry up to ``SYMMETRY_RTOL`` of
+    that scale is round-off and is averaged away; more is an error.
     """
     arr = as_matrix(value, name, (n, n))
     scale = float(np.max(np.abs(arr))) if arr.size else 0.0
     if scale > 1e150:  # its square, in the eigenvalue solver, would overflow
         raise ShapeError(f"{name}: entries up to {scale:.3g} are too large to be a usable "
                          "covariance (rescale the units)")
-    asym = float(np.max(np.abs(arr - arr.T))) if arr.size else 0.0
-    if asym > SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
+    var = np.diag(arr).copy()
+    if (var < 0).any():
+        i = int(np.argmin(var))
+        raise ShapeError(f"{name}: expected a positive {'' if positive else 'semi-'}definite "
+                         f"matrix, got the negative variance {var[i]:.3g} at ({i}, {i})")
+    sd = np.sqrt(var)
+    unit = np.outer(sd, sd)  # the scale of each entry
+    asym = np.abs(arr - arr.T)
+    if (asym > SYMMETRY_RTOL * unit).any():
+        i, j = (int(k) for k in np.unravel_index(np.argmax(asym - SYMMETRY_RTOL * unit),
+                                                 asym.shape))
         raise ShapeError(
-            f"{name}: expected a symmetric matrix, got one with |{name} - {name}'| = {asym:.3g} "
-            f"(largest entry {scale:.3g})"
+            f"{name}: expected a symmetric matrix, got {name}[{i}, {j}] = {arr[i, j]:.6g} but "
+            f"{name}[{j}, {i}] = {arr[j, i]:.6g}"
         )
     arr = 0.5 * (arr + arr.T)
-    if n:
-        eig = arr[0] if n == 1 else np.linalg.eigvalsh(arr)
-        tol = DEFINITE_RTOL * max(scale, np.finfo(float).tiny)
-        if positive and eig[0] <= tol:
-            raise ShapeError(
-                f"{name}: expected a positive definite matrix, got smallest eigenvalue "
-                f"{eig[0]:.3g}"
-            )
-        if eig[0] < -tol:
-            raise ShapeError(
-                f"{name}: expected a positive semi-definite matrix, got smallest eigenvalue "
-                f"{eig[0]:.3g}"
-            )
+    if not n:
+        return arr
+    live = sd > 0
+    if positive and not live.all():
+        i = int(np.flatnonzero(~live)[0])
+        raise ShapeError(f"{name}: expected a positive definite matrix, got a zero variance at "
+                         f"({i}, {i})")
+    # a zero variance forces its row and column to zero
+    dead_rows = np.abs(arr[~live]).max(initial=0.0) > 0
+    corr = arr[np.ix_(live, live)] / unit[np.ix_(live, live)]
+    low = float(np.linalg.eigvalsh(corr)[0]) if live.sum() > 1 else 1.0
+    if positive and low <= DEFINITE_RTOL:
+        raise ShapeError(
+            f"{name}: expected a positive definite matrix, got smallest eigenvalue "
+            f"{np.linalg.eigvalsh(arr)[0]:.3g} (of its correlation matrix: {low:.3g})"
+        )
+    if low < -DEFINITE_RTOL or dead_rows:
+        raise ShapeError(
+            f"{name}: expected a positive semi-definite matrix, got smallest eigenvalue "
+            f"{np.linalg.eigvalsh(arr)[0]:.3g}"
+            + ("" if dead_rows else f" (of its correlation matrix: {low:.3g})")
+        )
     return arr
 
 
@@ -337,18 +358,24 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
     return arr
 
 
-def as_inputs(u: Any, m: int, N: int, *, required: bool, name: str = "u") -> np.ndarray:
-    """Inputs ``(..., N, m)``. ``None`` means zero input, allowed only when not ``required``."""
+def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u") -> np.ndarray:
+    """Inputs ``(..., N, m)``. ``None`` means zero input, allowed only when not ``required``.
+
+    ``N=None`` takes the number of samples from ``u`` itself (at least one), for a caller such as
+    a simulation that has nothing else to count them by.
+    """
+    size = "N" if N is None else N
     if u is None:
-        if required:
-            raise ShapeError(f"{name}: expected inputs of shape ({N}, {m}) since the model's B "
-                             "or D is nonzero, got None")
+        if required or N is None:
+            raise ShapeError(f"{name}: expected inputs of shape ({size}, {m}) since the model's "
+                             "B or D is nonzero, got None")
         return np.zeros((N, m))
     arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False, mask_missing=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
-    if arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != N:
-        raise ShapeError(f"Incompatible dimensions of {name}: expected ({N}, {m}) but found "
+    if (arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != (arr.shape[-2] if N is None else N)
+            or arr.shape[-2] == 0):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({size}, {m}) but found "
                          f"{arr.shape}")
     if not squares_fit(arr):
         if not all_finite(arr):

@@ -98,7 +98,8 @@ def confidence_bounds(
     means: np.ndarray, covariances: np.ndarray, level: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """``means -+ z sqrt(diag(covariances))`` with the normal quantile for ``level``."""
-    z = NormalDist().inv_cdf(0.5 + 0.5 * as_probability(level))
+    # from the tail, 1 - level, which stays exact (and positive) for a level next to 1
+    z = -NormalDist().inv_cdf(0.5 * (1.0 - as_probability(level)))
     sd = np.sqrt(np.clip(np.diagonal(covariances, axis1=-2, axis2=-1), 0.0, None))
     return means - z * sd, means + z * sd
 

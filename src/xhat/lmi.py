@@ -521,7 +521,8 @@ def robust_gain(
         Q_s = m.Q - SRinv @ m.S.T
         Pn, L_s, _ = _refine(m.A - SRinv @ m.C, m.C, 0.5 * (Q_s + Q_s.T), m.R, L - SRinv)
         L, Pn = L_s + SRinv, Pn / scale
-    P, c, slacks, radii = _certify(models, thetas, scale, Pn, L, solver, str(problem.status))
+    P, c, slacks, radii = _certify(models, thetas, scale, Pn, L, solver, str(problem.status),
+                                   exact=len(models) == 1 and radius is None)
     if radius is not None and np.max(radii) > radius * (1.0 + RADIUS_RTOL):
         i = int(np.argmax(radii))
         raise InfeasibleError(
@@ -549,12 +550,19 @@ def _certify(
     L: np.ndarray,
     solver: str,
     status: str,
+    *,
+    exact: bool = False,
 ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Scale the solver's P by the least ``c >= 1`` that makes every vertex inequality exact."""
+    """Scale the solver's P by the least ``c >= 1`` that makes every vertex inequality exact.
+
+    With ``exact`` (one model, P the polished Riccati solution of its Kalman gain) P is the
+    covariance itself and is kept: the inequality holds with equality, to round-off, and a
+    scaling would only add the round-off of ``P - A_cl P A_cl'`` to an exact answer.
+    """
     n = Pn.shape[0]
     IL = np.hstack([np.eye(n), -L])
     c = 1.0
-    for i, (m, theta) in enumerate(zip(models, thetas, strict=True)):
+    for i, (m, theta) in enumerate(zip([] if exact else models, thetas, strict=False)):
         Acl = m.A - L @ m.C
         E = Pn - Acl @ Pn @ Acl.T
         E = 0.5 * (E + E.T)

@@ -92,7 +92,7 @@ def balance(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray
     # With s = t^2 the balance of state i is s_i^2 = (sum_j M_ji s_j + seen_i) /
     # (sum_j M_ij / s_j + driven_i); iterate it in the log domain, half a step at a time.
     logs = np.zeros(n)
-    for _ in range(100):
+    for _ in range(500):
         s = np.exp(logs)
         out = M.T @ s + seen
         into = M @ (1.0 / s) + driven
@@ -101,7 +101,7 @@ def balance(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray
                                      - np.log(np.where(ok, into, 1.0))), logs)
         step = 0.5 * (target - logs)
         logs = logs + step
-        if np.max(np.abs(step), initial=0.0) < 1e-3:
+        if np.max(np.abs(step), initial=0.0) < 1e-12:  # converged: the balance is unique
             break
     return power_of_two(np.exp(0.5 * logs)), ty
 
