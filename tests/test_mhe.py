@@ -171,7 +171,7 @@ def test_bad_input():
         mhe.update(1.0, np.nan)
     infeasible = xhat.MovingHorizonEstimator(
         model, 5, x0=10.0, P0=0.2, constraints=xhat.Constraints(x_min=0.0, G=[[1.0]], h=[-1.0]))
-    with pytest.raises(xhat.SolverError, match="infeasible"):
+    with pytest.raises(xhat.InfeasibleError, match="infeasible"):
         infeasible.update(1.0, 1.0)
 
 

@@ -2,7 +2,7 @@
 
 At time t the estimator solves the full-information problem over the last ``horizon`` samples,
 with an arrival cost ``|x_w[0] - xbar|^2_{P_arr^-1}`` standing for everything before the window;
-the window's last state is the estimate of ``x[t]``. ``xbar`` is the estimator's own earlier
+the window's last state is the estimate of ``x[t+1]``. ``xbar`` is the estimator's own earlier
 prediction of the window's first state. The arrival weight ``P_arr`` is
 
 * ``"kalman"``: the Kalman predictor covariance ``P(s|s-1)`` of the window's first state, run
@@ -10,22 +10,47 @@ prediction of the window's first state. The arrival weight ``P_arr`` is
 * ``"steady"``: the Riccati solution ``P_ss``, a fixed weight;
 * ``"fixed"``: ``P0`` throughout, as the lab does.
 
-Built once, solved many times: for a window without missing samples the unconstrained estimate is
-a precomputed linear map of ``(xbar, y_w, u_w)`` (two matrix-vector products a step), and with
-constraints the QP's matrices are fixed and only its linear term and bounds change, which the
-dual active-set solver DAQP (made for exactly these small dense MPC problems) handles in
-microseconds. Windows holding a missing measurement are assembled and solved afresh.
+Built once, solved many times: once the window is full, gap-free and its arrival weight has
+stopped changing, the unconstrained estimate is a precomputed linear map of ``(xbar, y_w, u_w)``
+(one compiled call a step), and with constraints the QP's matrices are fixed and only its linear
+term and bounds change, which the dual active-set solver DAQP (made for exactly these small dense
+MPC problems) handles in microseconds. Every other window (while the window grows from the first
+sample, holds a missing measurement, or the arrival weight still moves) is assembled and solved
+afresh in its block-tridiagonal form, in O(L n^3) for L samples.
+
+Memory is linear in the horizon: the buffers grow with the samples actually received, the
+unconstrained map is computed from the block-tridiagonal factorization (one ``n x (n + L (p +
+m))`` matrix kept), and only the full window's map is kept. Dense constrained windows are used
+while they are small; larger ones go to the sparse interior-point solver Clarabel. A horizon
+whose buffers could not fit in this machine's memory is refused when the estimator is built.
+
+Every window QP is solved in scaled variables (the Hessian unit-diagonal, every constraint row of
+unit norm), so that the solvers' tolerances mean the same in any units. A QP that DAQP does not
+solve goes to Clarabel (and, for the sparse route, to OSQP) before anything is reported: an
+infeasible window raises :class:`~xhat.InfeasibleError`, only a problem that every solver fails
+on a :class:`~xhat.SolverError`. A failed update changes nothing.
 """
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from . import _filter_kernels, _kernels
-from ._validate import as_batch, as_choice, as_covariance, as_positive_int, as_state, check_model
+from ._validate import (
+    as_batch,
+    as_choice,
+    as_covariance,
+    as_positive_int,
+    as_state,
+    check_model,
+    describe,
+)
 from .batch import (
     _prior_information,
     _weights,
@@ -33,16 +58,62 @@ from .batch import (
     information_form,
 )
 from .constraints import Constraints
-from .exceptions import DataError, NumericalError, ShapeError, SolverError
+from .exceptions import DataError, InfeasibleError, NumericalError, ShapeError, SolverError
 from .model import LinearModel
 
 __all__ = ["MHEResult", "MovingHorizonEstimator"]
 
-# Relative change below which the arrival covariance counts as converged: a few ulps.
-_CONVERGED_RTOL = 4 * np.finfo(float).eps
 _BIG = 1e30  # DAQP's stand-in for an absent bound
-_PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance (its default, 1e-6, is loose for estimates)
+_PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance, in the scaled variables (standard deviations)
+_QP_TOL = 1e-10  # Clarabel's and OSQP's tolerances, also in the scaled variables
+# Dense window QPs (DAQP, a precomputed map) up to this many variables and bytes; past that an
+# active-set step costs more than a sparse solve of the whole window (OSQP, polished)
+_DENSE_VARS = 200
+_DENSE_CAP = 64 * 2**20
 _daqp = None  # imported on the first constrained solve
+_EMPTY3 = np.empty((0, 0, 0))
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory: no structure the estimator needs may exceed it."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows): a typical workstation
+        return 16 * 2**30
+
+
+def _stream_bytes(n: int, p: int, m: int, horizon: int, rows: int) -> int:
+    """Bytes a stream with this horizon keeps once its window is full (exact integers).
+
+    Per sample: the doubled sample ring, the predictions, the arrival covariances and their
+    ids, one window's block normal equations and its map; with ``rows`` constraint rows per
+    sample, their sparse form, its scaled copy and the QP solver's factorization.
+    """
+    q = p + m
+    per = 8 * (2 * q + n + n * n + 1 + 4 * n * n + 3 * n + n * q)
+    if rows:
+        per += 8 * (rows * (3 * n + 4) + 6 * n * n + 4 * n)
+    return per * (horizon + 1)
+
+
+def _dense_bytes(Kn: int, r: int, q: int, n: int) -> int:
+    """Bytes of a dense window QP with ``Kn`` variables and ``r`` rows and its precomputed
+    map: the Hessian and its scaled copy, the rows three times, the map ``G``, ``[Rx, Rd]``."""
+    return 8 * (3 * Kn * Kn + 3 * r * Kn + (3 * Kn + 2 * r) * (n + q) + 2 * r * q)
+
+
+def _fmt_count(count: int) -> str:
+    """An integer for a message: digits, or a power of ten when it is long."""
+    return str(count) if count < 10**15 else f"about 10^{len(str(count)) - 1}"
+
+
+def _fmt_bytes(count: int) -> str:
+    if count >= 10**17:
+        return f"{_fmt_count(count)} bytes"
+    for unit, size in (("TB", 2**40), ("GB", 2**30), ("MB", 2**20)):
+        if count >= size:
+            return f"{count / size:.1f} {unit}"
+    return f"{count} bytes"
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,30 +134,171 @@ class MHEResult:
 
 
 @dataclass(frozen=True, eq=False)
-class _WindowMap:
-    """Window of ``L`` samples with arrival information ``Pinv``: ``H X = Rx xbar + Rd d``."""
+class _LinearMap:
+    """The unconstrained full window: its last state is ``Kx xbar + Kd vec(window data)``."""
 
-    H: np.ndarray          # (K n, K n), K = L + 1
-    Rx: np.ndarray         # (K n, n)
-    Rd: np.ndarray         # (K n, L (p + m)), data ordered [y_0, u_0, y_1, u_1, ...]
-    Xx: np.ndarray         # H^-1 Rx: the unconstrained window states are Xx xbar + Xd d
-    Xd: np.ndarray         # H^-1 Rd
-    Kx: np.ndarray         # last block row of Xx
-    Kd: np.ndarray         # last block row of Xd
-    G: np.ndarray | None   # constrained only: [X; rhs; lo; hi] = g0 + G [xbar; d]
-    g0: np.ndarray | None
+    Kx: np.ndarray  # (n, n)
+    Kd: np.ndarray  # (n, L (p + m)), data ordered [y_0, u_0, y_1, u_1, ...]
 
 
-def _solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
-    """``H^-1 rhs`` for a window Hessian, or a NumericalError naming the sample."""
+@dataclass(frozen=True, eq=False)
+class _ScaledQP:
+    """``min 1/2 z'Hz + f'z  s.t.  lo <= A z <= hi`` in the scaled variables ``z = D X``.
+
+    ``D = sqrt(diag H)`` makes the Hessian unit-diagonal and every constraint row is scaled to
+    unit norm (the state box to the identity, which DAQP takes as simple bounds), so DAQP's
+    absolute tolerances mean the same whatever the units of the states.
+    """
+
+    H: np.ndarray        # (Kn, Kn), unit diagonal
+    D: np.ndarray        # (Kn,)
+    scale: np.ndarray    # (r,) row scales: scaled bounds are scale * bounds
+    rows: np.ndarray     # (r, Kn) scale * A, in the unscaled X (the feasibility test)
+    rest: np.ndarray     # the rows past the state box, in z (DAQP's A)
+    sense: np.ndarray    # (r,) int32 zeros
+    box: bool            # the first Kn rows are the state box
+    lo_last: np.ndarray | None  # the last state's box in the original units, or None
+    hi_last: np.ndarray | None
+
+    def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Original bounds (absent: +-inf or +-_BIG) in the scaled rows."""
+        return (np.where(lo > -_BIG, lo * self.scale, -_BIG),
+                np.where(hi < _BIG, hi * self.scale, _BIG))
+
+    def sparse_rows(self) -> sp.csr_matrix:
+        """All rows in the scaled variables, for the sparse fallback solvers."""
+        Kn = len(self.D)
+        rest = sp.csr_matrix(self.rest)
+        return sp.vstack([sp.identity(Kn, format="csr"), rest], format="csr") if self.box \
+            else rest
+
+
+def _scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, lo: np.ndarray,
+               hi: np.ndarray, sample: int) -> _ScaledQP:
+    """Scale a dense window QP (see :class:`_ScaledQP`); ``lo``, ``hi`` original bounds."""
+    d = np.diag(H).copy()
+    if not np.all(d > 0.0) or not np.all(np.isfinite(d)):
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is not positive "
+                             "definite; the model's Q (or the arrival covariance) is too "
+                             "ill-conditioned")
+    D = np.sqrt(d)
+    Hs = H / D[:, None] / D[None, :]
+    Hs = 0.5 * (Hs + Hs.T)
+    AD = A / D[None, :]
+    norms = np.sqrt(np.einsum("ij,ij->i", AD, AD))
+    scale = np.ones(len(A))
+    np.divide(1.0, norms, out=scale, where=norms > 0.0)
+    Kn = len(D)
+    if box:
+        scale[:Kn] = D  # z = D x: the box rows stay the identity
+    rows = np.ascontiguousarray(A * scale[:, None])
+    rest = np.ascontiguousarray((AD * scale[:, None])[Kn:] if box else AD * scale[:, None])
+    lo_last = hi_last = None
+    if box:
+        lo_last = np.where(lo[Kn - n:Kn] > -_BIG, lo[Kn - n:Kn], -np.inf)
+        hi_last = np.where(hi[Kn - n:Kn] < _BIG, hi[Kn - n:Kn], np.inf)
+    return _ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest,
+                     np.zeros(len(A), dtype=np.int32), box, lo_last, hi_last)
+
+
+@dataclass(frozen=True, eq=False)
+class _QPMap:
+    """The constrained full window: ``[X; f; lo; hi] = g0 + G [xbar; vec(window data)]``.
+
+    X is the unconstrained minimizer (unscaled), ``f``, ``lo`` and ``hi`` the QP's linear term
+    and bounds in the scaled problem ``qp``.
+    """
+
+    qp: _ScaledQP
+    G: np.ndarray
+    g0: np.ndarray
+
+
+def _daqp_solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, hi: np.ndarray, lo: np.ndarray,
+                sense: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """DAQP on ``min 1/2 z'Hz + f'z, lo <= [z; A z] <= hi``: ``(z, exit flag, multipliers)``."""
+    global _daqp
+    if _daqp is None:
+        import daqp
+
+        _daqp = daqp
+    x, _, flag, info = _daqp.solve(H, f, A, hi, lo, sense, primal_tol=_PRIMAL_TOL)
+    return x, flag, info["lam"]
+
+
+_DAQP_FLAGS = {-1: "primal infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+               -5: "nonconvex", -6: "initial working set overdetermined"}
+
+
+def _clarabel_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                    hi: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """Clarabel on the same problem (|bound| >= _BIG absent): ``(z or None, verdict)`` with
+    verdict "solved", "infeasible" or the solver's status."""
     try:
-        out = np.linalg.solve(H, rhs)
-    except np.linalg.LinAlgError:
-        out = None
-    if out is None or not np.all(np.isfinite(out)):
-        raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
-                             "model's Q (or the arrival covariance) is too ill-conditioned")
-    return out
+        import clarabel
+
+        up, dn = hi < _BIG, lo > -_BIG
+        Ac = sp.vstack([A[up], -A[dn]], format="csc")
+        b = np.concatenate([hi[up], -lo[dn]])
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = _QP_TOL
+        cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
+        sol = clarabel.DefaultSolver(sp.triu(H, format="csc"), np.asarray(f, dtype=float), Ac,
+                                     b, cones, settings).solve()
+        status = str(sol.status)
+    except Exception as exc:  # a breakdown inside the solver is reported, not raised
+        return None, f"an error ({type(exc).__name__}: {exc})"
+    if status in ("Solved", "AlmostSolved"):
+        return np.asarray(sol.x), "solved"
+    if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+        return None, "infeasible"
+    return None, status
+
+
+def _osqp_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                hi: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """OSQP (ADMM, polished) on the same problem: ``(z or None, verdict)``."""
+    try:
+        import osqp
+
+        solver = osqp.OSQP()
+        solver.setup(sp.triu(H, format="csc"), np.asarray(f, dtype=float), A.tocsc(),
+                     np.where(lo > -_BIG, lo, -np.inf), np.where(hi < _BIG, hi, np.inf),
+                     verbose=False, eps_abs=_QP_TOL, eps_rel=_QP_TOL, polishing=True,
+                     max_iter=100000)
+        res = solver.solve()
+        status = str(res.info.status)
+    except Exception as exc:  # a breakdown inside the solver is reported, not raised
+        return None, f"an error ({type(exc).__name__}: {exc})"
+    if status == "solved":
+        return np.asarray(res.x), "solved"
+    if "primal infeasible" in status:
+        return None, "infeasible"
+    return None, status
+
+
+class _Cache:
+    """What the full window reuses, shared by the series of one :meth:`~MovingHorizonEstimator.run`:
+    its map for one arrival weight (only the newest is kept) and its constraint rows."""
+
+    __slots__ = ("bounds", "key", "map")
+
+    def __init__(self) -> None:
+        self.key: Any = None
+        self.map: _LinearMap | _QPMap | None = None
+        self.bounds: tuple | None = None
+
+
+def _dense_hessian(Hd: np.ndarray, Hs: np.ndarray) -> np.ndarray:
+    """The dense symmetric matrix with diagonal blocks ``Hd`` and sub-diagonal blocks ``Hs``."""
+    K, n, _ = Hd.shape
+    H = np.zeros((K, n, K, n))
+    k = np.arange(K)
+    H[k, :, k, :] = Hd
+    H[k[1:], :, k[:-1], :] = Hs
+    H[k[:-1], :, k[1:], :] = Hs.transpose(0, 2, 1)
+    return H.reshape(K * n, K * n)
 
 
 class MovingHorizonEstimator:
@@ -98,7 +310,8 @@ class MovingHorizonEstimator:
         Q positive definite (the window cost weighs ``[[Q, S], [S', R]]^-1``).
     horizon : int
         Window length ``Nw >= 1``; before ``Nw`` samples have arrived the window grows from
-        the first sample.
+        the first sample. Memory grows with the samples received, up to a size linear in
+        ``Nw``; :meth:`run` treats a horizon longer than the record as the whole record.
     x0 : (n,) array_like
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
@@ -107,6 +320,24 @@ class MovingHorizonEstimator:
         Arrival-cost weight, see the module documentation.
     constraints : Constraints, optional
         Bounds on states and noises and ``G x <= h``, enforced in every window.
+
+    Raises
+    ------
+    ShapeError
+        A wrong argument: ``horizon`` not an integer >= 1, or so long that the estimator's
+        buffers (linear in it) would not fit in this machine's memory (the message gives the
+        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type; a singular Q.
+    DataError
+        ``x0`` or ``P0`` with non-finite values or numbers too large for a float.
+    NotDetectableError
+        ``arrival="steady"`` for a model without a steady-state filter.
+
+    :meth:`update` and :meth:`run` raise ``ShapeError`` and ``DataError`` for wrong or unusable
+    samples, :class:`~xhat.InfeasibleError` when no window trajectory meets the constraints,
+    :class:`~xhat.NumericalError` when a window's normal equations lose definiteness (a
+    numerically singular Q or arrival covariance), and :class:`~xhat.SolverError` only when
+    every QP solver fails on a feasible window. All are ``XhatError``; after any of them the
+    estimator is exactly as before the call.
 
     Examples
     --------
@@ -120,59 +351,101 @@ class MovingHorizonEstimator:
     True
     """
 
+    # settings shared (read-only) by the fresh estimators of :meth:`run`
+    _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_P0inv",
+               "_blocks", "_stack", "_P_steady_inv", "_state_box", "_rows_per_sample",
+               "_dense_budget")
+
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
                  arrival: str = "kalman", constraints: Constraints | None = None) -> None:
         check_model(model)
+        horizon = as_positive_int(horizon, "horizon")
         self.model = model
-        self.horizon = as_positive_int(horizon, "horizon")
         self.arrival = as_choice(arrival, "arrival", ("kalman", "steady", "fixed"))
         if constraints is not None and not isinstance(constraints, Constraints):
             raise ShapeError(f"constraints: expected xhat.Constraints, got "
                              f"{type(constraints).__name__}")
         self.constraints = None if constraints is None or constraints.is_empty else constraints
         n, p, m = model.n, model.p, model.m
-        self._x0 = as_state(x0, "x0", n)
-        self._P0 = as_covariance(P0, "P0", n)
+        self._n, self._p, self._m = n, p, m
+        self._x0 = _no_overflow(as_state, x0, "x0", n)
+        self._P0 = _no_overflow(as_covariance, P0, "P0", n)
         self._P0inv = _prior_information(self._P0)
         self._blocks = _weights(model, np.ones(p, bool))  # refuses a singular Q up front
+        self._stack = {k: np.ascontiguousarray(v[None]) for k, v in self._blocks.items()}
+        c = self.constraints
+        self._rows_per_sample = 0
+        self._state_box = False
+        if c is not None:
+            # the constraints' own shape checks, once for all, before any sample arrives
+            c.rows(model, np.zeros((1, p)), np.zeros((1, m)))
+            self._state_box = c.x_min is not None or c.x_max is not None
+            self._rows_per_sample = (n * self._state_box
+                                     + n * (c.w_min is not None or c.w_max is not None)
+                                     + p * (c.v_min is not None or c.v_max is not None)
+                                     + (0 if c.G is None else c.G.shape[0]))
+        limit = _memory_bytes()
+        need = _stream_bytes(n, p, m, horizon, self._rows_per_sample)
+        if need > limit:
+            raise ShapeError(f"horizon: a window of {_fmt_count(horizon)} samples needs "
+                             f"{_fmt_bytes(need)} for the estimator's buffers and window "
+                             f"solves, more than this machine's {_fmt_bytes(limit)} of memory; "
+                             "use a shorter horizon")
+        self._dense_budget = min(_DENSE_CAP, limit // 16)
+        self._P_steady_inv = None
         if self.arrival == "steady":
             from .steady import steady_state
 
             self._P_steady_inv = _prior_information(steady_state(model).P)
-        Nw = self.horizon
-        self._data = np.zeros((2 * Nw, p + m))
+        self._start(horizon, _Cache())
+
+    def _start(self, horizon: int, cache: _Cache) -> None:
+        """Empty streaming state; buffers start small and grow with the samples."""
+        n, p, m = self._n, self._p, self._m
+        self.horizon = horizon
         self._count = 0
-        self._last_missing = -(10**18)
-        self._pred = np.empty((Nw + 1, n))
+        self._last_missing = -(horizon + 1)
+        cap = min(horizon + 1, 16)
+        self._data = np.zeros((min(horizon, 16), p + m))
+        self._pred = np.zeros((cap, n))
         self._pred[0] = self._x0
-        # "kalman" arrival: P(t|t-1) for the last Nw + 1 times, each with a version id so that
-        # window maps can be cached and reused once the recursion has converged.
-        self._P = np.empty((Nw + 1, n, n))
-        self._P[0] = self._P0
-        self._P_id = np.zeros(Nw + 1, dtype=np.int64)
-        self._next_id = 1
-        self._P_converged = False
+        self._P = None
+        if self.arrival == "kalman":
+            # P(t|t-1) for the last horizon + 1 times, each with a version id: equal ids mean
+            # equal matrices, so a converged recursion is recognized without comparing them
+            self._P = np.zeros((cap, n, n))
+            self._P[0] = self._P0
+            self._P_id = np.zeros(cap, dtype=np.int64)
+            self._next_id = 1
+            self._P_converged = False
+            self._P_change = math.inf
+            self._riccati = dict(Pp=np.empty((2, n, n)), Pf=np.empty((1, n, n)),
+                                 G=np.empty((1, n, p)), M=np.empty((1, n, p)),
+                                 Re=np.empty((1, p, p)), W=np.empty((1, p, p)),
+                                 logdet=np.empty(1))
         self._full = np.ones(p, dtype=bool)
-        self._maps: dict[tuple[int, int], _WindowMap] = {}
-        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._sense: dict[int, np.ndarray] = {}
-        self._fast: _WindowMap | None = None
-        self._riccati = dict(Pp=np.empty((2, n, n)), Pf=np.empty((1, n, n)),
-                             G=np.empty((1, n, p)), M=np.empty((1, n, p)),
-                             Re=np.empty((1, p, p)), W=np.empty((1, p, p)),
-                             logdet=np.empty(1))
-        self._rest_rows: dict[tuple[int, int], np.ndarray] = {}
-        self._state_box = self.constraints is not None and (
-            self.constraints.x_min is not None or self.constraints.x_max is not None)
+        self._cache = cache
+        self._fast: _LinearMap | _QPMap | None = None
+        self._qp_buf = None
         self._y_buf = np.empty(p)
         self._u_buf = np.empty(m)
         self._u_zero = np.zeros(m)
-        self._bounds: dict[int, tuple] = {}
         self.last_active = False
+
+    def _fresh(self, horizon: int, cache: _Cache) -> MovingHorizonEstimator:
+        """A new stream with these settings (nothing validated or computed again)."""
+        other = object.__new__(MovingHorizonEstimator)
+        for name in self._SHARED:
+            setattr(other, name, getattr(self, name))
+        other._start(horizon, cache)
+        return other
 
     # ----------------------------------------------------------------- streaming interface
     def update(self, y_k: Any, u_k: Any = None) -> np.ndarray:
         """Receive sample k (``y[k]``, ``u[k]``) and return the estimate of ``x[k+1]``.
+
+        The update is all or nothing: if it raises, the estimator is exactly as before the
+        call (the sample was not received), so a bad sample can be skipped or corrected.
 
         Parameters
         ----------
@@ -185,6 +458,21 @@ class MovingHorizonEstimator:
         -------
         (n,) array
 
+        Raises
+        ------
+        ShapeError
+            ``y_k`` or ``u_k`` of the wrong size or not real numbers; ``u_k`` missing.
+        DataError
+            An infinite ``y_k`` (use NaN for a missing value), a non-finite ``u_k``, a number
+            too large for a float.
+        InfeasibleError
+            No trajectory of the window meets the constraints with this sample.
+        NumericalError
+            The window's normal equations (or the arrival covariance's recursion) lost
+            definiteness.
+        SolverError
+            Every QP solver failed on a feasible window.
+
         Examples
         --------
         >>> import xhat
@@ -192,94 +480,55 @@ class MovingHorizonEstimator:
         >>> mhe.update(2.0, 1.0).shape
         (1,)
         """
-        model = self.model
-        p, m, Nw = model.p, model.m, self.horizon
-        y = self._sample(y_k, p, "y_k", self._y_buf)
+        y = self._sample(y_k, self._p, "y_k", self._y_buf)
         if u_k is None:
-            if model.inputs_required:
-                raise ShapeError(f"u_k: expected an input of shape ({m},) since the model's B "
-                                 "or D is nonzero, got None")
+            if self.model.inputs_required:
+                raise ShapeError(f"u_k: expected an input of shape ({self._m},) since the "
+                                 "model's B or D is nonzero, got None")
             u = self._u_zero
         else:
-            u = self._sample(u_k, m, "u_k", self._u_buf)
+            u = self._sample(u_k, self._m, "u_k", self._u_buf)
         t = self._count  # index of this sample
-        h = t % Nw
         fast = self._fast
-        if fast is not None:
-            out = self._pred[(t + 1) % (Nw + 1)]
-            xbar = self._pred[(t + 1 - Nw) % (Nw + 1)]
-            if fast.G is None:
-                status = _filter_kernels.mhe_fast_step(self._data, h, Nw, y, u, fast.Kx,
-                                                       fast.Kd, xbar, out)
-            else:
-                status = _filter_kernels.mhe_fast_qp_step(self._data, h, Nw, y, u, fast.G,
-                                                          fast.g0, self._fast_A, xbar,
-                                                          self._qp_buf)
-            if status in (0, 4):
-                self._count = t + 1
-                if fast.G is not None:
-                    out[:] = self._fast_qp(fast, status == 4)
-                return out.copy()
-            self._fast = None  # a gap or a bad sample: back to the general path
-        else:
-            status = _filter_kernels.mhe_store(self._data, h, Nw, y, u)
-        if status >= 2:
-            bad = ("y_k", "infinite value; use NaN for a missing measurement") if status == 2 \
-                else ("u_k", "expected finite values")
-            raise DataError(f"{bad[0]}: {bad[1]}, got {(y if status == 2 else u).tolist()}")
-        missing = status == 1
-        if missing:
-            self._last_missing = t
-        if self.arrival == "kalman":
-            self._advance_covariance(t, ~np.isnan(y) if missing else self._full)
-        self._count = t + 1
-        L = min(t + 1, Nw)
-        s = t + 1 - L  # window's first state
-        xbar = self._pred[s % (Nw + 1)]
-        start = h + Nw - L + 1
-        key = (L, self._arrival_id(s))
+        if fast is None:
+            return self._general(y, u, t, -1)
+        # A full, gap-free window with a fixed arrival weight: one compiled call (and a QP
+        # when a constraint binds). The kernels write the sample into ring slot t % Nw and
+        # the estimate into prediction slot t + 1; both held data of time t - Nw, which no
+        # later window reads, so a failure below leaves nothing that matters changed.
+        Nw = self.horizon
         out = self._pred[(t + 1) % (Nw + 1)]
-        if t - self._last_missing < Nw:
-            out[:] = self._solve_direct(self._data[start:start + L], xbar, s, missing=True)
-        elif key in self._maps or key[1] <= 0 or self._P_converged:
-            # a map pays off only when it will be used again: fixed weights, or a converged
-            # Kalman arrival covariance
-            wm = self._window_map(L, s)
-            _filter_kernels.mhe_mapped(wm.Kx, wm.Kd, self._data, start, L, xbar, out)
-            if self.constraints is None:
-                self.last_active = False
-            else:
-                out[:] = self._solve_mapped_qp(wm, start, L, xbar, out)
-            # From here on every window is full, gap-free and has this arrival weight, so the
-            # whole update is one compiled call (and a QP when a constraint binds) until a gap.
-            if s > 0 and L == Nw and (self.arrival != "kalman" or (
-                    self._P_converged and np.all(self._P_id == key[1]))):
-                self._enter_fast(wm)
+        xbar = self._pred[(t + 1 - Nw) % (Nw + 1)]
+        if self.constraints is None:
+            status = _filter_kernels.mhe_fast_step(self._data, t % Nw, Nw, y, u, fast.Kx,
+                                                   fast.Kd, xbar, out)
+            if status == 0 and all(map(math.isfinite, out.tolist())):
+                self._count = t + 1
+                return out.copy()
         else:
-            out[:] = self._solve_direct(self._data[start:start + L], xbar, s, missing=False)
-        return out.copy()
-
-    def _enter_fast(self, wm: _WindowMap) -> None:
-        self._fast = wm
-        if wm.G is not None:
-            self._fast_A = self._window_bounds_maps(self.horizon)[0]
-            self._qp_buf = np.empty(wm.G.shape[0])
-
-    def _fast_qp(self, wm: _WindowMap, solve: bool) -> np.ndarray:
-        """The estimate from the QP data ``mhe_fast_qp_step`` left in ``_qp_buf``."""
-        buf = self._qp_buf
-        Kn = wm.H.shape[0]
-        if not solve:
-            self.last_active = False
-            return buf[Kn - self.model.n:Kn]
-        r = self._fast_A.shape[0]
-        return self._qp(wm.H, buf[Kn:2 * Kn], self._fast_A, buf[2 * Kn:2 * Kn + r],
-                        buf[2 * Kn + r:])
+            buf = self._qp_buf
+            status = _filter_kernels.mhe_fast_qp_step(self._data, t % Nw, Nw, y, u, fast.G,
+                                                      fast.g0, fast.qp.rows, xbar, buf)
+            if status == 0 or status == 4:
+                est, active = self._map_estimate(fast, buf, status == 4, t)
+                if not all(map(math.isfinite, est.tolist())):
+                    raise self._overflow(t, y, u)
+                out[:] = est
+                self.last_active = active
+                self._count = t + 1
+                return est
+        if status >= 2:
+            raise self._bad_sample(status, y, u)
+        if status == 0:
+            raise self._overflow(t, y, u)
+        return self._general(y, u, t, status)  # a missing measurement
 
     def run(self, y: Any, u: Any = None) -> MHEResult:
         """Estimate a whole record with a fresh estimator of the same settings.
 
-        The streaming state of this estimator is left untouched.
+        The streaming state of this estimator is left untouched. A horizon longer than the
+        record is the whole record (the window never slides), and costs memory for the record
+        only.
 
         Parameters
         ----------
@@ -291,6 +540,12 @@ class MovingHorizonEstimator:
         -------
         MHEResult
 
+        Raises
+        ------
+        ShapeError, DataError, InfeasibleError, NumericalError, SolverError
+            As :meth:`update`; also for a batch without any series or samples. A window that
+            fails stops the run (the message names the sample).
+
         Examples
         --------
         >>> import numpy as np, xhat
@@ -300,33 +555,58 @@ class MovingHorizonEstimator:
         >>> r.means.shape
         (21, 1)
         """
-        y3, u3, batch = as_batch(self.model, y, u)
-        nser, N, _ = y3.shape
-        means = np.empty((nser, N + 1, self.model.n))
+        try:
+            y3, u3, batch = as_batch(self.model, y, u)
+        except OverflowError:  # a Python int beyond float range, read by numpy
+            name = "y" if isinstance(y, int) else "u"
+            raise DataError(f"{name}: expected finite real values, got a number too large for "
+                            f"a float ({describe(y if name == 'y' else u)})") from None
+        nser, N, p = y3.shape
+        if nser == 0:
+            raise ShapeError(f"y: expected at least one series, got shape {(*batch, N, p)}")
+        n = self._n
+        # horizon N + 1: the window grows over the whole record, as it would with any longer
+        horizon = min(self.horizon, N + 1)
+        cache = _Cache()  # the series share the full window's map and rows
+        means = np.empty((nser, N + 1, n))
         active = np.zeros((nser, N), dtype=bool)
         for i in range(nser):
-            # each series is its own stream (the windows' QPs are independent)
-            fresh = MovingHorizonEstimator(self.model, self.horizon, x0=self._x0,
-                                           P0=self._P0, arrival=self.arrival,
-                                           constraints=self.constraints)
+            fresh = self._fresh(horizon, cache)
             ui = u3[i if len(u3) > 1 else 0]
             means[i, 0] = self._x0
             for k in range(N):
                 means[i, k + 1] = fresh.update(y3[i, k], ui[k])
                 active[i, k] = fresh.last_active
-        return MHEResult(means.reshape(*batch, N + 1, self.model.n), active.reshape(*batch, N))
+        return MHEResult(means.reshape(*batch, N + 1, n), active.reshape(*batch, N))
 
     # ------------------------------------------------------------------------ internals
     @staticmethod
     def _sample(value: Any, size: int, name: str, buffer: np.ndarray) -> np.ndarray:
         """One sample as a float vector (size,); a plain number goes into ``buffer``."""
-        if size == 1 and isinstance(value, float | int) and not isinstance(value, bool):
-            buffer[0] = value
+        kind = type(value)
+        if size == 1 and (kind is float or kind is int):
+            try:
+                buffer[0] = value
+            except OverflowError:
+                raise DataError(f"{name}: expected a finite real number, got an integer too "
+                                f"large for a float ({describe(value)})") from None
             return buffer
-        if (type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,)
+        if (kind is np.ndarray and value.dtype == np.float64 and value.shape == (size,)
                 and value.flags.c_contiguous):
             return value
-        arr = np.asarray(value)
+        try:
+            arr = np.asarray(value)
+        except Exception:  # ragged lists, objects numpy cannot read as numbers
+            raise ShapeError(f"{name}: expected {size} real number(s), got "
+                             f"{describe(value)}") from None
+        if arr.dtype.kind == "O" and all(type(v) in (int, float)
+                                         for v in arr.reshape(-1).tolist()):
+            # plain numbers that numpy kept as objects: integers beyond int64 (or float) range
+            try:
+                arr = arr.astype(float)
+            except OverflowError:
+                raise DataError(f"{name}: expected finite real numbers, got a number too "
+                                f"large for a float ({describe(value)})") from None
         if arr.dtype.kind not in "fiu":
             raise ShapeError(f"{name}: expected real numbers, got {arr.dtype} {value!r}"[:160])
         if arr.size != size:
@@ -334,219 +614,398 @@ class MovingHorizonEstimator:
                              f"{np.shape(value)}")
         return np.ascontiguousarray(arr, dtype=float).reshape(size)
 
-    def _advance_covariance(self, t: int, observed: np.ndarray) -> None:
-        """P(t+1|t) from P(t|t-1), unless the recursion has converged and nothing is missing."""
+    @staticmethod
+    def _bad_sample(status: int, y: np.ndarray, u: np.ndarray) -> DataError:
+        if status == 2:
+            return DataError(f"y_k: infinite value; use NaN for a missing measurement, got "
+                             f"{y.tolist()}")
+        return DataError(f"u_k: expected finite values, got {u.tolist()}")
+
+    @staticmethod
+    def _overflow(t: int, y: np.ndarray, u: np.ndarray) -> DataError:
+        return DataError(f"y_k, u_k: the estimate after sample {t} overflowed the float range; "
+                         f"the sample's values ({y.tolist()}, {u.tolist()}) are too large")
+
+    def _general(self, y: np.ndarray, u: np.ndarray, t: int, status: int) -> np.ndarray:
+        """Every update outside the fast path: compute into locals, then commit."""
+        Nw, n = self.horizon, self._n
+        if status < 0:  # not stored yet
+            self._reserve(t)
+            if t < Nw:  # growing: sample t in slot t (the doubled ring comes at t = Nw)
+                status = _filter_kernels.mhe_store(self._data, t, 0, y, u)
+            else:
+                status = _filter_kernels.mhe_store(self._data, t % Nw, Nw, y, u)
+            if status >= 2:
+                raise self._bad_sample(status, y, u)
+        missing = status == 1
+        observed = ~np.isnan(y) if missing else self._full
+        cov = None if self._P is None else self._covariance_step(t, observed)
+        L = min(t + 1, Nw)
+        s = t + 1 - L  # window's first state
+        start = 0 if t < Nw else t % Nw + 1
+        xbar = self._pred[s % (Nw + 1)]
+        last_missing = t if missing else self._last_missing
+        wm = None
+        if L == Nw and t - last_missing >= Nw and self._reusable(s, cov):
+            wm = self._full_map(s, t)
+        if wm is None:
+            est, active = self._solve_window(self._data[start:start + L], xbar, s, t,
+                                             t - last_missing < Nw)
+        elif self.constraints is None:
+            est = np.empty(n)
+            _filter_kernels.mhe_mapped(wm.Kx, wm.Kd, self._data, start, L, xbar, est)
+            active = False
+        else:
+            buf = np.empty(wm.G.shape[0])
+            free = _filter_kernels.mhe_qp_data(wm.G, wm.g0, wm.qp.rows, self._data, start, L,
+                                               xbar, buf)
+            est, active = self._map_estimate(wm, buf, not free, t)
+        if not all(map(math.isfinite, est.tolist())):
+            raise self._overflow(t, y, u)
+        # ---- commit
+        if missing:
+            self._last_missing = t
+            self._fast = None  # the next Nw windows hold the gap
+        if cov is not None:
+            j = (t + 1) % (Nw + 1)
+            self._P[j] = cov[0]
+            self._P_id[j] = cov[1]
+            if cov[1] == self._next_id:
+                self._next_id += 1
+            self._P_converged = cov[2]
+            self._P_change = cov[3]
+        self._pred[(t + 1) % (Nw + 1)] = est
+        self._count = t + 1
+        self.last_active = active
+        # From here on every window is full, gap-free and has this arrival weight, so the
+        # whole update is one compiled call (and a QP when a constraint binds) until a gap.
+        if wm is not None and s > 0 and (cov is None or (
+                cov[2] and bool(np.all(self._P_id == cov[1])))):
+            self._fast = wm
+            if self.constraints is not None:
+                self._qp_buf = np.empty(wm.G.shape[0])
+        return est
+
+    def _reserve(self, t: int) -> None:
+        """Room for sample t and prediction t + 1 (growing by doubling, up to the horizon)."""
         Nw = self.horizon
-        i, j = t % (Nw + 1), (t + 1) % (Nw + 1)
+        need = 2 * Nw if t >= Nw else t + 1
+        if len(self._data) < need:
+            size = need if t >= Nw else min(max(2 * len(self._data), need), Nw)
+            self._data = self._grown(self._data, size)
+        need = min(t + 2, Nw + 1)
+        if len(self._pred) < need:
+            size = min(max(2 * len(self._pred), need), Nw + 1)
+            self._pred = self._grown(self._pred, size)
+            if self._P is not None:
+                self._P = self._grown(self._P, size)
+                self._P_id = self._grown(self._P_id, size)
+
+    def _grown(self, arr: np.ndarray, size: int) -> np.ndarray:
+        try:
+            new = np.zeros((size, *arr.shape[1:]), dtype=arr.dtype)
+        except MemoryError:
+            raise ShapeError(f"horizon: the estimator's buffers for a window of {size} samples "
+                             "do not fit in the memory left; use a shorter horizon") from None
+        new[:len(arr)] = arr
+        return new
+
+    def _covariance_step(self, t: int, observed: np.ndarray) -> tuple:
+        """``P(t+1|t)`` from ``P(t|t-1)``, not stored: ``(P, id, converged, change)``.
+
+        The recursion counts as converged when the filter's own test says so: each entry's
+        change, in the units of its own variances (``|dP_ij| / sqrt(P_ii P_jj)``), with the
+        geometric tail of the changes still to come, is a few ulps. Then ``P`` is kept as it
+        is (same id) until a measurement is missing.
+        """
+        Nw = self.horizon
+        i = t % (Nw + 1)
+        P_i = self._P[i]
         if self._P_converged and observed is self._full:
-            self._P[j] = self._P[i]
-            self._P_id[j] = self._P_id[i]
-            return
+            return P_i, int(self._P_id[i]), True, self._P_change
         model = self.model
-        # one step of the filter's own covariance recursion
         w = self._riccati
         _, failed = _filter_kernels.covariance_pass(
-            model.A, model.C, model.Q, model.R, model.S, self._P[i], observed[None], 0, 1,
+            model.A, model.C, model.Q, model.R, model.S, P_i, observed[None], 0, 1,
             w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
         if failed >= 0:
             raise NumericalError(f"innovation covariance at sample {t} is not positive "
                                  "definite")
-        self._P[j] = w["Pp"][1]
-        change = np.max(np.abs(self._P[j] - self._P[i]))
-        if change <= _CONVERGED_RTOL * max(np.max(np.abs(self._P[i])), 1e-300):
-            self._P[j] = self._P[i]
-            self._P_id[j] = self._P_id[i]
-            self._P_converged = observed is self._full
-        else:
-            self._P_id[j] = self._next_id
-            self._next_id += 1
-            self._P_converged = False
+        P_new = w["Pp"][1].copy()
+        change = _kernels.relative_change(P_new, P_i)
+        cycle = _kernels.relative_change(P_new, self._P[(t - 1) % (Nw + 1)]) if t > 0 \
+            else math.inf
+        if observed is self._full and _kernels.settled(change, self._P_change, cycle):
+            return P_i, int(self._P_id[i]), True, change
+        return P_new, self._next_id, False, change
 
-    def _arrival_id(self, s: int) -> int:
-        """Identifies the arrival weight of a window starting at state ``s``."""
-        if s == 0 or self.arrival == "fixed":
-            return 0
-        if self.arrival == "steady":
-            return -1
-        return int(self._P_id[s % (self.horizon + 1)])
+    def _reusable(self, s: int, cov: tuple | None) -> bool:
+        """Whether the full window starting at state s has an arrival weight worth a map:
+        fixed weights, or a Kalman arrival covariance that has converged."""
+        if s == 0 or cov is None:
+            return s > 0 or self.arrival == "fixed"  # the prior weight: used once, unless fixed
+        return cov[2] and int(self._P_id[s % (self.horizon + 1)]) == cov[1]
 
     def _arrival(self, s: int) -> np.ndarray:
         """Arrival information ``P_arr^-1`` for a window starting at state ``s``."""
-        pid = self._arrival_id(s)
-        if pid == 0:
+        if s == 0 or self.arrival == "fixed":
             return self._P0inv
-        if pid == -1:
+        if self.arrival == "steady":
             return self._P_steady_inv
         return _prior_information(self._P[s % (self.horizon + 1)])
 
-    def _window_base(self, L: int) -> tuple[np.ndarray, np.ndarray]:
-        """Hessian of a full L-sample window without its arrival term, and the data map Rd."""
-        cached = self._bases.get(L)
-        if cached is not None:
-            return cached
-        model = self.model
-        n, p, m = model.n, model.p, model.m
-        blocks = self._blocks
+    # ------------------------------------------------------------- the full window's map
+    def _full_map(self, s: int, t: int) -> _LinearMap | _QPMap | None:
+        """The map of the full window with the arrival weight of state s, built once (None:
+        a constrained window too large to hold densely, solved sparse at each step)."""
+        if self.arrival == "kalman":
+            key: Any = self._P[s % (self.horizon + 1)].tobytes()
+        else:
+            key = self.arrival
+        cache = self._cache
+        if cache.key != key:
+            Pinv = self._arrival(s)
+            cache.map = self._linear_map(Pinv, t) if self.constraints is None \
+                else self._qp_map(Pinv, t)
+            cache.key = key
+        return cache.map
+
+    def _linear_map(self, Pinv: np.ndarray, t: int) -> _LinearMap:
+        """``Kx``, ``Kd`` from the last block column of ``H^-1`` (n block-tridiagonal solves):
+        O(L n^3) time and O(L n (n + p + m)) memory, no dense window matrix."""
+        n, L = self._n, self.horizon
+        b = self._blocks
         K = L + 1
         Hd = np.empty((K, n, n))
-        Hd[:] = blocks["Hkk"] + blocks["Hnn"]
-        Hd[0] = blocks["Hkk"]
-        Hd[-1] = blocks["Hnn"]
-        Hs = np.ascontiguousarray(np.broadcast_to(blocks["Hoff"], (L, n, n)))
-        H = block_tridiagonal_matrix(Hd, Hs).toarray()
-        Rd = np.zeros((K * n, L * (p + m)))
-        step_k = np.hstack([blocks["Jy_k"], blocks["Ju_k"]])
-        step_next = np.hstack([blocks["Jy_next"], blocks["Ju_next"]])
+        Hd[:] = b["Hkk"] + b["Hnn"]
+        Hd[0] = b["Hkk"] + Pinv
+        Hd[-1] = b["Hnn"]
+        Hs = np.ascontiguousarray(np.broadcast_to(b["Hoff"], (L, n, n)))
+        Z = np.empty((n, K, n))
+        for c in range(n):
+            rhs = np.zeros((K, n))
+            rhs[-1, c] = 1.0
+            failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, Z[c], _EMPTY3, False)
+            if failed >= 0 or not np.all(np.isfinite(Z[c])):
+                raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
+                                     "definite; the model's Q (or the arrival covariance) is "
+                                     "too ill-conditioned")
+        # the window's last state is Z' (Rx xbar + Rd d), Rx = [Pinv; 0], and sample j's data
+        # enter blocks j (step_k) and j + 1 (step_next) of Rd
+        step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
+        step_next = np.hstack([b["Jy_next"], b["Ju_next"]])
+        Kd = Z[:, :-1] @ step_k + Z[:, 1:] @ step_next
+        return _LinearMap(np.ascontiguousarray(Z[:, 0] @ Pinv),
+                          np.ascontiguousarray(Kd.reshape(n, -1)))
+
+    def _qp_map(self, Pinv: np.ndarray, t: int) -> _QPMap | None:
+        """The constrained full window's dense QP data as affine maps of ``[xbar; d]``."""
+        n, p, m, L = self._n, self._p, self._m, self.horizon
+        q = L * (p + m)
+        K = L + 1
+        Kn = K * n
+        bounds = self._full_bounds()
+        if bounds is None:
+            return None
+        A, lo0, hi0, Lo, Hi = bounds
+        b = self._blocks
+        Hd = np.empty((K, n, n))
+        Hd[:] = b["Hkk"] + b["Hnn"]
+        Hd[0] = b["Hkk"] + Pinv
+        Hd[-1] = b["Hnn"]
+        H = _dense_hessian(Hd, np.broadcast_to(b["Hoff"], (L, n, n)))
+        R = np.zeros((Kn, n + q))  # [Rx, Rd]: H X = R [xbar; d]
+        R[:n, :n] = Pinv
+        step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
+        step_next = np.hstack([b["Jy_next"], b["Ju_next"]])
         for j in range(L):
-            cols = slice(j * (p + m), (j + 1) * (p + m))
-            Rd[j * n:(j + 1) * n, cols] = step_k
-            Rd[(j + 1) * n:(j + 2) * n, cols] = step_next
-        self._bases[L] = (H, Rd)
-        return H, Rd
+            cols = slice(n + j * (p + m), n + (j + 1) * (p + m))
+            R[j * n:(j + 1) * n, cols] = step_k
+            R[(j + 1) * n:(j + 2) * n, cols] = step_next
+        X = _dense_solve(H, R, t)
+        qp = _scaled_qp(H, A, n, self._state_box, lo0, hi0, t)
+        slo, shi = qp.bounds(lo0, hi0)
+        pad = np.zeros((len(lo0), n))
+        G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:, None]]),
+                       np.hstack([pad, Hi * qp.scale[:, None]])])
+        g0 = np.concatenate([np.zeros(2 * Kn), slo, shi])
+        return _QPMap(qp, np.ascontiguousarray(G), g0)
 
-    def _window_system(self, L: int, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``H X = Rx xbar + Rd d`` for a full L-sample window starting at state s."""
-        H0, Rd = self._window_base(L)
-        Pinv = self._arrival(s)
-        n = self.model.n
-        H = H0.copy()
-        H[:n, :n] += Pinv
-        Rx = np.zeros((H.shape[0], n))
-        Rx[:n] = Pinv
-        return H, Rx, Rd
-
-    def _window_map(self, L: int, s: int) -> _WindowMap:
-        key = (L, self._arrival_id(s))
-        cached = self._maps.get(key)
-        if cached is not None:
-            return cached
-        if len(self._maps) > 4 * self.horizon + 8:
-            self._maps.clear()
-        H, Rx, Rd = self._window_system(L, s)
-        n = self.model.n
-        full = _solve(H, np.hstack([Rx, Rd]), self._count - 1)
-        G = g0 = None
-        if self.constraints is not None:
-            _, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
-            pad = np.zeros((len(lo0), n))
-            G = np.ascontiguousarray(np.vstack([full, -np.hstack([Rx, Rd]),
-                                                np.hstack([pad, Lo]), np.hstack([pad, Hi])]))
-            g0 = np.concatenate([np.zeros(2 * H.shape[0]), lo0, hi0])
-        wm = _WindowMap(H, Rx, Rd, np.ascontiguousarray(full[:, :n]),
-                        np.ascontiguousarray(full[:, n:]), np.ascontiguousarray(full[-n:, :n]),
-                        np.ascontiguousarray(full[-n:, n:]), G, g0)
-        self._maps[key] = wm
-        return wm
-
-    def _solve_mapped_qp(self, wm: _WindowMap, start: int, L: int, xbar: np.ndarray,
-                         free: np.ndarray) -> np.ndarray:
-        """The constrained window from precomputed matrices; ``free`` is the unconstrained
-        answer, returned as it is when the unconstrained window already satisfies every
-        constraint (then it is the constrained minimizer too, and no QP is solved)."""
-        A = self._window_bounds_maps(L)[0]
-        out = np.empty(wm.G.shape[0])
-        if _filter_kernels.mhe_qp_data(wm.G, wm.g0, A, self._data, start, L, xbar, out):
-            self.last_active = False
-            return free
-        Kn, r = A.shape[1], A.shape[0]
-        return self._qp(wm.H, out[Kn:2 * Kn], A, out[2 * Kn:2 * Kn + r], out[2 * Kn + r:])
-
-    def _window_bounds(self, L: int, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Constraint rows of a full window, with bounds affine in the window data ``d``."""
-        A, lo0, hi0, Lo, Hi = self._window_bounds_maps(L)
-        return A, lo0 + Lo @ d, hi0 + Hi @ d
-
-    def _window_bounds_maps(self, L: int) -> tuple[np.ndarray, ...]:
-        """``A``, ``lo0``, ``hi0``, ``Lo``, ``Hi`` with bounds ``lo0 + Lo d``, ``hi0 + Hi d``."""
-        cached = self._bounds.get(L)
-        if cached is None:
-            model = self.model
-            p, m = model.p, model.m
-            q = L * (p + m)
-
-            def rows_for(vec: np.ndarray):
-                win = vec.reshape(L, p + m)
-                return self.constraints.rows(model, win[:, :p], win[:, p:])
-
-            A, lo0, hi0 = rows_for(np.zeros(q))
-            Lo = np.zeros((len(lo0), q))
-            Hi = np.zeros((len(hi0), q))
-            for c in range(q):
-                e = np.zeros(q)
-                e[c] = 1.0
-                _, lo_c, hi_c = rows_for(e)
-                np.subtract(lo_c, lo0, out=Lo[:, c], where=np.isfinite(lo0))
-                np.subtract(hi_c, hi0, out=Hi[:, c], where=np.isfinite(hi0))
-            lo0 = np.where(np.isfinite(lo0), lo0, -_BIG)
-            hi0 = np.where(np.isfinite(hi0), hi0, _BIG)
-            cached = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
-            self._bounds[L] = cached
-        return cached
-
-    def _qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lo: np.ndarray,
-            hi: np.ndarray) -> np.ndarray:
-        """min 1/2 X'HX + f'X s.t. lo <= A X <= hi by DAQP; returns the window's last state.
-
-        (The window cost is X'HX - 2 rhs'X + const, so ``f = -rhs``.)
-        """
-        global _daqp
-        if _daqp is None:
-            import daqp as _daqp
-        n = self.model.n
-        if A.shape[0] == 0:
-            self.last_active = False
-            return _solve(H, -f, self._count - 1)[-n:]
-        sense = self._sense.get(len(lo))
-        if sense is None:
-            sense = self._sense[len(lo)] = np.zeros(len(lo), dtype=np.int32)
-        # Box bounds on the states are the first rows (an identity block): DAQP takes them as
-        # simple bounds, which its active-set steps handle far more cheaply than general rows.
-        rest = self._rest_rows.get(A.shape)
-        if rest is None:
-            rest = self._rest_rows[A.shape] = np.ascontiguousarray(
-                A[len(f):] if self._state_box else A)
-        x, _, flag, info = _daqp.solve(H, f, rest, hi, lo, sense, primal_tol=_PRIMAL_TOL)
-        if flag < 1:
-            names = {-1: "primal infeasible", -2: "cycling", -3: "unbounded",
-                     -4: "iteration limit", -5: "nonconvex", -6: "initial working set "
-                     "overdetermined"}
-            raise SolverError(f"constraints: the MHE window QP at sample {self._count - 1} "
-                              f"failed: DAQP reports {names.get(flag, 'exit flag ' + str(flag))}")
-        # DAQP meets bounds to its tolerance; on a state box, projecting is exact and harmless
-        last = np.empty(n)
-        self.last_active = _filter_kernels.qp_finish(x, info["lam"], lo, hi, self._state_box,
-                                                     last)
-        return last
-
-    def _solve_direct(self, window: np.ndarray, xbar: np.ndarray, s: int, *,
-                      missing: bool) -> np.ndarray:
-        """Assemble and solve one window from scratch (missing samples, or a one-off weight)."""
+    def _full_bounds(self) -> tuple[np.ndarray, ...] | None:
+        """The full gap-free window's constraint rows, dense, with bounds affine in its data
+        d: ``A``, ``lo0``, ``hi0``, ``Lo``, ``Hi`` with bounds ``lo0 + Lo d``, ``hi0 + Hi d``
+        (absent ones +-_BIG); None when the window is too large to hold densely."""
+        cache = self._cache
+        if cache.bounds is not None:
+            return cache.bounds or None
         model = self.model
-        if not missing:
-            L = len(window)
-            d = window.reshape(-1)
-            H, Rx, Rd = self._window_system(L, s)
-            rhs = Rx @ xbar + Rd @ d
-            if self.constraints is None:
-                self.last_active = False
-                return _solve(H, rhs, self._count - 1)[-model.n:]
-            return self._qp(H, -rhs, *self._window_bounds(L, d))
-        p = model.p
+        n, p, m, L = self._n, self._p, self._m, self.horizon
+        q = L * (p + m)
+        if not self._dense_ok((L + 1) * n, self._rows_per_sample * (L + 1), q):
+            cache.bounds = ()
+            return None
+
+        def rows_for(vec: np.ndarray):
+            win = vec.reshape(L, p + m)
+            return self.constraints.rows(model, win[:, :p], win[:, p:])
+
+        A, lo0, hi0 = rows_for(np.zeros(q))
+        Lo = np.zeros((len(lo0), q))
+        Hi = np.zeros((len(hi0), q))
+        for c in range(q):  # column by column: the bounds are affine in the data
+            e = np.zeros(q)
+            e[c] = 1.0
+            _, lo_c, hi_c = rows_for(e)
+            np.subtract(lo_c, lo0, out=Lo[:, c], where=np.isfinite(lo0))
+            np.subtract(hi_c, hi0, out=Hi[:, c], where=np.isfinite(hi0))
+        lo0 = np.where(np.isfinite(lo0), lo0, -_BIG)
+        hi0 = np.where(np.isfinite(hi0), hi0, _BIG)
+        cache.bounds = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
+        return cache.bounds
+
+    def _dense_ok(self, Kn: int, r: int, q: int) -> bool:
+        """Whether a window QP of Kn variables, r rows and q data is solved densely."""
+        return Kn <= _DENSE_VARS and _dense_bytes(Kn, r, q, self._n) <= self._dense_budget
+
+    def _map_estimate(self, wm: _QPMap, buf: np.ndarray, solve: bool, t: int
+                      ) -> tuple[np.ndarray, bool]:
+        """The estimate from the QP data a map put in ``buf``: the unconstrained window's last
+        state when it is feasible (then it is the constrained minimizer too), else the QP's."""
+        qp = wm.qp
+        Kn = len(qp.D)
+        if not solve:
+            return buf[Kn - self._n:Kn].copy(), False
+        r = len(qp.scale)
+        return self._solve_dense(qp, buf[Kn:2 * Kn], buf[2 * Kn:2 * Kn + r], buf[2 * Kn + r:], t)
+
+    # --------------------------------------------------------------------- one window
+    def _solve_window(self, window: np.ndarray, xbar: np.ndarray, s: int, t: int,
+                      missing: bool) -> tuple[np.ndarray, bool]:
+        """Assemble and solve one window (L, p + m) from scratch, in block-tridiagonal form;
+        ``missing``: whether it holds a missing measurement."""
+        model = self.model
+        n, p = self._n, self._p
+        L = len(window)
         y_w = np.ascontiguousarray(window[:, :p])
         u_w = np.ascontiguousarray(window[:, p:])
-        form = information_form(model, y_w, u_w, xbar, self._arrival(s))
+        Pinv = self._arrival(s)
+        if missing:
+            form = information_form(model, y_w, u_w, xbar, Pinv)
+            Hd, Hs, rhs = form.Hd, form.Hs, form.rhs
+        else:
+            st = self._stack
+            Hd, Hs, rhs = np.empty((L + 1, n, n)), np.empty((L, n, n)), np.empty((L + 1, n))
+            _kernels.information_assemble(np.zeros(L, dtype=np.int64), st["Hkk"], st["Hnn"],
+                                          st["Hoff"], st["Ju_next"], st["Jy_next"], st["Ju_k"],
+                                          st["Jy_k"], y_w, u_w, Pinv, Pinv @ xbar, Hd, Hs, rhs)
+        X = np.empty_like(rhs)
+        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
+        if failed >= 0:
+            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
+                                 "definite; the model's Q (or the arrival covariance) is too "
+                                 "ill-conditioned")
         if self.constraints is None:
-            Hd, Hs = form.Hd.copy(), form.Hs.copy()
-            X = np.empty_like(form.rhs)
-            failed = _kernels.information_solve(Hd, Hs, form.rhs, X, np.empty((0, 0, 0)), False)
-            if failed >= 0:
-                raise NumericalError(f"the MHE window Hessian at sample {self._count - 1} is "
-                                     "not positive definite")
-            self.last_active = False
-            return X[-1].copy()
-        A, lo, hi = self.constraints.rows(model, y_w, u_w)
-        A = A.toarray()
-        lo = np.where(np.isfinite(lo), lo, -_BIG)
-        hi = np.where(np.isfinite(hi), hi, _BIG)
-        H = block_tridiagonal_matrix(form.Hd, form.Hs).toarray()
-        return self._qp(H, -form.rhs.reshape(-1), A, lo, hi)
+            return X[-1].copy(), False
+        bounds = None if missing or L < self.horizon else self._full_bounds()
+        if bounds is None:
+            A, lo, hi = self.constraints.rows(model, y_w, u_w)
+            AX = A @ X.reshape(-1)
+        else:
+            A, lo0, hi0, Lo, Hi = bounds
+            d = window.reshape(-1)
+            lo, hi = lo0 + Lo @ d, hi0 + Hi @ d
+            AX = A @ X.reshape(-1)
+        if np.all(lo <= AX) and np.all(AX <= hi):
+            return X[-1].copy(), False  # the unconstrained minimizer is feasible
+        lo = np.where(lo > -_BIG, lo, -_BIG)
+        hi = np.where(hi < _BIG, hi, _BIG)
+        Kn = X.size
+        if self._dense_ok(Kn, len(lo), 0):
+            A = A if bounds is not None else A.toarray()
+            qp = _scaled_qp(_dense_hessian(Hd, Hs), A, n, self._state_box, lo, hi, t)
+            slo, shi = qp.bounds(lo, hi)
+            return self._solve_dense(qp, -rhs.reshape(-1) / qp.D, slo, shi, t)
+        # too large for a dense active-set solver: the same scaled problem, sparse
+        H = block_tridiagonal_matrix(Hd, Hs)
+        D = np.sqrt(H.diagonal())
+        if not np.all(D > 0.0):
+            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
+                                 "definite")
+        Dinv = sp.diags(1.0 / D)
+        AD = (sp.csr_matrix(A) @ Dinv).tocsr()
+        norms = np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1)).reshape(-1))
+        scale = np.ones(len(lo))
+        np.divide(1.0, norms, out=scale, where=norms > 0.0)
+        slo = np.where(lo > -_BIG, lo * scale, -_BIG)
+        shi = np.where(hi < _BIG, hi * scale, _BIG)
+        z = self._sparse_qp((Dinv @ H @ Dinv).tocsc(), -rhs.reshape(-1) / D,
+                            (sp.diags(scale) @ AD).tocsr(), slo, shi, t, None)
+        last = z[-n:] / D[-n:]
+        if self._state_box:
+            np.clip(last, np.where(lo[Kn - n:Kn] > -_BIG, lo[Kn - n:Kn], -np.inf),
+                    np.where(hi[Kn - n:Kn] < _BIG, hi[Kn - n:Kn], np.inf), out=last)
+        return last, True
+
+    def _solve_dense(self, qp: _ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     t: int) -> tuple[np.ndarray, bool]:
+        """A scaled dense window QP by DAQP, by the sparse solvers if DAQP fails: the window's
+        last state and whether a constraint is active."""
+        n = self._n
+        z, flag, lam = _daqp_solve(qp.H, f, qp.rest, hi, lo, qp.sense)
+        last = np.empty(n)
+        if flag >= 1:
+            active = _filter_kernels.qp_finish(z, lam, lo, hi, False, last)
+        else:
+            reason = _DAQP_FLAGS.get(flag, f"exit flag {flag}")
+            z = self._sparse_qp(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
+            last[:] = z[-n:]
+            active = True
+        last /= qp.D[-n:]
+        if qp.box:
+            # DAQP meets bounds to its tolerance; on the state box, projecting is exact
+            np.minimum(np.maximum(last, qp.lo_last, out=last), qp.hi_last, out=last)
+        return last, bool(active)
+
+    @staticmethod
+    def _sparse_qp(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                   hi: np.ndarray, t: int, first: str | None) -> np.ndarray:
+        """A scaled window QP by OSQP (polished: the exact minimizer of its active set), then
+        by Clarabel, after DAQP failed (``first``: how) or instead of it. Raises
+        InfeasibleError when a solver finds it infeasible and none solves it, else
+        SolverError."""
+        reports = [] if first is None else [f"DAQP: {first}"]
+        infeasible = first == "primal infeasible"
+        for name, solve in (("OSQP", _osqp_solve), ("Clarabel", _clarabel_solve)):
+            z, verdict = solve(H, f, A, lo, hi)
+            if verdict == "solved" and np.all(np.isfinite(z)):
+                return z
+            reports.append(f"{name}: {verdict}")
+            infeasible = infeasible or verdict == "infeasible"
+        if infeasible:
+            raise InfeasibleError(f"constraints: the MHE window at sample {t} is infeasible: no "
+                                  "trajectory of the window meets the constraints with this "
+                                  f"sample ({'; '.join(reports)}); the estimator is unchanged, "
+                                  "so the sample can be skipped or corrected")
+        raise SolverError(f"constraints: the MHE window QP at sample {t} was not solved "
+                          f"({'; '.join(reports)})")
+
+
+def _dense_solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
+    """``H^-1 rhs`` for a dense window Hessian, or a NumericalError naming the sample."""
+    try:
+        out = np.linalg.solve(H, rhs)
+    except np.linalg.LinAlgError:
+        out = None
+    if out is None or not np.all(np.isfinite(out)):
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
+                             "model's Q (or the arrival covariance) is too ill-conditioned")
+    return out
+
+
+def _no_overflow(check: Any, value: Any, name: str, n: int) -> np.ndarray:
+    """``check(value, name, n)``, with a Python int beyond float range a DataError."""
+    try:
+        return check(value, name, n)
+    except OverflowError:
+        raise DataError(f"{name}: expected finite real values, got a number too large for a "
+                        f"float ({describe(value)})") from None
