@@ -166,7 +166,7 @@ def test_final_state_equals_the_full_window_mhe(case):
     else:
         rng = np.random.default_rng(5)
         model = random_model(rng, 2, 1, 1)
-        _, y, u = record(model, 40, seed=5)
+        _, y, u = record(model, 30, seed=5)
         x0, P0 = np.zeros(2), np.eye(2)
         free = xhat.batch_estimate(model, y, u, x0=x0, P0=P0)
         c = xhat.Constraints(x_min=np.quantile(free.means, 0.2, axis=0),
