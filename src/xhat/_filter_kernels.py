@@ -139,13 +139,12 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
             for j in range(n):
                 Pf[k, i, j] = 0.5 * (T[i, j] + T[j, i])
         # The Joseph form is exact to first order in an error dM of the gain, but not to
-        # second: dM Re dM', with |dM| ~ eps cond(Re) |M| (cond estimated from the diagonals).
-        top = 0.0
-        top_inv = 0.0
+        # second: dM Re dM', with |dM| ~ eps cond(Re) |M|; cond of the equilibrated Re (the
+        # one a Cholesky solve feels) is at least max_a Re_aa (Re^-1)_aa.
+        cond = 0.0
         for a in range(no):
-            top = max(top, Reo[a, a])
-            top_inv = max(top_inv, Rinv[a, a])
-        gain_error = (EPS * top * top_inv) ** 2
+            cond = max(cond, Reo[a, a] * Rinv[a, a])
+        gain_error = (EPS * cond) ** 2
         for i in range(n):
             size = _sandwich_size(E, F, P, i)
             second = 0.0
