@@ -106,9 +106,21 @@ def confidence_bounds(
 
 def psd_factor(M: np.ndarray) -> np.ndarray:
     """A square ``F`` with ``F F' = M`` for a symmetric positive semi-definite M (eigh-based,
-    so a singular M is fine)."""
-    w, V = np.linalg.eigh(M)
-    return np.ascontiguousarray(V * np.sqrt(np.clip(w, 0.0, None)))
+    so a singular M is fine).
+
+    The eigen-decomposition is taken of the correlation matrix ``D^-1 M D^-1`` and scaled back,
+    ``F = D V sqrt(w)``: an eigensolver resolves small eigenvalues only to eps times the largest,
+    so a covariance in badly scaled units (variances 1e-12 and 1e6) would otherwise lose its
+    small directions, and the factor of ``T M T`` is then exactly ``T`` times that of ``M``.
+    """
+    d = np.sqrt(np.clip(np.diag(M), 0.0, None))
+    live = d > 0
+    F = np.zeros_like(M)
+    if live.any():
+        dl = d[live]
+        w, V = np.linalg.eigh(M[np.ix_(live, live)] / dl[:, None] / dl[None, :])
+        F[np.ix_(live, np.flatnonzero(live))] = dl[:, None] * V * np.sqrt(np.clip(w, 0.0, None))
+    return np.ascontiguousarray(F)
 
 
 def kalman_filter(

@@ -10,7 +10,7 @@ import numpy as np
 from . import _kernels
 from ._validate import as_inputs, as_positive_int, as_state, check_model
 from .exceptions import ShapeError
-from .kalman import check_finite
+from .kalman import check_finite, psd_factor
 from .model import LinearModel
 
 __all__ = ["Trajectory", "simulate"]
@@ -92,9 +92,9 @@ def simulate(
                          f"got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
-    # eigh rather than Cholesky: Q may be singular (noise-free states).
-    vals, vecs = np.linalg.eigh(joint)
-    factor = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    # eigh rather than Cholesky: Q may be singular (noise-free states); in the joint
+    # covariance's own units, so that rescaled models draw exactly rescaled noise.
+    factor = psd_factor(joint)
     noise = rng.standard_normal((N, n + p)) @ factor.T
     w = np.ascontiguousarray(noise[:, :n])
     v = np.ascontiguousarray(noise[:, n:])
