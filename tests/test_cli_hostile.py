@@ -271,23 +271,25 @@ def test_main_puts_the_sigterm_handler_back(files, capsys):
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-@pytest.mark.xfail(strict=True, reason="xhat/__init__.py imports every module (numba, scipy, "
-                   "cvxpy) before xhat.cli.main can catch anything; needs lazy imports there")
-def test_an_interrupt_while_importing_is_one_line(tmp_path):
+@pytest.mark.parametrize("first", ["numpy", "scipy", "numba"])
+def test_an_interrupt_while_importing_is_one_line(tmp_path, first):
     # Ctrl-C during the half second of imports, made deterministic: the first import of numba
     # raises KeyboardInterrupt, as the signal would.
     prelude = textwrap.dedent("""
         import builtins
         real_import = builtins.__import__
         def interrupted(name, *args, **kwargs):
-            if name.startswith("numba"):
+            if name.startswith(FIRST):
                 builtins.__import__ = real_import
                 raise KeyboardInterrupt
             return real_import(name, *args, **kwargs)
         builtins.__import__ = interrupted
     """)
-    proc = _python(prelude + MAIN, ["lab", "--samples", "5", "--no-plots", "--out",
-                                    tmp_path / "lab"], cwd=tmp_path)
+    # the console script's own entry point (pyproject's [project.scripts])
+    launch = "from xhat._launch import main\nsys.exit(main())\n"
+    proc = _python(f"FIRST = {first!r}\n" + prelude + launch,
+                   ["lab", "--samples", "5", "--no-plots", "--out", tmp_path / "lab"],
+                   cwd=tmp_path)
     assert proc.returncode == 130 and proc.stderr == "xhat: interrupted\n", proc.stderr
 
 

@@ -1,35 +1,34 @@
-"""xhat: optimal state estimation for discrete-time linear systems."""
+"""xhat: optimal state estimation for discrete-time linear systems.
 
-from .batch import BatchResult, batch_estimate, batch_problem
-from .constraints import Constraints
-from .exceptions import (
-    DataError,
-    InfeasibleError,
-    NotDetectableError,
-    NumericalError,
-    ShapeError,
-    SolverError,
-    XhatError,
-)
-from .kalman import KalmanResult, kalman_filter
-from .lmi import LMIDesign, lmi_gain, robust_gain
-from .mhe import MHEResult, MovingHorizonEstimator
-from .model import LinearModel, tank
-from .simulate import Trajectory, simulate
-from .smoother import SmootherResult, rts_smoother
-from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter
+The public names are loaded on first use (PEP 562), so that ``import xhat`` costs nothing until
+something is used, and the command line can answer an interrupt that arrives while numpy, scipy
+and the compiled kernels are still loading with one line instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-
-def __getattr__(name: str):
-    # xhat.diagnostics needs scipy.stats, whose import costs more than the rest of xhat
-    # together: load it on first use.
-    if name == "diagnostics":
-        import importlib
-
-        return importlib.import_module(".diagnostics", __name__)
-    raise AttributeError(f"module 'xhat' has no attribute {name!r}")
+# public name -> the module that defines it
+_WHERE = {
+    "BatchResult": "batch", "batch_estimate": "batch", "batch_problem": "batch",
+    "Constraints": "constraints",
+    "DataError": "exceptions", "InfeasibleError": "exceptions",
+    "NotDetectableError": "exceptions", "NumericalError": "exceptions",
+    "ShapeError": "exceptions", "SolverError": "exceptions", "XhatError": "exceptions",
+    "KalmanResult": "kalman", "kalman_filter": "kalman",
+    "LMIDesign": "lmi", "lmi_gain": "lmi", "robust_gain": "lmi",
+    "MHEResult": "mhe", "MovingHorizonEstimator": "mhe",
+    "LinearModel": "model", "tank": "model",
+    "Trajectory": "simulate", "simulate": "simulate",
+    "SmootherResult": "smoother", "rts_smoother": "smoother",
+    "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
+    "steady_state": "steady", "steady_state_filter": "steady",
+}
+_MODULES = {"diagnostics"}
 
 __all__ = [
     "BatchResult",
@@ -63,3 +62,40 @@ __all__ = [
     "steady_state_filter",
     "tank",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    elif name in _MODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module 'xhat' has no attribute {name!r}")
+    globals()[name] = value  # later lookups are plain attribute reads
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
+
+
+if TYPE_CHECKING:  # what the names are, for type checkers and editors
+    from . import diagnostics
+    from .batch import BatchResult, batch_estimate, batch_problem
+    from .constraints import Constraints
+    from .exceptions import (
+        DataError,
+        InfeasibleError,
+        NotDetectableError,
+        NumericalError,
+        ShapeError,
+        SolverError,
+        XhatError,
+    )
+    from .kalman import KalmanResult, kalman_filter
+    from .lmi import LMIDesign, lmi_gain, robust_gain
+    from .mhe import MHEResult, MovingHorizonEstimator
+    from .model import LinearModel, tank
+    from .simulate import Trajectory, simulate
+    from .smoother import SmootherResult, rts_smoother
+    from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter
