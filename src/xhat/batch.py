@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _kernels, _qp
+from . import _batch_kernels, _kernels, _memory, _qp
 from ._validate import all_finite, as_batch, as_batch_state, as_covariance, as_state, model_and_data
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError
@@ -292,6 +292,9 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     """Series (S, N, p) sharing one observation pattern: one factorization, S solves."""
     nser, N, p = y3.shape
     n = model.n
+    _memory.require(8.0 * ((3 * N + 3) * n * n + nser * ((2 * N + 1) * n + N * p)), "y",
+                    f"the full-information estimate of {nser} series x {N} samples "
+                    "(trajectories and their covariances)", "split the record or the batch")
     observed, pattern = observation_patterns(~np.isnan(y3[0]))
     stack, W = _stacked_weights(model, observed)
     Dinv = np.empty((N + 2, n, n))

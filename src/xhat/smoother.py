@@ -7,7 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
+from . import _kernels, _memory
+from ._validate import as_batch
 from .exceptions import NumericalError
 from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
 from .model import LinearModel
@@ -76,6 +77,9 @@ def rts_smoother(
     >>> s.means.shape, bool(s.covariances[10, 0, 0] < 0.4602)
     ((51, 1), True)
     """
+    N = as_batch(model, y, u)[0].shape[1]
+    _memory.require(16.0 * (N + 1) * model.n**2, "y",
+                    f"the smoother's gains and covariances of {N} samples", "split the record")
     filt = kalman_filter(model, y, u, x0=x0, P0=P0)
     batch = filt.filtered_means.shape[:-2]
     N, n = filt.filtered_means.shape[-2:]
