@@ -273,9 +273,7 @@ SCALE = settings(max_examples=25, deadline=None)
 def scaled_problems(draw):
     """A random small model with one kind of box, at quantiles of the unconstrained estimate
     (so it binds, and on its own it is always feasible), and diagonal rescalings of states,
-    outputs and inputs anywhere in 1e-9..1e9 (within one vector spread over at most two
-    decades, as the model's own definiteness checks are relative to the largest entry of Q,
-    R and P0)."""
+    outputs and inputs, each factor anywhere in 1e-9..1e9."""
     seed = draw(st.integers(0, 2**32 - 1))
     kind = draw(st.sampled_from(["x", "w", "v"]))
     n, m = draw(st.integers(1, 3)), draw(st.integers(0, 2))
@@ -295,13 +293,10 @@ def scaled_problems(draw):
                    w_max=np.quantile(free.process_noise, hi, axis=0))
     else:
         box = dict(v_min=np.quantile(free.measurement_noise, lo, axis=0))
-    exps = [draw(st.floats(-8.0, 8.0)) for _ in range(3)]
+    def factors(k):
+        return 10.0 ** np.array([draw(st.floats(-9.0, 9.0)) for _ in range(k)])
 
-    def factors(k, e):
-        return 10.0 ** np.clip(e + np.array([draw(st.floats(-1.0, 1.0)) for _ in range(k)]),
-                               -9.0, 9.0)
-
-    return model, y, u, x0, box, factors(n, exps[0]), factors(p, exps[1]), factors(m, exps[2])
+    return model, y, u, x0, box, factors(n), factors(p), factors(m)
 
 
 @SCALE
