@@ -1,5 +1,7 @@
 """Property tests: random models and data give a result or an XhatError, never anything else."""
 
+from decimal import Decimal
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -22,6 +24,54 @@ def arrays(draw, shape):
     return a
 
 
+class _Unconvertible:
+    """An array-like whose conversion fails."""
+
+    def __init__(self, exc):
+        self.exc = exc
+
+    def __array__(self, dtype=None, copy=None):
+        raise self.exc
+
+
+def _at(a, rng):
+    return tuple(int(rng.integers(0, s)) for s in a.shape)
+
+
+@st.composite
+def disguised(draw, a):
+    """The same values as another type (lists, masked, object, long double), or a hostile one:
+    a Python int or a Decimal beyond float64, a masked or None entry, an unconvertible object."""
+    kind = draw(st.sampled_from(["array"] * 12 + ["list", "masked", "masked_none", "object",
+                                                  "longdouble", "int_10**400", "decimal_1e400",
+                                                  "none", "unconvertible", "memory"]))
+    a = np.array(a, dtype=float)
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    if kind == "array" or (not a.size and kind not in ("unconvertible", "memory")):
+        return a
+    if kind == "list":
+        return a.tolist()
+    if kind == "masked":  # a mask with something masked, over a placeholder far off
+        mask = np.zeros(a.shape, bool)
+        mask[_at(a, rng)] = True
+        return np.ma.masked_array(np.where(mask, 1e6, a), mask=mask)
+    if kind == "masked_none":
+        return np.ma.masked_array(a)
+    if kind == "longdouble":
+        out = a.astype(np.longdouble)
+        out[_at(a, rng)] = np.longdouble("1e4000")
+        return out
+    if kind == "unconvertible":
+        return _Unconvertible(RuntimeError("cannot convert"))
+    if kind == "memory":
+        return _Unconvertible(MemoryError())
+    out = a.astype(object)
+    if kind != "object":
+        out[_at(a, rng)] = {"int_10**400": 10**400, "decimal_1e400": Decimal("-1e400"),
+                            "none": None}[kind]
+    return out
+
+
 @st.composite
 def maybe_wrong(draw, n):
     """A size that is usually ``n`` and sometimes not."""
@@ -36,7 +86,8 @@ def problems(draw):
     G = draw(arrays((n + p, n + p)))
     J = G @ G.T + draw(st.sampled_from([0.0, 1e-3, 1.0])) * np.eye(n + p)
     if draw(st.integers(0, 5)) == 0:
-        J = J + draw(arrays((n + p, n + p)))  # most likely no longer a covariance
+        with np.errstate(invalid="ignore"):  # inf - inf: a NaN entry, refused by name
+            J = J + draw(arrays((n + p, n + p)))  # most likely no longer a covariance
     kwargs = dict(
         A=A * draw(st.sampled_from([0.5, 1.0, 2.0])),
         B=draw(arrays((draw(maybe_wrong(n)), m))) if m else None,
@@ -45,6 +96,9 @@ def problems(draw):
         Q=J[:n, :n], R=J[n:, n:],
         S=J[:n, n:] if draw(st.booleans()) else None,
     )
+    if draw(st.integers(0, 3)) == 0:
+        key = draw(st.sampled_from(sorted(k for k, v in kwargs.items() if v is not None)))
+        kwargs[key] = draw(disguised(kwargs[key]))
     y = draw(arrays((N, draw(maybe_wrong(p)))))
     if draw(st.booleans()):
         y[draw(arrays((N, y.shape[1]))) > 1.0] = np.nan
@@ -53,14 +107,24 @@ def problems(draw):
     F = draw(arrays((n, n)))
     P0 = F @ F.T + draw(st.sampled_from([0.0, 1e-2, 1.0])) * np.eye(n)
     if draw(st.integers(0, 4)) == 0:
-        P0 = P0 + draw(arrays((n, n)))
+        with np.errstate(invalid="ignore"):
+            P0 = P0 + draw(arrays((n, n)))
+    if draw(st.booleans()):
+        y = draw(disguised(y))
+    if u is not None and draw(st.booleans()):
+        u = draw(disguised(u))
+    if draw(st.integers(0, 3)) == 0:
+        x0 = draw(disguised(x0))
+    if draw(st.integers(0, 3)) == 0:
+        P0 = draw(disguised(P0))
     return kwargs, y, u, x0, P0
 
 
 def _outcome(call):
     try:
         call()
-    except xhat.XhatError:
+    except xhat.XhatError as exc:
+        assert isinstance(exc, ValueError), exc  # caused by the input, so a ValueError
         return "error"
     return "ok"
 
@@ -85,7 +149,9 @@ def test_every_estimator_gives_a_result_or_an_xhat_error(problem):
         lambda: xhat.MovingHorizonEstimator(model, 3, x0=x0, P0=P0).run(y, u),
         lambda: xhat.MovingHorizonEstimator(
             model, 2, x0=x0, P0=P0, constraints=xhat.Constraints(x_min=-5.0)).run(y, u),
-        lambda: xhat.simulate(model, u if u is not None else len(y), x0, seed=1),
+        # (an unconvertible u for simulate: see test_bad_input's xfail on simulate)
+        lambda: xhat.simulate(model, 5 if u is None or isinstance(u, _Unconvertible) else u, x0,
+                              seed=1),
     ]
     outcomes = [_outcome(call) for call in calls]
     assert set(outcomes) <= {"ok", "error"}
