@@ -3,6 +3,7 @@ long records with store='means' stay bounded by their outputs, converged or not.
 
 from __future__ import annotations
 
+import importlib
 import tracemalloc
 
 import numpy as np
@@ -10,7 +11,8 @@ import pytest
 
 import xhat
 import xhat._memory
-import xhat.kalman
+
+filter_module = importlib.import_module("xhat.kalman")  # xhat.kalman is the estimator system
 
 
 @pytest.fixture
@@ -42,7 +44,7 @@ def test_means_only_even_beyond_memory_is_refused_before_allocating(small_machin
 def test_means_only_memory_is_bounded_when_the_covariance_never_converges(monkeypatch, method):
     # a random walk observed without process noise: P ~ 1/k never converges, so today's
     # covariance buffers would grow with the record; in pieces they stay at PIECE_BYTES
-    monkeypatch.setattr(xhat.kalman, "PIECE_BYTES", 1 << 16)
+    monkeypatch.setattr(filter_module, "PIECE_BYTES", 1 << 16)
     model = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.zeros((2, 2)), R=1.0)
     N = 100_000 if method == "standard" else 30_000
     y = np.random.default_rng(0).normal(size=(N, 1))
@@ -62,7 +64,7 @@ def test_means_only_memory_is_bounded_when_the_covariance_never_converges(monkey
 
 @pytest.mark.parametrize("method", ["standard", "square_root"])
 def test_means_in_pieces_equal_the_whole_run(monkeypatch, method):
-    monkeypatch.setattr(xhat.kalman, "PIECE_BYTES", 1 << 12)
+    monkeypatch.setattr(filter_module, "PIECE_BYTES", 1 << 12)
     rng = np.random.default_rng(3)
     model = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.zeros((2, 2)), R=1.0)
     y = rng.normal(size=(2, 1500, 1))

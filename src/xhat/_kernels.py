@@ -466,6 +466,8 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
                 post[no + i, j] = Ps[i, j]
             for j in range(p + n):
                 pre[no + i, n + j] = F[p + i, j]
+        if not np.isfinite(pre).all():  # the factor overflowed: no QR of infinities
+            return math.nan, k
         Lp = _lower_factor(pre)
         Lf = _lower_factor(post)
         # normalized innovation z = Re^-1/2 e_o by forward substitution

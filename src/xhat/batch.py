@@ -317,7 +317,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"],
                          stack["Jy_k"], W, Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv,
                          y3, u3, x03, X, w, v, cost)
-    check_estimates(X, cost)
+    check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
     return BatchResult(X, w, v, cost, cov, "solved")

@@ -336,15 +336,17 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
 
 
 _TOO_LARGE = ("the inputs, measurements or prior mean x0 are too large for floating point "
-              "with this model; rescale the units")
+              "with this model (rescale the units), or an unstable mode that the measurements "
+              "do not see grows without bound")
 
 
-def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None) -> None:
-    """Refuse means (S, N+1, n) that overflowed, and a log-likelihood that did (an innovation
-    so large that its square is infinite), naming the first sample."""
+def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None,
+                    what: str = "log-likelihood") -> None:
+    """Refuse means (S, N+1, n) that overflowed, and a log-likelihood (or cost) that did (an
+    innovation so large that its square is infinite), naming the first sample."""
     check_finite(means, "the state estimate", _TOO_LARGE, axis=-2)
     if loglik is not None and not all_finite(loglik):
-        raise NumericalError(f"the log-likelihood overflowed: {_TOO_LARGE}")
+        raise NumericalError(f"the {what} overflowed: {_TOO_LARGE}")
 
 
 def expand(compact: np.ndarray, total: int) -> np.ndarray:
