@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 import reprlib
+import string
 from collections.abc import Sequence
 from decimal import Decimal
 from typing import Any
@@ -309,9 +310,9 @@ def as_state(value: Any, name: str, n: int) -> np.ndarray:
 def squares_fit(arr: np.ndarray) -> bool:
     """Whether the sum of squares is finite, in one pass: then there is no NaN, no infinity and
     no entry above ``LARGEST`` (otherwise the caller looks closer)."""
-    flat = arr.reshape(-1)
+    axes = string.ascii_letters[:arr.ndim]
     with np.errstate(over="ignore", invalid="ignore"):
-        total = float(np.dot(flat, flat))
+        total = float(np.einsum(f"{axes},{axes}->", arr, arr))  # no temporary, any layout
     return math.isfinite(total)
 
 
@@ -373,8 +374,8 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
     arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False, mask_missing=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
-    if (arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] != (arr.shape[-2] if N is None else N)
-            or arr.shape[-2] == 0):
+    if (arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] == 0
+            or (N is not None and arr.shape[-2] != N)):
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({size}, {m}) but found "
                          f"{arr.shape}")
     if not squares_fit(arr):
@@ -406,8 +407,8 @@ def as_probability(level: Any, name: str = "level") -> float:
 def as_choice(value: Any, name: str, choices: Sequence[str]) -> str:
     """One of a fixed set of strings."""
     if not isinstance(value, str) or value not in choices:
-        raise ShapeError(f"{name}: expected one of {', '.join(map(repr, choices))}, got "
-                         f"{value!r}")
+        given = repr(value) if isinstance(value, str) else describe(value)
+        raise ShapeError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {given}")
     return str(value)
 
 
