@@ -2,7 +2,9 @@
 
 Unconstrained, the normal equations are block-tridiagonal and are solved exactly in O(N n^3) by
 a compiled block LDL' recursion, which also yields the smoothed covariances. With constraints
-the same quadratic is handed, as sparse matrices, to the interior-point QP solver Clarabel.
+the same quadratic is solved exactly by an active-set iteration on its sparse KKT system (the
+interior-point solver Clarabel, then OSQP, only to find the active set when that iteration
+cannot), and the answer is verified against the problem's own scale (``_qp``).
 ``batch_problem`` returns the problem as a cvxpy ``Problem`` for users who want to add their own
 convex terms (the YALMIP route of the lab).
 """
@@ -252,7 +254,8 @@ def batch_estimate(
     P0 : (n, n) array_like
         Prior covariance of ``x[0]`` (the lab's P1).
     constraints : Constraints, optional
-        Bounds on states and noises, ``G x <= h``; solved as a sparse QP by Clarabel.
+        Bounds on states and noises, ``G x <= h``; the sparse QP is solved exactly (active
+        bounds met bitwise), with Clarabel and OSQP to find the active set when needed.
 
     Returns
     -------

@@ -217,7 +217,7 @@ def _drain_methods(level: float) -> tuple[np.ndarray, list[MethodResult]]:
 
     runs = [("kalman", "unconstrained Kalman filter", True, kalman_run),
             ("mhe", f"MHE, Nw = {HORIZON}, x >= 0 (DAQP)", True, mhe_run),
-            ("batch", "full information, x >= 0 (Clarabel)", False, batch_run)]
+            ("batch", "full information, x >= 0 (exact QP)", False, batch_run)]
     out = []
     for name, description, predictor, fn in runs:
         (means, cov), seconds = _timed(fn, repeats=3)
