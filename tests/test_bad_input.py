@@ -404,9 +404,6 @@ def test_masked_measurements_are_missing(entry):
 
 @pytest.mark.parametrize("u", [_RaisingArray(RuntimeError("no array today")),
                                _RaisingArray(MemoryError())], ids=["raises", "memory"])
-@pytest.mark.xfail(reason="simulate.py counts the samples with np.asarray(u) before validating "
-                          "u (as_inputs(u, m, None, ...) would do both); not this change's file",
-                   raises=(RuntimeError, MemoryError), strict=False)
 def test_simulate_with_an_unconvertible_input_names_u(u):
     _check(lambda: xhat.simulate(MODEL, u, X0), "u", ValueError)
 

@@ -169,3 +169,16 @@ def test_data_values_are_usable_up_to_the_square_root_of_the_float64_range():
         as_outputs(y, 2)
     y[3, 1] = np.nan  # missing values do not count as large
     assert np.isnan(as_outputs(y, 2)[3, 1])
+
+
+def test_a_result_built_with_mismatched_shapes_gives_no_bounds():
+    r = xhat.kalman_filter(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2)
+    odd = xhat.KalmanResult(r.predicted_means, r.predicted_covariances[:3], r.filtered_means,
+                            r.filtered_covariances, r.gains, r.innovations,
+                            r.innovation_covariances, r.log_likelihood)
+    with pytest.raises(xhat.ShapeError, match="covariances: expected the shape"):
+        odd.interval(0.95)
+    s = xhat.rts_smoother(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2)
+    odd = xhat.SmootherResult(s.means[:, :0], s.covariances, s.filter)
+    with pytest.raises(xhat.ShapeError, match="covariances: expected the shape"):
+        odd.interval(0.95)

@@ -100,6 +100,10 @@ def confidence_bounds(
     """``means -+ z sqrt(diag(covariances))`` with the normal quantile for ``level``."""
     # from the tail, 1 - level, which stays exact (and positive) for a level next to 1
     z = -NormalDist().inv_cdf(0.5 * (1.0 - as_probability(level)))
+    means, covariances = np.asarray(means), np.asarray(covariances)
+    if covariances.shape[-2:] != (means.shape[-1],) * 2 or covariances.shape[:-1] != means.shape:
+        raise ShapeError(f"covariances: expected the shape {(*means.shape, means.shape[-1])} of "
+                         f"the means {means.shape}, got {covariances.shape}")
     sd = np.sqrt(np.clip(np.diagonal(covariances, axis1=-2, axis2=-1), 0.0, None))
     return means - z * sd, means + z * sd
 

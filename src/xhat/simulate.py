@@ -78,11 +78,8 @@ def simulate(
     if u is None:
         raise ShapeError(f"u: expected inputs of shape (N, {m}) (or N for a model without "
                          "inputs), got None")
-    arr = np.asarray(u) if not isinstance(u, np.ndarray) else u
-    N = arr.shape[0] if arr.ndim >= 1 else 0
-    if N == 0:
-        raise ShapeError(f"u: expected at least one sample of shape (N, {m}), got {arr.shape}")
-    u = np.ascontiguousarray(as_inputs(u, m, N, required=True))
+    u = np.ascontiguousarray(as_inputs(u, m, None, required=True))  # counts the samples
+    N = u.shape[-2]
     if u.ndim != 2:
         raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) but found {u.shape}")
     x0 = as_state(x0, "x0", n)
