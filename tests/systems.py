@@ -36,3 +36,26 @@ def solve_tight(problem) -> float:
     """Solve a cvxpy problem by Clarabel with tolerances tighter than the default 1e-8."""
     return problem.solve(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11,
                          tol_feas=1e-11)
+
+
+def rescaled(model: xhat.LinearModel, tx: np.ndarray, ty: np.ndarray,
+             tu: np.ndarray | None = None) -> xhat.LinearModel:
+    """The model in the units ``x' = tx x``, ``y' = ty y``, ``u' = tu u`` (diagonal factors)."""
+    tu = np.ones(model.m) if tu is None else tu
+    return xhat.LinearModel(
+        tx[:, None] * model.A / tx, tx[:, None] * model.B / tu, ty[:, None] * model.C / tx,
+        ty[:, None] * model.D / tu, Q=tx[:, None] * model.Q * tx,
+        R=ty[:, None] * model.R * ty, S=tx[:, None] * model.S * ty)
+
+
+def steady_or_refused(model: xhat.LinearModel, moved: xhat.LinearModel):
+    """The steady state of ``model``; or None when it has none, after checking that the same
+    model in other units (``moved``) is refused too."""
+    try:
+        return xhat.steady_state(model)
+    except xhat.NotDetectableError:
+        try:
+            xhat.steady_state(moved)
+        except xhat.NotDetectableError:
+            return None
+        raise AssertionError("refused in one set of units, accepted in another") from None

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from systems import rescaled, steady_or_refused
 
 import xhat
 from xhat.riccati import balance
@@ -124,14 +125,8 @@ def test_solution_and_verdicts_transform_exactly_with_the_units(seed, log_tx, lo
     J = G @ G.T / 5 + 0.1 * np.eye(5)
     Tx, Ty = 10.0 ** np.array(log_tx), 10.0 ** np.array(log_ty)
     base = xhat.LinearModel(A, None, C, Q=J[:3, :3], R=J[3:, 3:], S=J[:3, 3:])
-    moved = xhat.LinearModel(Tx[:, None] * A / Tx, None, Ty[:, None] * C / Tx,
-                             Q=Tx[:, None] * J[:3, :3] * Tx, R=Ty[:, None] * J[3:, 3:] * Ty,
-                             S=Tx[:, None] * J[:3, 3:] * Ty)
-    try:
-        ss = xhat.steady_state(base)
-    except xhat.NotDetectableError:
-        with pytest.raises(xhat.NotDetectableError):
-            xhat.steady_state(moved)
+    moved = rescaled(base, Tx, Ty)
+    if (ss := steady_or_refused(base, moved)) is None:
         return
     ss2 = xhat.steady_state(moved)
     back = ss2.P / Tx[:, None] / Tx

@@ -13,18 +13,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from systems import random_model
+from systems import random_model, rescaled, steady_or_refused
 
 import xhat
 
 RTOL = 1e-8  # relative to each quantity's own scale (its standard deviation)
-
-
-def rescaled(model: xhat.LinearModel, tx, ty, tu) -> xhat.LinearModel:
-    return xhat.LinearModel(
-        tx[:, None] * model.A / tx, tx[:, None] * model.B / tu, ty[:, None] * model.C / tx,
-        ty[:, None] * model.D / tu, Q=tx[:, None] * model.Q * tx,
-        R=ty[:, None] * model.R * ty, S=tx[:, None] * model.S * ty)
 
 
 def close_in_units(got, want, sd, what):
@@ -89,11 +82,7 @@ def test_every_estimator_transforms_exactly(seed, lx, ly, lu, gaps):
     cov_close(b2.covariances / tx[:, None] / tx, b.covariances, "batch covariances")
     assert b2.cost == pytest.approx(b.cost, rel=1e-8, abs=1e-8)
 
-    try:
-        ss = xhat.steady_state(model)
-    except xhat.NotDetectableError:
-        with pytest.raises(xhat.NotDetectableError):
-            xhat.steady_state(moved)
+    if (ss := steady_or_refused(model, moved)) is None:
         return
     ss2 = xhat.steady_state(moved)
     cov_close(ss2.P / tx[:, None] / tx, ss.P, "steady P")

@@ -234,6 +234,18 @@ def as_matrix(
     return arr
 
 
+def as_square(value: Any, name: str) -> np.ndarray:
+    """A square ``(n, n)`` float matrix with at least one row (a state matrix)."""
+    A = as_matrix(value, name, (None, None))
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected a square matrix but "
+                         f"found {A.shape}")
+    if n == 0:
+        raise ShapeError(f"{name}: expected at least one state, got shape {A.shape}")
+    return A
+
+
 def _fmt(shape: Sequence[int | None]) -> str:
     return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._validate import as_covariance, as_matrix, as_real_array
+from ._validate import as_covariance, as_matrix, as_real_array, as_square
 from .exceptions import ShapeError
 
 __all__ = ["LinearModel", "tank"]
@@ -181,13 +181,8 @@ def tank(
 
 def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
     """A square A (n, n) and B (n, m), with B = None meaning no inputs."""
-    A = as_matrix(A, "A", (None, None))
+    A = as_square(A, "A")
     n = A.shape[0]
-    if A.shape != (n, n):
-        raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
-                         f"{A.shape}")
-    if n == 0:
-        raise ShapeError(f"A: expected at least one state, got shape {A.shape}")
     B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
     return A, B
 

@@ -17,6 +17,7 @@ from ._validate import (
     as_choice,
     as_matrix,
     as_positive_int,
+    as_square,
     check_model,
 )
 from .exceptions import DataError, NotDetectableError, ShapeError
@@ -139,13 +140,8 @@ class Estimator:
     inputs_required: bool
 
     def __post_init__(self) -> None:
-        A = as_matrix(self.A, "A", (None, None))
+        A = as_square(self.A, "A")
         n = A.shape[0]
-        if A.shape != (n, n):
-            raise ShapeError(f"Incompatible dimensions of A: expected a square matrix but found "
-                             f"{A.shape}")
-        if n == 0:
-            raise ShapeError(f"A: expected at least one state, got shape {A.shape}")
         m = as_positive_int(self.n_inputs, "n_inputs", minimum=0)
         B = as_matrix(self.B, "B", (n, None))
         p = B.shape[1] - m
