@@ -19,16 +19,16 @@ sample, holds a missing measurement, or the arrival weight still moves) is assem
 afresh in its block-tridiagonal form, in O(L n^3) for L samples.
 
 Memory is linear in the horizon: the buffers grow with the samples actually received, the
-unconstrained map is computed from the block-tridiagonal factorization (one ``n x (n + L (p +
-m))`` matrix kept), and only the full window's map is kept. Dense constrained windows are used
-while they are small; larger ones go to the sparse interior-point solver Clarabel. A horizon
-whose buffers could not fit in this machine's memory is refused when the estimator is built.
+unconstrained map comes from block-tridiagonal solves (one ``n x L (p + m)`` matrix is kept), and
+only the full window's map is kept. A horizon whose buffers could not fit in this machine's memory
+is refused when the estimator is built, with the size it would need. Constrained windows are
+solved densely by DAQP while small (up to ``_DENSE_VARS`` variables); larger ones as sparse QPs.
 
 Every window QP is solved in scaled variables (the Hessian unit-diagonal, every constraint row of
 unit norm), so that the solvers' tolerances mean the same in any units. A QP that DAQP does not
-solve goes to Clarabel (and, for the sparse route, to OSQP) before anything is reported: an
-infeasible window raises :class:`~xhat.InfeasibleError`, only a problem that every solver fails
-on a :class:`~xhat.SolverError`. A failed update changes nothing.
+solve goes to OSQP (polished to its exact active-set solution) and then Clarabel before anything
+is reported: an infeasible window raises :class:`~xhat.InfeasibleError`, and only a feasible one
+that every solver fails on a :class:`~xhat.SolverError`. A failed update changes nothing.
 """
 
 from __future__ import annotations
@@ -267,7 +267,7 @@ def _osqp_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
                      np.where(lo > -_BIG, lo, -np.inf), np.where(hi < _BIG, hi, np.inf),
                      verbose=False, eps_abs=_QP_TOL, eps_rel=_QP_TOL, polishing=True,
                      max_iter=100000)
-        res = solver.solve()
+        res = solver.solve(raise_error=False)  # a failure is a status, read below
         status = str(res.info.status)
     except Exception as exc:  # a breakdown inside the solver is reported, not raised
         return None, f"an error ({type(exc).__name__}: {exc})"
