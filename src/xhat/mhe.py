@@ -72,6 +72,7 @@ _DENSE_VARS = 200
 _DENSE_CAP = 64 * 2**20
 _daqp = None  # imported on the first constrained solve
 _EMPTY3 = np.empty((0, 0, 0))
+_ACTIVE = np.ones(1)  # multipliers that say "a constraint is active"
 
 
 def _memory_bytes() -> int:
@@ -145,20 +146,20 @@ class _LinearMap:
 class _ScaledQP:
     """``min 1/2 z'Hz + f'z  s.t.  lo <= A z <= hi`` in the scaled variables ``z = D X``.
 
-    ``D = sqrt(diag H)`` makes the Hessian unit-diagonal and every constraint row is scaled to
-    unit norm (the state box to the identity, which DAQP takes as simple bounds), so DAQP's
-    absolute tolerances mean the same whatever the units of the states.
+    ``D ~ sqrt(diag H)`` makes the Hessian's diagonal about one and every constraint row is
+    scaled to about unit norm (the state box to the identity, which DAQP takes as simple
+    bounds), so DAQP's absolute tolerances mean the same whatever the units of the states. The
+    scales are powers of two: scaling is exact, and a bound met in ``z`` is met in ``X``.
     """
 
-    H: np.ndarray        # (Kn, Kn), unit diagonal
+    H: np.ndarray        # (Kn, Kn), diagonal in [1/4, 1)
     D: np.ndarray        # (Kn,)
     scale: np.ndarray    # (r,) row scales: scaled bounds are scale * bounds
     rows: np.ndarray     # (r, Kn) scale * A, in the unscaled X (the feasibility test)
     rest: np.ndarray     # the rows past the state box, in z (DAQP's A)
     sense: np.ndarray    # (r,) int32 zeros
     box: bool            # the first Kn rows are the state box
-    lo_last: np.ndarray | None  # the last state's box in the original units, or None
-    hi_last: np.ndarray | None
+    inv_last: np.ndarray  # (n,) 1 / D of the last state
 
     def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Original bounds (absent: +-inf or +-_BIG) in the scaled rows."""
@@ -173,32 +174,33 @@ class _ScaledQP:
             else rest
 
 
-def _scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, lo: np.ndarray,
-               hi: np.ndarray, sample: int) -> _ScaledQP:
-    """Scale a dense window QP (see :class:`_ScaledQP`); ``lo``, ``hi`` original bounds."""
-    d = np.diag(H).copy()
-    if not np.all(d > 0.0) or not np.all(np.isfinite(d)):
+def _power_of_two(x: np.ndarray) -> np.ndarray:
+    """``2^e`` with ``2^(e-1) <= x < 2^e`` (1 where x is zero): a scale that rounds nothing."""
+    return np.ldexp(1.0, np.frexp(x)[1])
+
+
+def _scaling(H_diag: np.ndarray, sample: int) -> np.ndarray:
+    """The variables' scales ``D ~ sqrt(diag H)`` of a window QP, powers of two."""
+    if not np.all(H_diag > 0.0) or not np.all(np.isfinite(H_diag)):
         raise NumericalError(f"the MHE window Hessian at sample {sample} is not positive "
                              "definite; the model's Q (or the arrival covariance) is too "
                              "ill-conditioned")
-    D = np.sqrt(d)
+    return _power_of_two(np.sqrt(H_diag))
+
+
+def _scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int) -> _ScaledQP:
+    """Scale a dense window QP ``H``, rows ``A`` (see :class:`_ScaledQP`)."""
+    D = _scaling(np.diag(H), sample)
     Hs = H / D[:, None] / D[None, :]
-    Hs = 0.5 * (Hs + Hs.T)
     AD = A / D[None, :]
-    norms = np.sqrt(np.einsum("ij,ij->i", AD, AD))
-    scale = np.ones(len(A))
-    np.divide(1.0, norms, out=scale, where=norms > 0.0)
+    scale = 1.0 / _power_of_two(np.sqrt(np.einsum("ij,ij->i", AD, AD)))
     Kn = len(D)
     if box:
         scale[:Kn] = D  # z = D x: the box rows stay the identity
     rows = np.ascontiguousarray(A * scale[:, None])
     rest = np.ascontiguousarray((AD * scale[:, None])[Kn:] if box else AD * scale[:, None])
-    lo_last = hi_last = None
-    if box:
-        lo_last = np.where(lo[Kn - n:Kn] > -_BIG, lo[Kn - n:Kn], -np.inf)
-        hi_last = np.where(hi[Kn - n:Kn] < _BIG, hi[Kn - n:Kn], np.inf)
     return _ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest,
-                     np.zeros(len(A), dtype=np.int32), box, lo_last, hi_last)
+                     np.zeros(len(A), dtype=np.int32), box, 1.0 / D[Kn - n:])
 
 
 @dataclass(frozen=True, eq=False)
@@ -823,7 +825,7 @@ class MovingHorizonEstimator:
             R[j * n:(j + 1) * n, cols] = step_k
             R[(j + 1) * n:(j + 2) * n, cols] = step_next
         X = _dense_solve(H, R, t)
-        qp = _scaled_qp(H, A, n, self._state_box, lo0, hi0, t)
+        qp = _scaled_qp(H, A, n, self._state_box, t)
         slo, shi = qp.bounds(lo0, hi0)
         pad = np.zeros((len(lo0), n))
         G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:, None]]),
@@ -922,48 +924,38 @@ class MovingHorizonEstimator:
         Kn = X.size
         if self._dense_ok(Kn, len(lo), 0):
             A = A if bounds is not None else A.toarray()
-            qp = _scaled_qp(_dense_hessian(Hd, Hs), A, n, self._state_box, lo, hi, t)
+            qp = _scaled_qp(_dense_hessian(Hd, Hs), A, n, self._state_box, t)
             slo, shi = qp.bounds(lo, hi)
             return self._solve_dense(qp, -rhs.reshape(-1) / qp.D, slo, shi, t)
         # too large for a dense active-set solver: the same scaled problem, sparse
         H = block_tridiagonal_matrix(Hd, Hs)
-        D = np.sqrt(H.diagonal())
-        if not np.all(D > 0.0):
-            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
-                                 "definite")
+        D = _scaling(H.diagonal(), t)
         Dinv = sp.diags(1.0 / D)
         AD = (sp.csr_matrix(A) @ Dinv).tocsr()
-        norms = np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1)).reshape(-1))
-        scale = np.ones(len(lo))
-        np.divide(1.0, norms, out=scale, where=norms > 0.0)
+        scale = 1.0 / _power_of_two(np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1))
+                                            .reshape(-1)))
         slo = np.where(lo > -_BIG, lo * scale, -_BIG)
         shi = np.where(hi < _BIG, hi * scale, _BIG)
         z = self._sparse_qp((Dinv @ H @ Dinv).tocsc(), -rhs.reshape(-1) / D,
                             (sp.diags(scale) @ AD).tocsr(), slo, shi, t, None)
         last = z[-n:] / D[-n:]
-        if self._state_box:
-            np.clip(last, np.where(lo[Kn - n:Kn] > -_BIG, lo[Kn - n:Kn], -np.inf),
-                    np.where(hi[Kn - n:Kn] < _BIG, hi[Kn - n:Kn], np.inf), out=last)
+        if self._state_box:  # the solver meets bounds to its tolerance; projecting is exact
+            np.clip(last, lo[Kn - n:Kn], hi[Kn - n:Kn], out=last)
         return last, True
 
     def _solve_dense(self, qp: _ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                      t: int) -> tuple[np.ndarray, bool]:
         """A scaled dense window QP by DAQP, by the sparse solvers if DAQP fails: the window's
         last state and whether a constraint is active."""
-        n = self._n
         z, flag, lam = _daqp_solve(qp.H, f, qp.rest, hi, lo, qp.sense)
-        last = np.empty(n)
-        if flag >= 1:
-            active = _filter_kernels.qp_finish(z, lam, lo, hi, False, last)
-        else:
+        if flag < 1:
             reason = _DAQP_FLAGS.get(flag, f"exit flag {flag}")
             z = self._sparse_qp(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
-            last[:] = z[-n:]
-            active = True
-        last /= qp.D[-n:]
-        if qp.box:
-            # DAQP meets bounds to its tolerance; on the state box, projecting is exact
-            np.minimum(np.maximum(last, qp.lo_last, out=last), qp.hi_last, out=last)
+            lam = _ACTIVE
+        # the solvers meet bounds to their tolerance; on the state box, projecting is exact
+        last = np.empty(self._n)
+        active = _filter_kernels.qp_finish(z, lam, lo, hi, qp.box, last)
+        last *= qp.inv_last  # powers of two: exact
         return last, bool(active)
 
     @staticmethod
