@@ -212,3 +212,26 @@ def test_the_documentation_says_what_each_error_means():
                      "SolverError"):
             assert name in doc
     assert "exactly as before the call" in " ".join(inspect.getdoc(cls.update).split())
+
+
+@pytest.mark.parametrize("warm", [0, 12])  # while the window fills, and on the fast path
+def test_masked_and_huge_samples(warm):
+    model = xhat.tank()
+
+    def fresh():
+        mhe = xhat.MovingHorizonEstimator(model, 3, x0=10.0, P0=0.2)
+        for _ in range(warm):
+            mhe.update(2.0, 1.0)
+        return mhe
+
+    # a masked measurement is a missing one, never its placeholder
+    a, b = fresh(), fresh()
+    np.testing.assert_array_equal(a.update(np.ma.masked_array([2.0], mask=[True]), 1.0),
+                                  b.update(np.nan, 1.0))
+    # a masked input, or values whose squares overflow, are refused, and change nothing
+    mhe, twin = fresh(), fresh()
+    for y, u, name in ((2.0, np.ma.masked_array([1.0], mask=[True]), "u_k"),
+                       (1e308, 1.0, "y_k"), (2.0, 1e200, "u_k")):
+        with pytest.raises(xhat.DataError, match=name):
+            mhe.update(y, u)
+    np.testing.assert_array_equal(mhe.update(2.0, 1.0), twin.update(2.0, 1.0))

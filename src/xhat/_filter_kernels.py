@@ -25,6 +25,8 @@ LOG_2PI = math.log(2.0 * math.pi)
 # six of its digits to cancellation (eps / 1e-6): the standard recursion is no longer to be
 # trusted and the square-root form is needed.
 EPS = np.finfo(np.float64).eps
+# Data values whose square overflows (the validator's limit, as a compiled constant).
+LARGEST = math.sqrt(np.finfo(np.float64).max)
 LOST_RTOL = EPS / 1e-6
 
 
@@ -390,8 +392,8 @@ def means_pass_scalar(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, l
 def mhe_store(data, h, Nw, y, u):
     """Check a sample and put it in the doubled ring buffer ``data`` (2 Nw, p + m) at h.
 
-    Returns 0 (stored), 1 (stored, y has a missing entry), 2 (y infinite) or 3 (u not
-    finite); nothing is stored for 2 and 3.
+    Returns 0 (stored), 1 (stored, y has a missing entry), 2 (y infinite), 3 (u not finite),
+    5 (y too large to square) or 6 (u too large); nothing is stored for 2, 3, 5 and 6.
     """
     p = y.shape[0]
     m = u.shape[0]
@@ -401,9 +403,13 @@ def mhe_store(data, h, Nw, y, u):
             status = 1
         elif math.isinf(y[i]):
             return 2
+        elif abs(y[i]) > LARGEST:
+            return 5
     for i in range(m):
         if not math.isfinite(u[i]):
             return 3
+        if abs(u[i]) > LARGEST:
+            return 6
     for i in range(p):
         data[h, i] = y[i]
         data[h + Nw, i] = y[i]
@@ -478,7 +484,7 @@ def mhe_fast_qp_step(data, h, Nw, y, u, G, g0, A, xbar, qp):
     """``mhe_fast_step`` with constraints: store the sample and fill the QP data ``qp``.
 
     Returns 0 when the unconstrained window is feasible (so ``qp[Kn - n:Kn]``, the last state,
-    is the estimate), 4 when the QP must be solved, or ``mhe_store``'s status 1, 2, 3.
+    is the estimate), 4 when the QP must be solved, or ``mhe_store``'s status 1, 2, 3, 5, 6.
     """
     status = mhe_store(data, h, Nw, y, u)
     if status != 0:

@@ -43,10 +43,12 @@ import scipy.sparse as sp
 
 from . import _filter_kernels, _kernels
 from ._validate import (
+    LARGEST,
     as_batch,
     as_choice,
     as_covariance,
     as_positive_int,
+    as_real_array,
     as_state,
     check_model,
     describe,
@@ -596,6 +598,8 @@ class MovingHorizonEstimator:
         if (kind is np.ndarray and value.dtype == np.float64 and value.shape == (size,)
                 and value.flags.c_contiguous):
             return value
+        if isinstance(value, np.ma.MaskedArray):  # masked: missing in y_k, refused in u_k
+            value = as_real_array(value, name, allow_nan=name == "y_k", allow_inf=True)
         try:
             arr = np.asarray(value)
         except Exception:  # ragged lists, objects numpy cannot read as numbers
@@ -621,6 +625,11 @@ class MovingHorizonEstimator:
         if status == 2:
             return DataError(f"y_k: infinite value; use NaN for a missing measurement, got "
                              f"{y.tolist()}")
+        if status in (5, 6):
+            name, values = ("y_k", y) if status == 5 else ("u_k", u)
+            return DataError(f"{name}: values {values.tolist()} are too large: their squares "
+                             f"overflow float64 (magnitudes up to {LARGEST:.3g} are usable; "
+                             "rescale the units)")
         return DataError(f"u_k: expected finite values, got {u.tolist()}")
 
     @staticmethod
