@@ -17,8 +17,9 @@ filter_module = importlib.import_module("xhat.kalman")  # xhat.kalman is the est
 
 @pytest.fixture
 def small_machine(monkeypatch):
-    """A machine with 1 MB available."""
+    """A machine with 1 MB available (and every request sized against it)."""
     monkeypatch.setattr(xhat._memory, "available_bytes", lambda: 10**6)
+    monkeypatch.setattr(xhat._memory, "SMALL", 0)
 
 
 def test_keeping_every_covariance_is_refused_with_its_size(small_machine):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import xhat
+import xhat._memory
 import xhat.mhe
 from xhat.lab import drain_scenario
 
@@ -55,16 +56,16 @@ def test_a_horizon_beyond_memory_is_refused_with_the_size_it_needs(horizon):
     err, peak = _peak(lambda: xhat.MovingHorizonEstimator(xhat.tank(), horizon, x0=10.0,
                                                           P0=0.2))
     assert isinstance(err, xhat.ShapeError)
-    assert "horizon" in str(err) and "needs" in str(err) and "memory" in str(err)
+    assert "horizon" in str(err) and "would need" in str(err) and "memory" in str(err)
     assert len(str(err)) < 300  # 10**400 is written as a power of ten, not 400 digits
     assert peak < 1 * MB
 
 
 def test_the_limit_is_the_machines_memory(monkeypatch):
-    monkeypatch.setattr(xhat.mhe, "_memory_bytes", lambda: 64 * MB)
+    monkeypatch.setattr(xhat._memory, "available_bytes", lambda: 64 * MB)
     model = xhat.tank()
-    with pytest.raises(xhat.ShapeError, match=r"horizon: a window of 1000000 samples needs "
-                                              r"1\d\d\.\d MB .* 64\.0 MB of memory"):
+    with pytest.raises(xhat.ShapeError, match=r"horizon: a window of 1000000 samples .* would "
+                                              r"need 1\d\d MB of memory, more than the 67.1 MB"):
         xhat.MovingHorizonEstimator(model, 10**6, x0=10.0, P0=0.2)
     xhat.MovingHorizonEstimator(model, 10**5, x0=10.0, P0=0.2).update(1.5, 1.0)
     # constraints need more per sample

@@ -12,7 +12,11 @@ import os
 
 from .exceptions import ShapeError
 
-__all__ = ["available_bytes", "format_bytes", "require"]
+__all__ = ["available_bytes", "format_bytes", "format_count", "require"]
+
+# Requests below this are not sized against the machine (reading /proc/meminfo costs more than
+# the small problems it would guard): any machine that runs Python has this much.
+SMALL = 1 << 26
 
 
 def available_bytes() -> int:
@@ -31,8 +35,15 @@ def available_bytes() -> int:
         return 1 << 62
 
 
+def format_count(count: int) -> str:
+    """An integer for a message: digits, or a power of ten when it is long (10**400)."""
+    return str(count) if count < 10**15 else f"about 10^{len(str(int(count))) - 1}"
+
+
 def format_bytes(nbytes: float) -> str:
     """``1.5 GB`` and the like (powers of 1000)."""
+    if nbytes >= 10**18:
+        return f"{format_count(int(nbytes))} bytes"
     for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
         if abs(nbytes) < 1000 or unit == "PB":
             return f"{nbytes:.3g} {unit}"
@@ -48,6 +59,8 @@ def require(nbytes: float, name: str, what: str, advice: str) -> None:
     --------
     >>> require(1e3, "y", "the filter's outputs", "use store='means'")  # fits: no error
     """
+    if nbytes < SMALL:
+        return
     have = available_bytes()
     if nbytes > have:
         raise ShapeError(f"{name}: {what} would need {format_bytes(nbytes)} of memory, more than "

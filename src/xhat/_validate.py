@@ -260,6 +260,8 @@ def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> n
     that scale is round-off and is averaged away; more is an error.
     """
     arr = as_matrix(value, name, (n, n))
+    if n == 1 and 0.0 <= arr[0, 0] <= 1e150 and (arr[0, 0] > 0.0 or not positive):
+        return arr  # a variance: nothing more to check
     scale = float(np.max(np.abs(arr))) if arr.size else 0.0
     if scale > 1e150:  # its square, in the eigenvalue solver, would overflow
         raise ShapeError(f"{name}: entries up to {scale:.3g} are too large to be a usable "

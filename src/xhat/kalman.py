@@ -347,8 +347,15 @@ _TOO_LARGE = ("the inputs, measurements or prior mean x0 are too large for float
 def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None,
                     what: str = "log-likelihood") -> None:
     """Refuse means (S, N+1, n) that overflowed, and a log-likelihood (or cost) that did (an
-    innovation so large that its square is infinite), naming the first sample."""
-    check_finite(means, "the state estimate", _TOO_LARGE, axis=-2)
+    innovation so large that its square is infinite), naming the first sample.
+
+    A non-finite entry contaminates every later mean of a recursion (every entry of
+    ``A x`` has a term ``A_ij x_j``, and ``0 * inf`` is NaN) and, in the full-information
+    solve, every earlier one too (the back substitution runs from the last state): the first and
+    last rows tell, so the whole record is scanned only to name the sample.
+    """
+    if not all_finite(means[..., [0, -1], :]):
+        check_finite(means, "the state estimate", _TOO_LARGE, axis=-2)
     if loglik is not None and not all_finite(loglik):
         raise NumericalError(f"the {what} overflowed: {_TOO_LARGE}")
 

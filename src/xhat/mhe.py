@@ -34,14 +34,13 @@ that every solver fails on a :class:`~xhat.SolverError`. A failed update changes
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from . import _filter_kernels, _kernels
+from . import _filter_kernels, _kernels, _memory
 from ._validate import (
     LARGEST,
     as_batch,
@@ -77,14 +76,6 @@ _EMPTY3 = np.empty((0, 0, 0))
 _ACTIVE = np.ones(1)  # multipliers that say "a constraint is active"
 
 
-def _memory_bytes() -> int:
-    """This machine's physical memory: no structure the estimator needs may exceed it."""
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-    except (AttributeError, ValueError, OSError):  # no sysconf (Windows): a typical workstation
-        return 16 * 2**30
-
-
 def _stream_bytes(n: int, p: int, m: int, horizon: int, rows: int) -> int:
     """Bytes a stream with this horizon keeps once its window is full (exact integers).
 
@@ -103,20 +94,6 @@ def _dense_bytes(Kn: int, r: int, q: int, n: int) -> int:
     """Bytes of a dense window QP with ``Kn`` variables and ``r`` rows and its precomputed
     map: the Hessian and its scaled copy, the rows three times, the map ``G``, ``[Rx, Rd]``."""
     return 8 * (3 * Kn * Kn + 3 * r * Kn + (3 * Kn + 2 * r) * (n + q) + 2 * r * q)
-
-
-def _fmt_count(count: int) -> str:
-    """An integer for a message: digits, or a power of ten when it is long."""
-    return str(count) if count < 10**15 else f"about 10^{len(str(count)) - 1}"
-
-
-def _fmt_bytes(count: int) -> str:
-    if count >= 10**17:
-        return f"{_fmt_count(count)} bytes"
-    for unit, size in (("TB", 2**40), ("GB", 2**30), ("MB", 2**20)):
-        if count >= size:
-            return f"{count / size:.1f} {unit}"
-    return f"{count} bytes"
 
 
 @dataclass(frozen=True, eq=False)
@@ -388,14 +365,10 @@ class MovingHorizonEstimator:
                                      + n * (c.w_min is not None or c.w_max is not None)
                                      + p * (c.v_min is not None or c.v_max is not None)
                                      + (0 if c.G is None else c.G.shape[0]))
-        limit = _memory_bytes()
-        need = _stream_bytes(n, p, m, horizon, self._rows_per_sample)
-        if need > limit:
-            raise ShapeError(f"horizon: a window of {_fmt_count(horizon)} samples needs "
-                             f"{_fmt_bytes(need)} for the estimator's buffers and window "
-                             f"solves, more than this machine's {_fmt_bytes(limit)} of memory; "
-                             "use a shorter horizon")
-        self._dense_budget = min(_DENSE_CAP, limit // 16)
+        _memory.require(_stream_bytes(n, p, m, horizon, self._rows_per_sample), "horizon",
+                        f"a window of {_memory.format_count(horizon)} samples (the estimator's "
+                        "buffers and window solves)", "use a shorter horizon")
+        self._dense_budget = min(_DENSE_CAP, _memory.available_bytes() // 16)
         self._P_steady_inv = None
         if self.arrival == "steady":
             from .steady import steady_state

@@ -20,6 +20,8 @@ Every scale factor is a power of two, so moving between units is exact in floati
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg
 
@@ -90,19 +92,21 @@ def balance(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray
     if not (np.isfinite(M).all() and np.isfinite(seen).all() and np.isfinite(driven).all()):
         return np.ones(n), ty
     # With s = t^2 the balance of state i is s_i^2 = (sum_j M_ji s_j + seen_i) /
-    # (sum_j M_ij / s_j + driven_i); iterate it in the log domain, half a step at a time.
-    logs = np.zeros(n)
-    for _ in range(500):
-        s = np.exp(logs)
-        out = M.T @ s + seen
-        into = M @ (1.0 / s) + driven
-        ok = (out > 0) & (into > 0)
-        target = np.where(ok, 0.5 * (np.log(np.where(ok, out, 1.0))
-                                     - np.log(np.where(ok, into, 1.0))), logs)
-        step = 0.5 * (target - logs)
-        logs = logs + step
-        if np.max(np.abs(step), initial=0.0) < 1e-12:  # converged: the balance is unique
+    # (sum_j M_ij / s_j + driven_i): solved for one state at a time (Gauss-Seidel, as
+    # Osborne's iteration does), sweeping until no factor moves.
+    s = np.ones(n)
+    for _ in range(200):
+        moved = 0.0
+        for i in range(n):
+            out = float(M[:, i] @ s) + seen[i]
+            into = float(M[i] @ (1.0 / s)) + driven[i]
+            if out > 0 and into > 0:
+                new = math.sqrt(out / into)
+                moved = max(moved, abs(math.log(new / s[i])))
+                s[i] = new
+        if moved < 1e-12:  # converged: the balance is unique
             break
+    logs = np.log(s)
     return power_of_two(np.exp(0.5 * logs)), ty
 
 
@@ -221,8 +225,7 @@ def newton_polish(A, C, Q, R, S, P):
     steps = 0
     for _ in range(NEWTON_MAXITER):
         res, F = _residual(A, C, Q, R, S, P)
-        if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
-            break  # not stabilizing: Newton's method has no footing here
+        # (a start that is not stabilizing makes the steps grow, which stops the loop below)
         dP = scipy.linalg.solve_discrete_lyapunov(F, res)
         dP = 0.5 * (dP + dP.T)
         step = relative_error(dP, P)

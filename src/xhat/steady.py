@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,6 +83,9 @@ def steady_state(model: LinearModel) -> SteadyState:
     (0.3981, 0.4602)
     """
     check_model(model)
+    cached = _SOLVED.get(model)
+    if cached is not None:
+        return cached
     check_detectable(model)
     A, C, R, S = model.A, model.C, model.R, model.S
     P = solve_filter_riccati(A, C, model.Q, R, S)
@@ -98,7 +102,13 @@ def steady_state(model: LinearModel) -> SteadyState:
         )
     for arr in (P, L, M, Z, poles):
         arr.setflags(write=False)
-    return SteadyState(P, L, M, Z, poles)
+    _SOLVED[model] = solved = SteadyState(P, L, M, Z, poles)
+    return solved
+
+
+# Models are immutable and so is their steady state: solved once per model (the estimator
+# system, the steady filter and the MHE's steady arrival cost of one model share it).
+_SOLVED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True, eq=False)
