@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import xhat
+import xhat._window_qp
 import xhat.mhe
 from xhat.lab import drain_scenario
 
@@ -104,16 +105,20 @@ def _failing_daqp(flag):
 def test_when_daqp_fails_the_sparse_solvers_take_over(monkeypatch, flag):
     make, y, u, ref = _drain_reference()
     assert ref.active.sum() > 20
-    monkeypatch.setattr(xhat.mhe, "_daqp_solve", _failing_daqp(flag))
+    monkeypatch.setattr(xhat._window_qp, "daqp_solve", _failing_daqp(flag))
     r = make().run(y, u)
     np.testing.assert_allclose(r.means, ref.means, atol=1e-9)
     np.testing.assert_array_equal(r.active, ref.active)
 
 
+def _osqp_gives_up(*args):
+    return None, "maximum iterations reached"
+
+
 def test_when_osqp_fails_too_clarabel_solves_it(monkeypatch):
     make, y, u, ref = _drain_reference(N=40)
-    monkeypatch.setattr(xhat.mhe, "_daqp_solve", _failing_daqp(-4))
-    monkeypatch.setattr(xhat.mhe, "_osqp_solve", lambda *a: (None, "maximum iterations reached"))
+    monkeypatch.setattr(xhat._window_qp, "daqp_solve", _failing_daqp(-4))
+    monkeypatch.setattr(xhat._window_qp, "osqp_solve", _osqp_gives_up)
     r = make().run(y, u)
     np.testing.assert_allclose(r.means, ref.means, atol=1e-5)
 
@@ -135,9 +140,9 @@ def test_every_solver_failing_on_a_feasible_window_is_a_solver_error(monkeypatch
     for k in range(first):
         mhe.update(y[k], u[k])
     with monkeypatch.context() as patch:
-        patch.setattr(xhat.mhe, "_daqp_solve", _failing_daqp(-4))
-        patch.setattr(xhat.mhe, "_osqp_solve", lambda *a: (None, "maximum iterations reached"))
-        patch.setattr(xhat.mhe, "_clarabel_solve", lambda *a: (None, "NumericalError"))
+        patch.setattr(xhat._window_qp, "daqp_solve", _failing_daqp(-4))
+        patch.setattr(xhat._window_qp, "osqp_solve", _osqp_gives_up)
+        patch.setattr(xhat._window_qp, "clarabel_solve", lambda *a: (None, "NumericalError"))
         with pytest.raises(xhat.SolverError, match=rf"sample {first}\b.*DAQP: iteration limit; "
                                                    "OSQP: maximum iterations reached; "
                                                    "Clarabel: NumericalError"):

@@ -35,6 +35,7 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ._units import power_of_two
 from .exceptions import InfeasibleError, NumericalError, SolverError
 
 # Relative tolerance of the KKT checks: a few thousand ulps of the problem's scale, far above the
@@ -84,11 +85,6 @@ class _Point:
     held: np.ndarray
 
 
-def _pow2(v: np.ndarray) -> np.ndarray:
-    """The power of two nearest to ``v`` > 0 (in the log), so that scaling by it is exact."""
-    return np.ldexp(1.0, np.round(np.log2(v)).astype(np.int64))
-
-
 def _presolve(H: sp.spmatrix, rhs: np.ndarray, A: sp.spmatrix, lower: np.ndarray,
               upper: np.ndarray, where: Callable[[int], str]) -> _Scaled:
     K = H.shape[0]
@@ -130,7 +126,7 @@ def _presolve(H: sp.spmatrix, rhs: np.ndarray, A: sp.spmatrix, lower: np.ndarray
     if not np.all(diag > 0):
         raise NumericalError("the full-information Hessian has a diagonal entry that is not "
                              "positive; the problem is too ill-conditioned")
-    D = _pow2(1.0 / np.sqrt(diag))
+    D = power_of_two(1.0 / np.sqrt(diag))
     Hs = H.tocoo()
     Hs.data = Hs.data * D[Hs.row] * D[Hs.col]
     norm = float(np.bincount(Hs.row, np.abs(Hs.data), minlength=K).max()) if K else 1.0
@@ -139,7 +135,7 @@ def _presolve(H: sp.spmatrix, rhs: np.ndarray, A: sp.spmatrix, lower: np.ndarray
     Ag = A[general]
     if Ag.shape[0]:
         Ag.data = Ag.data * D[Ag.indices]
-        E = _pow2(1.0 / np.maximum.reduceat(np.abs(Ag.data), Ag.indptr[:-1]))
+        E = power_of_two(1.0 / np.maximum.reduceat(np.abs(Ag.data), Ag.indptr[:-1]))
         Ag.data *= np.repeat(E, np.diff(Ag.indptr))
         lo, hi = E * lower[general], E * upper[general]
     else:

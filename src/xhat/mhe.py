@@ -40,7 +40,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _filter_kernels, _kernels, _memory
+from . import _filter_kernels, _kernels, _memory, _window_qp
+from ._units import power_of_two
 from ._validate import (
     LARGEST,
     as_batch,
@@ -59,21 +60,16 @@ from .batch import (
     information_form,
 )
 from .constraints import Constraints
-from .exceptions import DataError, InfeasibleError, NumericalError, ShapeError, SolverError
+from .exceptions import DataError, NumericalError, ShapeError
 from .model import LinearModel
 
 __all__ = ["MHEResult", "MovingHorizonEstimator"]
 
-_BIG = 1e30  # DAQP's stand-in for an absent bound
-_PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance, in the scaled variables (standard deviations)
-_QP_TOL = 1e-10  # Clarabel's and OSQP's tolerances, also in the scaled variables
 # Dense window QPs (DAQP, a precomputed map) up to this many variables and bytes; past that an
 # active-set step costs more than a sparse solve of the whole window (OSQP, polished)
 _DENSE_VARS = 200
 _DENSE_CAP = 64 * 2**20
-_daqp = None  # imported on the first constrained solve
 _EMPTY3 = np.empty((0, 0, 0))
-_ACTIVE = np.ones(1)  # multipliers that say "a constraint is active"
 
 
 def _stream_bytes(n: int, p: int, m: int, horizon: int, rows: int) -> int:
@@ -122,67 +118,6 @@ class _LinearMap:
 
 
 @dataclass(frozen=True, eq=False)
-class _ScaledQP:
-    """``min 1/2 z'Hz + f'z  s.t.  lo <= A z <= hi`` in the scaled variables ``z = D X``.
-
-    ``D ~ sqrt(diag H)`` makes the Hessian's diagonal about one and every constraint row is
-    scaled to about unit norm (the state box to the identity, which DAQP takes as simple
-    bounds), so DAQP's absolute tolerances mean the same whatever the units of the states. The
-    scales are powers of two: scaling is exact, and a bound met in ``z`` is met in ``X``.
-    """
-
-    H: np.ndarray        # (Kn, Kn), diagonal in [1/4, 1)
-    D: np.ndarray        # (Kn,)
-    scale: np.ndarray    # (r,) row scales: scaled bounds are scale * bounds
-    rows: np.ndarray     # (r, Kn) scale * A, in the unscaled X (the feasibility test)
-    rest: np.ndarray     # the rows past the state box, in z (DAQP's A)
-    sense: np.ndarray    # (r,) int32 zeros
-    box: bool            # the first Kn rows are the state box
-    inv_last: np.ndarray  # (n,) 1 / D of the last state
-
-    def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Original bounds (absent: +-inf or +-_BIG) in the scaled rows."""
-        return (np.where(lo > -_BIG, lo * self.scale, -_BIG),
-                np.where(hi < _BIG, hi * self.scale, _BIG))
-
-    def sparse_rows(self) -> sp.csr_matrix:
-        """All rows in the scaled variables, for the sparse fallback solvers."""
-        Kn = len(self.D)
-        rest = sp.csr_matrix(self.rest)
-        return sp.vstack([sp.identity(Kn, format="csr"), rest], format="csr") if self.box \
-            else rest
-
-
-def _power_of_two(x: np.ndarray) -> np.ndarray:
-    """``2^e`` with ``2^(e-1) <= x < 2^e`` (1 where x is zero): a scale that rounds nothing."""
-    return np.ldexp(1.0, np.frexp(x)[1])
-
-
-def _scaling(H_diag: np.ndarray, sample: int) -> np.ndarray:
-    """The variables' scales ``D ~ sqrt(diag H)`` of a window QP, powers of two."""
-    if not np.all(H_diag > 0.0) or not np.all(np.isfinite(H_diag)):
-        raise NumericalError(f"the MHE window Hessian at sample {sample} is not positive "
-                             "definite; the model's Q (or the arrival covariance) is too "
-                             "ill-conditioned")
-    return _power_of_two(np.sqrt(H_diag))
-
-
-def _scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int) -> _ScaledQP:
-    """Scale a dense window QP ``H``, rows ``A`` (see :class:`_ScaledQP`)."""
-    D = _scaling(np.diag(H), sample)
-    Hs = H / D[:, None] / D[None, :]
-    AD = A / D[None, :]
-    scale = 1.0 / _power_of_two(np.sqrt(np.einsum("ij,ij->i", AD, AD)))
-    Kn = len(D)
-    if box:
-        scale[:Kn] = D  # z = D x: the box rows stay the identity
-    rows = np.ascontiguousarray(A * scale[:, None])
-    rest = np.ascontiguousarray((AD * scale[:, None])[Kn:] if box else AD * scale[:, None])
-    return _ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest,
-                     np.zeros(len(A), dtype=np.int32), box, 1.0 / D[Kn - n:])
-
-
-@dataclass(frozen=True, eq=False)
 class _QPMap:
     """The constrained full window: ``[X; f; lo; hi] = g0 + G [xbar; vec(window data)]``.
 
@@ -190,73 +125,9 @@ class _QPMap:
     and bounds in the scaled problem ``qp``.
     """
 
-    qp: _ScaledQP
+    qp: _window_qp.ScaledQP
     G: np.ndarray
     g0: np.ndarray
-
-
-def _daqp_solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, hi: np.ndarray, lo: np.ndarray,
-                sense: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
-    """DAQP on ``min 1/2 z'Hz + f'z, lo <= [z; A z] <= hi``: ``(z, exit flag, multipliers)``."""
-    global _daqp
-    if _daqp is None:
-        import daqp
-
-        _daqp = daqp
-    x, _, flag, info = _daqp.solve(H, f, A, hi, lo, sense, primal_tol=_PRIMAL_TOL)
-    return x, flag, info["lam"]
-
-
-_DAQP_FLAGS = {-1: "primal infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
-               -5: "nonconvex", -6: "initial working set overdetermined"}
-
-
-def _clarabel_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
-                    hi: np.ndarray) -> tuple[np.ndarray | None, str]:
-    """Clarabel on the same problem (|bound| >= _BIG absent): ``(z or None, verdict)`` with
-    verdict "solved", "infeasible" or the solver's status."""
-    try:
-        import clarabel
-
-        up, dn = hi < _BIG, lo > -_BIG
-        Ac = sp.vstack([A[up], -A[dn]], format="csc")
-        b = np.concatenate([hi[up], -lo[dn]])
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = _QP_TOL
-        cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
-        sol = clarabel.DefaultSolver(sp.triu(H, format="csc"), np.asarray(f, dtype=float), Ac,
-                                     b, cones, settings).solve()
-        status = str(sol.status)
-    except Exception as exc:  # a breakdown inside the solver is reported, not raised
-        return None, f"an error ({type(exc).__name__}: {exc})"
-    if status in ("Solved", "AlmostSolved"):
-        return np.asarray(sol.x), "solved"
-    if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
-        return None, "infeasible"
-    return None, status
-
-
-def _osqp_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
-                hi: np.ndarray) -> tuple[np.ndarray | None, str]:
-    """OSQP (ADMM, polished) on the same problem: ``(z or None, verdict)``."""
-    try:
-        import osqp
-
-        solver = osqp.OSQP()
-        solver.setup(sp.triu(H, format="csc"), np.asarray(f, dtype=float), A.tocsc(),
-                     np.where(lo > -_BIG, lo, -np.inf), np.where(hi < _BIG, hi, np.inf),
-                     verbose=False, eps_abs=_QP_TOL, eps_rel=_QP_TOL, polishing=True,
-                     max_iter=100000)
-        res = solver.solve(raise_error=False)  # a failure is a status, read below
-        status = str(res.info.status)
-    except Exception as exc:  # a breakdown inside the solver is reported, not raised
-        return None, f"an error ({type(exc).__name__}: {exc})"
-    if status == "solved":
-        return np.asarray(res.x), "solved"
-    if "primal infeasible" in status:
-        return None, "infeasible"
-    return None, status
 
 
 class _Cache:
@@ -269,17 +140,6 @@ class _Cache:
         self.key: Any = None
         self.map: _LinearMap | _QPMap | None = None
         self.bounds: tuple | None = None
-
-
-def _dense_hessian(Hd: np.ndarray, Hs: np.ndarray) -> np.ndarray:
-    """The dense symmetric matrix with diagonal blocks ``Hd`` and sub-diagonal blocks ``Hs``."""
-    K, n, _ = Hd.shape
-    H = np.zeros((K, n, K, n))
-    k = np.arange(K)
-    H[k, :, k, :] = Hd
-    H[k[1:], :, k[:-1], :] = Hs
-    H[k[:-1], :, k[1:], :] = Hs.transpose(0, 2, 1)
-    return H.reshape(K * n, K * n)
 
 
 class MovingHorizonEstimator:
@@ -797,7 +657,7 @@ class MovingHorizonEstimator:
         Hd[:] = b["Hkk"] + b["Hnn"]
         Hd[0] = b["Hkk"] + Pinv
         Hd[-1] = b["Hnn"]
-        H = _dense_hessian(Hd, np.broadcast_to(b["Hoff"], (L, n, n)))
+        H = _window_qp.dense_hessian(Hd, np.broadcast_to(b["Hoff"], (L, n, n)))
         R = np.zeros((Kn, n + q))  # [Rx, Rd]: H X = R [xbar; d]
         R[:n, :n] = Pinv
         step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
@@ -806,8 +666,8 @@ class MovingHorizonEstimator:
             cols = slice(n + j * (p + m), n + (j + 1) * (p + m))
             R[j * n:(j + 1) * n, cols] = step_k
             R[(j + 1) * n:(j + 2) * n, cols] = step_next
-        X = _dense_solve(H, R, t)
-        qp = _scaled_qp(H, A, n, self._state_box, t)
+        X = _window_qp.dense_solve(H, R, t)
+        qp = _window_qp.scaled_qp(H, A, n, self._state_box, t)
         slo, shi = qp.bounds(lo0, hi0)
         pad = np.zeros((len(lo0), n))
         G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:, None]]),
@@ -818,7 +678,7 @@ class MovingHorizonEstimator:
     def _full_bounds(self) -> tuple[np.ndarray, ...] | None:
         """The full gap-free window's constraint rows, dense, with bounds affine in its data
         d: ``A``, ``lo0``, ``hi0``, ``Lo``, ``Hi`` with bounds ``lo0 + Lo d``, ``hi0 + Hi d``
-        (absent ones +-_BIG); None when the window is too large to hold densely."""
+        (absent ones +-_window_qp.BIG); None when the window is too large to hold densely."""
         cache = self._cache
         if cache.bounds is not None:
             return cache.bounds or None
@@ -842,8 +702,8 @@ class MovingHorizonEstimator:
             _, lo_c, hi_c = rows_for(e)
             np.subtract(lo_c, lo0, out=Lo[:, c], where=np.isfinite(lo0))
             np.subtract(hi_c, hi0, out=Hi[:, c], where=np.isfinite(hi0))
-        lo0 = np.where(np.isfinite(lo0), lo0, -_BIG)
-        hi0 = np.where(np.isfinite(hi0), hi0, _BIG)
+        lo0 = np.where(np.isfinite(lo0), lo0, -_window_qp.BIG)
+        hi0 = np.where(np.isfinite(hi0), hi0, _window_qp.BIG)
         cache.bounds = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
         return cache.bounds
 
@@ -860,7 +720,8 @@ class MovingHorizonEstimator:
         if not solve:
             return buf[Kn - self._n:Kn].copy(), False
         r = len(qp.scale)
-        return self._solve_dense(qp, buf[Kn:2 * Kn], buf[2 * Kn:2 * Kn + r], buf[2 * Kn + r:], t)
+        return _window_qp.solve_dense(qp, buf[Kn:2 * Kn], buf[2 * Kn:2 * Kn + r],
+                                      buf[2 * Kn + r:], t, self._n)
 
     # --------------------------------------------------------------------- one window
     def _solve_window(self, window: np.ndarray, xbar: np.ndarray, s: int, t: int,
@@ -901,80 +762,29 @@ class MovingHorizonEstimator:
             AX = A @ X.reshape(-1)
         if np.all(lo <= AX) and np.all(AX <= hi):
             return X[-1].copy(), False  # the unconstrained minimizer is feasible
-        lo = np.where(lo > -_BIG, lo, -_BIG)
-        hi = np.where(hi < _BIG, hi, _BIG)
+        lo = np.where(lo > -_window_qp.BIG, lo, -_window_qp.BIG)
+        hi = np.where(hi < _window_qp.BIG, hi, _window_qp.BIG)
         Kn = X.size
         if self._dense_ok(Kn, len(lo), 0):
             A = A if bounds is not None else A.toarray()
-            qp = _scaled_qp(_dense_hessian(Hd, Hs), A, n, self._state_box, t)
+            qp = _window_qp.scaled_qp(_window_qp.dense_hessian(Hd, Hs), A, n, self._state_box, t)
             slo, shi = qp.bounds(lo, hi)
-            return self._solve_dense(qp, -rhs.reshape(-1) / qp.D, slo, shi, t)
+            return _window_qp.solve_dense(qp, -rhs.reshape(-1) / qp.D, slo, shi, t, self._n)
         # too large for a dense active-set solver: the same scaled problem, sparse
         H = block_tridiagonal_matrix(Hd, Hs)
-        D = _scaling(H.diagonal(), t)
+        D = _window_qp.scaling(H.diagonal(), t)
         Dinv = sp.diags(1.0 / D)
         AD = (sp.csr_matrix(A) @ Dinv).tocsr()
-        scale = 1.0 / _power_of_two(np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1))
+        scale = 1.0 / power_of_two(np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1))
                                             .reshape(-1)))
-        slo = np.where(lo > -_BIG, lo * scale, -_BIG)
-        shi = np.where(hi < _BIG, hi * scale, _BIG)
-        z = self._sparse_qp((Dinv @ H @ Dinv).tocsc(), -rhs.reshape(-1) / D,
+        slo = np.where(lo > -_window_qp.BIG, lo * scale, -_window_qp.BIG)
+        shi = np.where(hi < _window_qp.BIG, hi * scale, _window_qp.BIG)
+        z = _window_qp.solve_sparse((Dinv @ H @ Dinv).tocsc(), -rhs.reshape(-1) / D,
                             (sp.diags(scale) @ AD).tocsr(), slo, shi, t, None)
         last = z[-n:] / D[-n:]
         if self._state_box:  # the solver meets bounds to its tolerance; projecting is exact
             np.clip(last, lo[Kn - n:Kn], hi[Kn - n:Kn], out=last)
         return last, True
-
-    def _solve_dense(self, qp: _ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                     t: int) -> tuple[np.ndarray, bool]:
-        """A scaled dense window QP by DAQP, by the sparse solvers if DAQP fails: the window's
-        last state and whether a constraint is active."""
-        z, flag, lam = _daqp_solve(qp.H, f, qp.rest, hi, lo, qp.sense)
-        if flag < 1:
-            reason = _DAQP_FLAGS.get(flag, f"exit flag {flag}")
-            z = self._sparse_qp(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
-            lam = _ACTIVE
-        # the solvers meet bounds to their tolerance; on the state box, projecting is exact
-        last = np.empty(self._n)
-        active = _filter_kernels.qp_finish(z, lam, lo, hi, qp.box, last)
-        last *= qp.inv_last  # powers of two: exact
-        return last, bool(active)
-
-    @staticmethod
-    def _sparse_qp(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
-                   hi: np.ndarray, t: int, first: str | None) -> np.ndarray:
-        """A scaled window QP by OSQP (polished: the exact minimizer of its active set), then
-        by Clarabel, after DAQP failed (``first``: how) or instead of it. Raises
-        InfeasibleError when a solver finds it infeasible and none solves it, else
-        SolverError."""
-        reports = [] if first is None else [f"DAQP: {first}"]
-        infeasible = first == "primal infeasible"
-        for name, solve in (("OSQP", _osqp_solve), ("Clarabel", _clarabel_solve)):
-            z, verdict = solve(H, f, A, lo, hi)
-            if verdict == "solved" and np.all(np.isfinite(z)):
-                return z
-            reports.append(f"{name}: {verdict}")
-            infeasible = infeasible or verdict == "infeasible"
-        if infeasible:
-            raise InfeasibleError(f"constraints: the MHE window at sample {t} is infeasible: no "
-                                  "trajectory of the window meets the constraints with this "
-                                  f"sample ({'; '.join(reports)}); the estimator is unchanged, "
-                                  "so the sample can be skipped or corrected")
-        raise SolverError(f"constraints: the MHE window QP at sample {t} was not solved "
-                          f"({'; '.join(reports)})")
-
-
-def _dense_solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
-    """``H^-1 rhs`` for a dense window Hessian, or a NumericalError naming the sample."""
-    try:
-        out = np.linalg.solve(H, rhs)
-    except np.linalg.LinAlgError:
-        out = None
-    if out is None or not np.all(np.isfinite(out)):
-        raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
-                             "model's Q (or the arrival covariance) is too ill-conditioned")
-    return out
-
 
 def _no_overflow(check: Any, value: Any, name: str, n: int) -> np.ndarray:
     """``check(value, name, n)``, with a Python int beyond float range a DataError."""

@@ -25,6 +25,7 @@ import math
 import numpy as np
 import scipy.linalg
 
+from ._units import power_of_two
 from .exceptions import NotDetectableError, NumericalError
 
 __all__ = ["balance", "check_detectable", "solve_filter_riccati"]
@@ -44,15 +45,6 @@ NEWTON_MAXITER = 12
 RESIDUAL_RTOL = 1e-8
 
 _EPS = float(np.finfo(float).eps)
-
-
-def power_of_two(x: np.ndarray) -> np.ndarray:
-    """The power of two nearest to each (positive, finite) entry; 1 elsewhere."""
-    x = np.asarray(x, dtype=float)
-    ok = np.isfinite(x) & (x > 0)
-    out = np.ones_like(x)
-    out[ok] = np.exp2(np.round(np.log2(x[ok])))
-    return out
 
 
 def rescale(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray,

@@ -1,0 +1,205 @@
+"""The window QP of the moving horizon estimator: scaled, then solved by DAQP, OSQP and
+Clarabel in turn.
+
+Every window QP is solved in scaled variables (the Hessian about unit-diagonal, every constraint
+row of about unit norm, by powers of two so that scaling is exact), so that the solvers'
+tolerances mean the same in any units. A QP that DAQP (dense, dual active set: the small windows
+of a streaming estimator) does not solve goes to OSQP (polished to its exact active-set solution)
+and then Clarabel before anything is reported: an infeasible window raises
+:class:`~xhat.InfeasibleError`, and only a feasible one that every solver fails on a
+:class:`~xhat.SolverError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import _filter_kernels
+from ._units import power_of_two
+from .exceptions import InfeasibleError, NumericalError, SolverError
+
+BIG = 1e30  # DAQP's stand-in for an absent bound
+PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance, in the scaled variables (standard deviations)
+QP_TOL = 1e-10  # Clarabel's and OSQP's tolerances, also in the scaled variables
+ACTIVE = np.ones(1)  # multipliers that say "a constraint is active"
+_daqp = None  # imported on the first constrained solve
+
+
+@dataclass(frozen=True, eq=False)
+class ScaledQP:
+    """``min 1/2 z'Hz + f'z  s.t.  lo <= A z <= hi`` in the scaled variables ``z = D X``.
+
+    ``D ~ sqrt(diag H)`` makes the Hessian's diagonal about one and every constraint row is
+    scaled to about unit norm (the state box to the identity, which DAQP takes as simple
+    bounds), so DAQP's absolute tolerances mean the same whatever the units of the states. The
+    scales are powers of two: scaling is exact, and a bound met in ``z`` is met in ``X``.
+    """
+
+    H: np.ndarray        # (Kn, Kn), diagonal in [1/4, 1)
+    D: np.ndarray        # (Kn,)
+    scale: np.ndarray    # (r,) row scales: scaled bounds are scale * bounds
+    rows: np.ndarray     # (r, Kn) scale * A, in the unscaled X (the feasibility test)
+    rest: np.ndarray     # the rows past the state box, in z (DAQP's A)
+    sense: np.ndarray    # (r,) int32 zeros
+    box: bool            # the first Kn rows are the state box
+    inv_last: np.ndarray  # (n,) 1 / D of the last state
+
+    def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Original bounds (absent: +-inf or +-BIG) in the scaled rows."""
+        return (np.where(lo > -BIG, lo * self.scale, -BIG),
+                np.where(hi < BIG, hi * self.scale, BIG))
+
+    def sparse_rows(self) -> sp.csr_matrix:
+        """All rows in the scaled variables, for the sparse fallback solvers."""
+        Kn = len(self.D)
+        rest = sp.csr_matrix(self.rest)
+        return sp.vstack([sp.identity(Kn, format="csr"), rest], format="csr") if self.box \
+            else rest
+
+
+def scaling(H_diag: np.ndarray, sample: int) -> np.ndarray:
+    """The variables' scales ``D ~ sqrt(diag H)`` of a window QP, powers of two."""
+    if not np.all(H_diag > 0.0) or not np.all(np.isfinite(H_diag)):
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is not positive "
+                             "definite; the model's Q (or the arrival covariance) is too "
+                             "ill-conditioned")
+    return power_of_two(np.sqrt(H_diag))
+
+
+def scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int) -> ScaledQP:
+    """Scale a dense window QP ``H``, rows ``A`` (see :class:`ScaledQP`)."""
+    D = scaling(np.diag(H), sample)
+    Hs = H / D[:, None] / D[None, :]
+    AD = A / D[None, :]
+    scale = 1.0 / power_of_two(np.sqrt(np.einsum("ij,ij->i", AD, AD)))
+    Kn = len(D)
+    if box:
+        scale[:Kn] = D  # z = D x: the box rows stay the identity
+    rows = np.ascontiguousarray(A * scale[:, None])
+    rest = np.ascontiguousarray((AD * scale[:, None])[Kn:] if box else AD * scale[:, None])
+    return ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest,
+                     np.zeros(len(A), dtype=np.int32), box, 1.0 / D[Kn - n:])
+
+def daqp_solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, hi: np.ndarray, lo: np.ndarray,
+                sense: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """DAQP on ``min 1/2 z'Hz + f'z, lo <= [z; A z] <= hi``: ``(z, exit flag, multipliers)``."""
+    global _daqp
+    if _daqp is None:
+        import daqp
+
+        _daqp = daqp
+    x, _, flag, info = _daqp.solve(H, f, A, hi, lo, sense, primal_tol=PRIMAL_TOL)
+    return x, flag, info["lam"]
+
+
+DAQP_FLAGS = {-1: "primal infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+               -5: "nonconvex", -6: "initial working set overdetermined"}
+
+
+def clarabel_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                    hi: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """Clarabel on the same problem (|bound| >= BIG absent): ``(z or None, verdict)`` with
+    verdict "solved", "infeasible" or the solver's status."""
+    try:
+        import clarabel
+
+        up, dn = hi < BIG, lo > -BIG
+        Ac = sp.vstack([A[up], -A[dn]], format="csc")
+        b = np.concatenate([hi[up], -lo[dn]])
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = QP_TOL
+        cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
+        sol = clarabel.DefaultSolver(sp.triu(H, format="csc"), np.asarray(f, dtype=float), Ac,
+                                     b, cones, settings).solve()
+        status = str(sol.status)
+    except Exception as exc:  # a breakdown inside the solver is reported, not raised
+        return None, f"an error ({type(exc).__name__}: {exc})"
+    if status in ("Solved", "AlmostSolved"):
+        return np.asarray(sol.x), "solved"
+    if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+        return None, "infeasible"
+    return None, status
+
+
+def osqp_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                hi: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """OSQP (ADMM, polished) on the same problem: ``(z or None, verdict)``."""
+    try:
+        import osqp
+
+        solver = osqp.OSQP()
+        solver.setup(sp.triu(H, format="csc"), np.asarray(f, dtype=float), A.tocsc(),
+                     np.where(lo > -BIG, lo, -np.inf), np.where(hi < BIG, hi, np.inf),
+                     verbose=False, eps_abs=QP_TOL, eps_rel=QP_TOL, polishing=True,
+                     max_iter=100000)
+        res = solver.solve(raise_error=False)  # a failure is a status, read below
+        status = str(res.info.status)
+    except Exception as exc:  # a breakdown inside the solver is reported, not raised
+        return None, f"an error ({type(exc).__name__}: {exc})"
+    if status == "solved":
+        return np.asarray(res.x), "solved"
+    if "primal infeasible" in status:
+        return None, "infeasible"
+    return None, status
+
+def dense_hessian(Hd: np.ndarray, Hs: np.ndarray) -> np.ndarray:
+    """The dense symmetric matrix with diagonal blocks ``Hd`` and sub-diagonal blocks ``Hs``."""
+    K, n, _ = Hd.shape
+    H = np.zeros((K, n, K, n))
+    k = np.arange(K)
+    H[k, :, k, :] = Hd
+    H[k[1:], :, k[:-1], :] = Hs
+    H[k[:-1], :, k[1:], :] = Hs.transpose(0, 2, 1)
+    return H.reshape(K * n, K * n)
+
+def solve_dense(qp: ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray, t: int,
+                n: int) -> tuple[np.ndarray, bool]:
+    """A scaled dense window QP by DAQP, by the sparse solvers if DAQP fails: the window's
+    last state and whether a constraint is active."""
+    z, flag, lam = daqp_solve(qp.H, f, qp.rest, hi, lo, qp.sense)
+    if flag < 1:
+        reason = DAQP_FLAGS.get(flag, f"exit flag {flag}")
+        z = solve_sparse(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
+        lam = ACTIVE
+    # the solvers meet bounds to their tolerance; on the state box, projecting is exact
+    last = np.empty(n)
+    active = _filter_kernels.qp_finish(z, lam, lo, hi, qp.box, last)
+    last *= qp.inv_last  # powers of two: exact
+    return last, bool(active)
+
+def solve_sparse(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
+                 hi: np.ndarray, t: int, first: str | None) -> np.ndarray:
+    """A scaled window QP by OSQP (polished: the exact minimizer of its active set), then
+    by Clarabel, after DAQP failed (``first``: how) or instead of it. Raises
+    InfeasibleError when a solver finds it infeasible and none solves it, else
+    SolverError."""
+    reports = [] if first is None else [f"DAQP: {first}"]
+    infeasible = first == "primal infeasible"
+    for name, solve in (("OSQP", osqp_solve), ("Clarabel", clarabel_solve)):
+        z, verdict = solve(H, f, A, lo, hi)
+        if verdict == "solved" and np.all(np.isfinite(z)):
+            return z
+        reports.append(f"{name}: {verdict}")
+        infeasible = infeasible or verdict == "infeasible"
+    if infeasible:
+        raise InfeasibleError(f"constraints: the MHE window at sample {t} is infeasible: no "
+                              "trajectory of the window meets the constraints with this "
+                              f"sample ({'; '.join(reports)}); the estimator is unchanged, "
+                              "so the sample can be skipped or corrected")
+    raise SolverError(f"constraints: the MHE window QP at sample {t} was not solved "
+                      f"({'; '.join(reports)})")
+
+def dense_solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
+    """``H^-1 rhs`` for a dense window Hessian, or a NumericalError naming the sample."""
+    try:
+        out = np.linalg.solve(H, rhs)
+    except np.linalg.LinAlgError:
+        out = None
+    if out is None or not np.all(np.isfinite(out)):
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
+                             "model's Q (or the arrival covariance) is too ill-conditioned")
+    return out
