@@ -41,12 +41,18 @@ def test_means_only_even_beyond_memory_is_refused_before_allocating(small_machin
                            store="means")
 
 
-@pytest.mark.parametrize("method", ["standard", "square_root"])
-def test_means_only_memory_is_bounded_when_the_covariance_never_converges(monkeypatch, method):
+RANDOM_WALK = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.zeros((2, 2)), R=1.0)
+CONVERGING = xhat.LinearModel(np.diag([0.9, 0.5]), None, [[1.0, 1.0]], Q=np.eye(2), R=1.0)
+
+
+@pytest.mark.parametrize(("method", "model"), [("standard", RANDOM_WALK),
+                                               ("square_root", RANDOM_WALK),
+                                               ("standard", CONVERGING)])
+def test_means_only_memory_is_bounded_by_the_outputs(monkeypatch, method, model):
     # a random walk observed without process noise: P ~ 1/k never converges, so today's
-    # covariance buffers would grow with the record; in pieces they stay at PIECE_BYTES
+    # covariance buffers would grow with the record; in pieces they stay at PIECE_BYTES. A
+    # covariance that converges leaves no record-long temporary either.
     monkeypatch.setattr(filter_module, "PIECE_BYTES", 1 << 16)
-    model = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.zeros((2, 2)), R=1.0)
     N = 100_000 if method == "standard" else 30_000
     y = np.random.default_rng(0).normal(size=(N, 1))
     outputs = 2 * 8 * 2 * (N + 1)  # predicted and filtered means
@@ -63,11 +69,12 @@ def test_means_only_memory_is_bounded_when_the_covariance_never_converges(monkey
     assert peak < 1.5 * outputs + (1 << 20), (peak, outputs)
 
 
-@pytest.mark.parametrize("method", ["standard", "square_root"])
-def test_means_in_pieces_equal_the_whole_run(monkeypatch, method):
+@pytest.mark.parametrize(("method", "model"), [("standard", RANDOM_WALK),
+                                               ("square_root", RANDOM_WALK),
+                                               ("standard", CONVERGING)])
+def test_means_in_pieces_equal_the_whole_run(monkeypatch, method, model):
     monkeypatch.setattr(filter_module, "PIECE_BYTES", 1 << 12)
     rng = np.random.default_rng(3)
-    model = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.zeros((2, 2)), R=1.0)
     y = rng.normal(size=(2, 1500, 1))
     y[0, rng.random(1500) < 0.1] = np.nan  # different gaps per series: one run each
     for yy in (y, y[1]):

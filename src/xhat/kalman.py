@@ -243,13 +243,20 @@ def _standard_run(model: LinearModel, P0: np.ndarray, observed: np.ndarray, y3: 
     xp = np.empty((nser, N + 1, n))
     xf = np.empty((nser, N, n))
     loglik = np.zeros(nser)
-    P, x, start = P0, x03, 0
+    P, x, start, steady = P0, x03, 0, None
     while start < N:
         stop = min(N, start + piece)
-        obs = observed[start:stop] if observed.size else observed
-        cov = covariance_sequence(model, P, obs, stop - start)
-        if cov.K < stop - start and not (observed.size and not observed[stop:].all()):
-            stop = N  # converged, and nothing is missing later: the gains hold to the end
+        if steady is None:
+            obs = observed[start:stop] if observed.size else observed
+            cov = covariance_sequence(model, P, obs, stop - start)
+            if cov.K < stop - start and not (observed.size and not observed[stop:].all()):
+                # converged, and nothing is missing later: the last gains hold to the end
+                steady = _Covariances(1, cov.Pp[[-1, -1]], *(getattr(cov, f)[-1:] for f in
+                                                             ("Pf", "G", "M", "Re", "W",
+                                                              "logdet")))
+        else:
+            cov = steady
+        # the means in pieces too, so that no temporary is longer than a piece
         part = _means(model, cov, np.ascontiguousarray(y3[:, start:stop]),
                       np.ascontiguousarray(u3[:, start:stop]), x, "means")
         xp[:, start:stop + 1] = part["xp"]
