@@ -256,11 +256,14 @@ def _standard_run(model: LinearModel, P0: np.ndarray, observed: np.ndarray, y3: 
                                                               "logdet")))
         else:
             cov = steady
-        # the means in pieces too, so that no temporary is longer than a piece
+        # the means in pieces too, so that no temporary is longer than a piece; one series
+        # writes straight into the outputs (its slices are contiguous)
+        into = (xp[:, start:stop + 1], xf[:, start:stop]) if nser == 1 else (None, None)
         part = _means(model, cov, np.ascontiguousarray(y3[:, start:stop]),
-                      np.ascontiguousarray(u3[:, start:stop]), x, "means")
-        xp[:, start:stop + 1] = part["xp"]
-        xf[:, start:stop] = part["xf"]
+                      np.ascontiguousarray(u3[:, start:stop]), x, "means", *into)
+        if nser > 1:
+            xp[:, start:stop + 1] = part["xp"]
+            xf[:, start:stop] = part["xf"]
         loglik += part["loglik"]
         P, x, start = cov.Pp[-1], np.ascontiguousarray(part["xp"][:, -1]), stop
     means = dict(xp=xp, xf=xf, innov=np.empty((nser, 0, model.p)), loglik=loglik)
@@ -331,11 +334,13 @@ def check_finite(arr: np.ndarray, what: str, why: str, axis: int = 0) -> None:
 
 
 def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray,
-           x03: np.ndarray, store: str) -> dict[str, np.ndarray]:
+           x03: np.ndarray, store: str, xp: np.ndarray | None = None,
+           xf: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The mean recursion of every series; into ``xp``, ``xf`` when given (C-contiguous)."""
     nser, N, p = y3.shape
     n = model.n
-    xp = np.empty((nser, N + 1, n))
-    xf = np.empty((nser, N, n))
+    xp = np.empty((nser, N + 1, n)) if xp is None else xp
+    xf = np.empty((nser, N, n)) if xf is None else xf
     innov = np.empty((nser, N if store == "all" else 0, p))
     loglik = np.empty(nser)
     scalar = model.n == 1 and model.p == 1 and model.m <= 1
