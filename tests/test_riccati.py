@@ -169,3 +169,21 @@ def test_undriven_unit_circle_mode_is_refused_in_any_units():
         model = _model(np.eye(2), [[t, t]], t**2 * np.array([[1.0, 1.0], [1.0, 1.0]]), 1.0)
         with pytest.raises(xhat.NotDetectableError):
             xhat.steady_state(model)
+
+
+@pytest.mark.parametrize("log_t", [(-9.0, 9.0, 3.0), (6.0, -4.0, -9.0)])
+def test_lmi_designs_transform_exactly_with_the_units(log_t):
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(2, 2))
+    A *= 0.9 / max(abs(np.linalg.eigvals(A)))
+    G = rng.normal(size=(3, 3))
+    J = G @ G.T / 3 + 0.1 * np.eye(3)
+    base = xhat.LinearModel(A, None, rng.normal(size=(1, 2)), Q=J[:2, :2], R=J[2:, 2:],
+                            S=J[:2, 2:])
+    tx, ty = 10.0 ** np.array(log_t[:2]), 10.0 ** np.array(log_t[2:])
+    moved = rescaled(base, tx, ty)
+    for design in (xhat.lmi_gain, lambda m: xhat.robust_gain([m])):
+        d, d2 = design(base), design(moved)
+        assert relative_error(d2.P / tx[:, None] / tx, d.P) <= 1e-10
+        unit = np.sqrt(np.diag(d.P))[:, None] / np.sqrt(np.diag(base.R))[None, :]
+        assert float(np.max(np.abs(d2.L / tx[:, None] * ty - d.L) / unit)) <= 1e-9
