@@ -355,3 +355,11 @@ def test_estimate_level_next_to_one_is_an_option_error(files, capsys):
     folder, model, data = files
     assert run(_estimate(model, data, folder / "e.csv", "--level", "0.99999999999999994")) == 2
     assert "argument --level" in _one_error_line(capsys)
+
+
+def test_a_horizon_longer_than_the_record_is_the_record(files, capsys):
+    folder, model, data = files
+    for horizon, out in (("1000000000", "long.csv"), ("40", "whole.csv")):
+        assert run(_estimate(model, data, folder / out, "--method", "mhe", "--horizon",
+                             horizon)) == 0, capsys.readouterr().err
+    assert (folder / "long.csv").read_bytes() == (folder / "whole.csv").read_bytes()

@@ -182,3 +182,10 @@ def test_a_result_built_with_mismatched_shapes_gives_no_bounds():
     odd = xhat.SmootherResult(s.means[:, :0], s.covariances, s.filter)
     with pytest.raises(xhat.ShapeError, match="covariances: expected the shape"):
         odd.interval(0.95)
+
+
+def test_a_strided_record_too_large_to_copy_is_a_data_error():
+    # a broadcast view costs nothing until the kernels need it contiguous: 800 GB
+    y = np.broadcast_to(1.0, (10**6, 10**5, 1))
+    with pytest.raises(xhat.DataError, match=r"y: not enough memory .*\(800 GB\)"):
+        xhat.kalman_filter(xhat.tank(), y, np.ones(10**5), x0=1.0, P0=1.0, store="means")

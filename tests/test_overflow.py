@@ -66,3 +66,18 @@ def test_a_covariance_growing_without_bound_is_an_error(method):
     # a shorter record, where nothing overflows, is fine
     r = xhat.kalman_filter(model, np.ones(100), x0=[0.0, 0.0], P0=np.eye(2), method=method)
     assert np.isfinite(r.predicted_covariances).all()
+
+
+def test_constrained_full_information_that_overflows_is_an_error():
+    model = xhat.LinearModel(0.5, 1e150, 1.0, Q=1.0, R=1.0)
+    u = np.zeros(N)
+    u[5] = 1e150
+    with pytest.raises(xhat.NumericalError, match="overflowed"):
+        xhat.batch_estimate(model, np.ones(N), u, x0=0.0, P0=1.0,
+                            constraints=xhat.Constraints(x_max=1e300))
+
+
+def test_an_estimator_system_whose_output_overflows_is_an_error():
+    est = xhat.kalman(xhat.LinearModel(0.999, 1e156, 1.0, Q=1.0, R=1.0))
+    with pytest.raises(xhat.NumericalError, match="estimator's output overflowed at sample"):
+        est.simulate(np.full(N, 1e154), np.ones(N), 0.0)

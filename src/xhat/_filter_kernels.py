@@ -17,6 +17,7 @@ import numba as nb
 import numpy as np
 
 from ._kernels import relative_change, settled, spd_inverse
+from ._validate import LARGEST  # data values whose square overflows: a compiled constant
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -25,8 +26,6 @@ LOG_2PI = math.log(2.0 * math.pi)
 # six of its digits to cancellation (eps / 1e-6): the standard recursion is no longer to be
 # trusted and the square-root form is needed.
 EPS = np.finfo(np.float64).eps
-# Data values whose square overflows (the validator's limit, as a compiled constant).
-LARGEST = math.sqrt(np.finfo(np.float64).max)
 LOST_RTOL = EPS / 1e-6
 
 

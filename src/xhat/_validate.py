@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ._memory import format_bytes
 from .exceptions import DataError, ShapeError
 
 # Relative asymmetry accepted (and symmetrized away) in covariances: round-off from products such
@@ -120,7 +121,7 @@ def _converted(value: Any, name: str, missing: bool, copy: bool) -> np.ndarray:
                 out = np.array(arr, dtype=np.float64, copy=copy or mask is not None or None)
         except MemoryError:
             raise DataError(f"{name}: not enough memory for a float64 array of shape "
-                            f"{arr.shape} ({_bytes(arr.size * 8)})") from None
+                            f"{arr.shape} ({format_bytes(arr.size * 8)})") from None
         if arr.dtype.kind == "f" and arr.dtype.itemsize > 8 and not all_finite(out):
             beyond = np.isinf(out) & ~np.isinf(arr)
             if beyond.any():
@@ -137,15 +138,7 @@ def _copy(arr: np.ndarray, name: str) -> np.ndarray:
         return arr.copy()
     except MemoryError:
         raise DataError(f"{name}: not enough memory to copy an array of shape {arr.shape} "
-                        f"({_bytes(arr.size * 8)})") from None
-
-
-def _bytes(count: int) -> str:
-    for unit in ("bytes", "kB", "MB", "GB", "TB"):
-        if count < 1000 or unit == "TB":
-            return f"{count:.4g} {unit}"
-        count /= 1000
-    return ""  # pragma: no cover
+                        f"({format_bytes(arr.size * 8)})") from None
 
 
 def _from_objects(arr: np.ndarray, name: str, missing: bool) -> np.ndarray:
@@ -154,7 +147,7 @@ def _from_objects(arr: np.ndarray, name: str, missing: bool) -> np.ndarray:
         out = np.empty(arr.shape)
     except MemoryError:
         raise DataError(f"{name}: not enough memory for a float64 array of shape {arr.shape} "
-                        f"({_bytes(arr.size * 8)})") from None
+                        f"({format_bytes(arr.size * 8)})") from None
     for where, item in np.ndenumerate(arr):
         if item is None or _is_pandas_na(item):
             if not missing:
@@ -452,7 +445,7 @@ def as_record(
     if u.ndim != 2:
         raise ShapeError(f"Incompatible dimensions of u: expected ({y.shape[0]}, {m}) but "
                          f"found {u.shape}")
-    return np.ascontiguousarray(y), np.ascontiguousarray(u)
+    return contiguous(y, "y"), contiguous(u, "u")
 
 
 def as_batch(
@@ -476,9 +469,18 @@ def as_batch_record(
     if u.ndim > 2 and u.shape[:-2] != batch:
         raise ShapeError(f"Incompatible dimensions of u: expected "
                          f"{_one_of((N, m), (*batch, N, m))} to match y, but found {u.shape}")
-    y3 = np.ascontiguousarray(y.reshape(-1, N, p))
-    u3 = np.ascontiguousarray(u.reshape(int(np.prod(u.shape[:-2], dtype=int)), N, m))
+    y3 = contiguous(y.reshape(-1, N, p), "y")
+    u3 = contiguous(u.reshape(int(np.prod(u.shape[:-2], dtype=int)), N, m), "u")
     return y3, u3, batch
+
+
+def contiguous(arr: np.ndarray, name: str) -> np.ndarray:
+    """``arr`` C-contiguous (a copy of a strided view), or a DataError giving the size."""
+    try:
+        return np.ascontiguousarray(arr)
+    except MemoryError:
+        raise DataError(f"{name}: not enough memory for a contiguous copy of shape {arr.shape} "
+                        f"({format_bytes(arr.size * 8)})") from None
 
 
 def as_batch_state(value: Any, name: str, n: int, batch: tuple[int, ...]) -> np.ndarray:

@@ -334,8 +334,10 @@ def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarra
     H = block_tridiagonal_matrix(form.Hd, form.Hs)
     flat, status = _solve_qp(H, form.rhs, A, lower, upper, model.n)
     X = flat.reshape(-1, model.n)
-    w, v = residuals(model, X, y, u)
-    cost = full_information_cost(form, model, X, y, u, x0, P0inv)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
+        w, v = residuals(model, X, y, u)
+        cost = full_information_cost(form, model, X, y, u, x0, P0inv)
+    check_estimates(X[None], np.array([cost]), "full-information cost")
     return BatchResult(X[None], w[None], v[None], np.array([cost]), None, status)
 
 

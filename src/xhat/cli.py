@@ -424,8 +424,9 @@ def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, a
         if b.covariances is None:
             return _Estimate(b.means, None, None)
         return _Estimate(b.means, *confidence_bounds(b.means, b.covariances, level))
-    mhe = MovingHorizonEstimator(model, 10 if args.horizon is None else args.horizon,
-                                 x0=prior["x0"], P0=prior["P0"],
+    # a horizon longer than the record is the record (no window can be longer)
+    horizon = min(10 if args.horizon is None else args.horizon, len(y))
+    mhe = MovingHorizonEstimator(model, horizon, x0=prior["x0"], P0=prior["P0"],
                                  arrival=args.arrival or "kalman", constraints=constraints)
     return _Estimate(mhe.run(y, u).means, None, None)
 

@@ -467,8 +467,10 @@ class MovingHorizonEstimator:
 
     @staticmethod
     def _overflow(t: int, y: np.ndarray, u: np.ndarray) -> DataError:
-        return DataError(f"y_k, u_k: the estimate after sample {t} overflowed the float range; "
-                         f"the sample's values ({y.tolist()}, {u.tolist()}) are too large")
+        return DataError(f"y_k, u_k: the estimate after sample {t} overflowed the float range: "
+                         f"the sample's values ({y.tolist()}, {u.tolist()}) are too large for "
+                         "this model, or an unstable mode that the measurements do not see "
+                         "grows without bound")
 
     def _general(self, y: np.ndarray, u: np.ndarray, t: int, status: int) -> np.ndarray:
         """Every update outside the fast path: compute into locals, then commit."""

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from . import _kernels
-from ._validate import as_inputs, as_positive_int, as_state, check_model
+from ._validate import as_inputs, as_positive_int, as_state, check_model, contiguous
 from .exceptions import ShapeError
 from .kalman import check_finite, psd_factor
 from .model import LinearModel
@@ -78,7 +78,7 @@ def simulate(
     if u is None:
         raise ShapeError(f"u: expected inputs of shape (N, {m}) (or N for a model without "
                          "inputs), got None")
-    u = np.ascontiguousarray(as_inputs(u, m, None, required=True))  # counts the samples
+    u = contiguous(as_inputs(u, m, None, required=True), "u")  # counts the samples
     N = u.shape[-2]
     if u.ndim != 2:
         raise ShapeError(f"Incompatible dimensions of u: expected ({N}, {m}) but found {u.shape}")

@@ -22,7 +22,7 @@ from ._validate import (
     check_model,
 )
 from .exceptions import DataError, NotDetectableError, ShapeError
-from .kalman import KalmanResult, _assemble, _Covariances, _means
+from .kalman import KalmanResult, _assemble, _Covariances, _means, check_finite
 from .model import LinearModel
 from .riccati import UNIT_CIRCLE_TOL, check_detectable, solve_filter_riccati
 
@@ -210,6 +210,8 @@ class Estimator:
         kernel(
             self.A, np.ascontiguousarray(B[:, :m]), np.ascontiguousarray(B[:, m:]), self.C,
             np.ascontiguousarray(D[:, :m]), np.ascontiguousarray(D[:, m:]), u3, y3, x03, out)
+        check_finite(out, "the estimator's output", "the inputs, measurements or x0 are too "
+                     "large for floating point with this system, or it is unstable", axis=-2)
         return out.reshape(*batch, *out.shape[1:])
 
 
