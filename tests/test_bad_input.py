@@ -1,6 +1,7 @@
 """Bad input gets a clear error at every public entry: the type, and the argument's name."""
 
 import dataclasses
+import re
 from decimal import Decimal
 from fractions import Fraction
 
@@ -270,7 +271,7 @@ def test_hostile_values_give_an_xhat_error_naming_the_argument(entry, slot, host
         return
     err = _check(lambda: ENTRIES[entry](**args), slot, ValueError)
     if hostile == "too_large_to_convert":
-        assert "memory" in str(err) and "TB" in str(err)
+        assert "memory" in str(err) and re.search(r"\((800 TB|1.6 PB)\)", str(err))
 
 
 def _same_outcome(call, reference):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import xhat
-from xhat._validate import LARGEST, as_outputs, as_real_array, as_state
+from xhat._validate import LARGEST, as_outputs, as_real_array, as_state, contiguous
 
 EST = xhat.kalman(xhat.LinearModel([[0.9, 0.1], [0.0, 0.8]], [[1.0], [0.5]], np.eye(2),
                                    Q=0.1 * np.eye(2), R=0.2 * np.eye(2)))
@@ -127,9 +127,9 @@ def test_non_numbers_in_an_object_array_are_refused_with_the_index(item):
 def test_running_out_of_memory_while_converting_gives_the_size():
     huge = np.broadcast_to(np.True_, (10**14, 8))  # no memory behind it; 6.4 PB as float64
     with pytest.raises(xhat.DataError, match=r"y: not enough memory .*\(100000000000000, 8\) "
-                                             r"\(6400 TB\)"):
+                                             r"\(6.4 PB\)"):
         as_real_array(huge, "y", copy=False)
-    with pytest.raises(xhat.DataError, match=r"x: not enough memory to copy .*6400 TB"):
+    with pytest.raises(xhat.DataError, match=r"x: not enough memory to copy .*6.4 PB"):
         as_real_array(np.broadcast_to(0.0, (10**14, 8)), "x")
 
 
@@ -185,7 +185,9 @@ def test_a_result_built_with_mismatched_shapes_gives_no_bounds():
 
 
 def test_a_strided_record_too_large_to_copy_is_a_data_error():
-    # a broadcast view costs nothing until the kernels need it contiguous: 800 GB
+    # a broadcast view costs nothing until the kernels need it contiguous: 800 GB (the guard
+    # every record passes through on its way to the kernels, called alone: validating 10^11
+    # entries first would take a minute)
     y = np.broadcast_to(1.0, (10**6, 10**5, 1))
     with pytest.raises(xhat.DataError, match=r"y: not enough memory .*\(800 GB\)"):
-        xhat.kalman_filter(xhat.tank(), y, np.ones(10**5), x0=1.0, P0=1.0, store="means")
+        contiguous(y, "y")

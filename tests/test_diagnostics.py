@@ -596,3 +596,10 @@ def test_masked_entries_are_missing_values():
     t = coverage(np.ma.masked_array(np.zeros(4), mask=[0, 0, 0, 1]), -np.ones(4), np.ones(4),
                  axis=None)
     assert t.dof == 3
+
+
+def test_whiteness_of_a_component_that_is_zero_throughout_is_not_a_pass():
+    e = np.random.default_rng(0).normal(size=(200, 2))
+    e[:, 1] = 0.0  # a stuck sensor: nothing to test, so no verdict
+    with pytest.raises(xhat.DataError, match="component 1 is zero"):
+        whiteness(e)

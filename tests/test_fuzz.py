@@ -149,9 +149,7 @@ def test_every_estimator_gives_a_result_or_an_xhat_error(problem):
         lambda: xhat.MovingHorizonEstimator(model, 3, x0=x0, P0=P0).run(y, u),
         lambda: xhat.MovingHorizonEstimator(
             model, 2, x0=x0, P0=P0, constraints=xhat.Constraints(x_min=-5.0)).run(y, u),
-        # (an unconvertible u for simulate: see test_bad_input's xfail on simulate)
-        lambda: xhat.simulate(model, 5 if u is None or isinstance(u, _Unconvertible) else u, x0,
-                              seed=1),
+        lambda: xhat.simulate(model, 5 if u is None else u, x0, seed=1),
     ]
     outcomes = [_outcome(call) for call in calls]
     assert set(outcomes) <= {"ok", "error"}

@@ -240,3 +240,14 @@ def test_masked_and_huge_samples(warm):
         with pytest.raises(xhat.DataError, match=name):
             mhe.update(y, u)
     np.testing.assert_array_equal(mhe.update(2.0, 1.0), twin.update(2.0, 1.0))
+
+
+def test_an_estimate_at_the_stand_in_for_an_absent_bound_is_an_error():
+    # measurements 1e150 standard deviations from the prior: the window solution would reach
+    # the solvers' 1e30 stand-in for "no upper bound" and be capped there, silently
+    model = xhat.LinearModel(np.diag([10.0, 10.0]), None, [[1.0, 0.0]], Q=np.eye(2), R=1.0)
+    mhe = xhat.MovingHorizonEstimator(model, 3, x0=[0.0, 0.0], P0=np.eye(2), arrival="fixed",
+                                      constraints=xhat.Constraints(x_min=[-1e300, -1e300]))
+    with pytest.raises(xhat.NumericalError, match="stand-in for an absent bound"):
+        for _ in range(10):
+            mhe.update(1e150)

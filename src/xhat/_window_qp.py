@@ -165,11 +165,24 @@ def solve_dense(qp: ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray, t: 
         reason = DAQP_FLAGS.get(flag, f"exit flag {flag}")
         z = solve_sparse(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
         lam = ACTIVE
+    within_stand_ins(z, t)
     # the solvers meet bounds to their tolerance; on the state box, projecting is exact
     last = np.empty(n)
     active = _filter_kernels.qp_finish(z, lam, lo, hi, qp.box, last)
     last *= qp.inv_last  # powers of two: exact
     return last, bool(active)
+
+
+def within_stand_ins(z: np.ndarray, t: int) -> None:
+    """Refuse a window solution that reached the stand-in ``BIG`` for an absent bound (its
+    variables are in standard deviations, so only data far beyond the model's scale get
+    there): the stand-in would have bound it, and the estimate would be wrong."""
+    if not np.all(np.abs(z) < 0.5 * BIG):
+        raise NumericalError(f"the MHE window at sample {t}: an estimate reached {BIG:g} "
+                             "standard deviations, where the solvers' stand-in for an absent "
+                             "bound lies; the data are too large for this model (rescale the "
+                             "units)")
+
 
 def solve_sparse(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarray,
                  hi: np.ndarray, t: int, first: str | None) -> np.ndarray:

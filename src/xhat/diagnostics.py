@@ -291,6 +291,10 @@ def whiteness(
     np.sqrt(pairs / np.maximum(n0 * (n0 + 2.0), 1.0), out=sd, where=ok)
     if not ok.any():
         raise DataError("innovations: no component has observed, nonzero values to correlate")
+    if (den == 0).any():  # nothing to test there: a "pass" would say nothing about it
+        c = int(np.flatnonzero(den == 0)[0])
+        raise DataError(f"innovations: component {c} is zero (or missing) throughout, so its "
+                        "whiteness cannot be tested; leave it out")
     z = float(norm.isf(0.5 * (1.0 - confidence)))
     return _result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs, confidence,
                    ok)

@@ -782,7 +782,8 @@ class MovingHorizonEstimator:
         slo = np.where(lo > -_window_qp.BIG, lo * scale, -_window_qp.BIG)
         shi = np.where(hi < _window_qp.BIG, hi * scale, _window_qp.BIG)
         z = _window_qp.solve_sparse((Dinv @ H @ Dinv).tocsc(), -rhs.reshape(-1) / D,
-                            (sp.diags(scale) @ AD).tocsr(), slo, shi, t, None)
+                                    (sp.diags(scale) @ AD).tocsr(), slo, shi, t, None)
+        _window_qp.within_stand_ins(z, t)
         last = z[-n:] / D[-n:]
         if self._state_box:  # the solver meets bounds to its tolerance; projecting is exact
             np.clip(last, lo[Kn - n:Kn], hi[Kn - n:Kn], out=last)
