@@ -84,3 +84,10 @@ def test_means_in_pieces_equal_the_whole_run(monkeypatch, method, model):
         np.testing.assert_array_equal(parts.predicted_means, whole.predicted_means)
         np.testing.assert_array_equal(parts.filtered_means, whole.filtered_means)
         np.testing.assert_allclose(parts.log_likelihood, whole.log_likelihood, rtol=1e-13)
+
+
+def test_a_simulation_too_long_for_memory_is_refused_with_its_size():
+    model = xhat.LinearModel(0.5, None, 1.0, Q=1.0, R=1.0)
+    for N, size in ((10**12, "32 TB"), (10**400, r"about 10\^401 bytes")):
+        with pytest.raises(xhat.ShapeError, match=f"u: a simulation of .* would need {size}"):
+            xhat.simulate(model, N, 0.0)

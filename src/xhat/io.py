@@ -555,8 +555,9 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
                                     "empty (or write nan) for a missing measurement")
             elif not math.isfinite(value):
                 what = "missing" if not text or math.isnan(value) else "infinite"
+                rule = "cannot be missing" if what == "missing" else "must be finite"
                 raise DataError(f"{where}: {what} {_KIND[kinds[j]]} value {_quote(text)}; "
-                                f"{_KIND[kinds[j]]} values cannot be missing")
+                                f"{_KIND[kinds[j]]} values {rule}")
             table[i, j] = value
     columns = {k: (table[:, [j for j, c in enumerate(kinds) if c == k]] if k in kinds else None)
                for k in "uxy"}
@@ -572,8 +573,9 @@ def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str]) -> None
         if bad.any():
             i = int(np.argmax(bad))
             kind = _KIND[label[0]]
+            rule = "must be finite" if np.isinf(col[i]) else "cannot be missing"
             hint = ("; use NaN for a missing measurement" if label[0] == "y" else
-                    f"; {kind} values cannot be missing")
+                    f"; {kind} values {rule}")
             raise DataError(f"{src}: variable {name!r}, row {i + 1}, column {j + 1} ({label}): "
                             f"{'infinite' if np.isinf(col[i]) else 'missing'} {kind} value "
                             f"{col[i]}{hint}")

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
+from . import _kernels, _memory
 from ._validate import as_inputs, as_positive_int, as_state, check_model, contiguous
 from .exceptions import ShapeError
 from .kalman import check_finite, psd_factor
@@ -74,7 +74,11 @@ def simulate(
     if isinstance(u, int | np.integer) and not isinstance(u, bool):
         if m:
             raise ShapeError(f"u: expected inputs of shape (N, {m}), got the integer {u}")
-        u = np.zeros((as_positive_int(u, "u"), 0))
+        N = as_positive_int(u, "u")
+        _memory.require(8 * (N + 1) * (2 * n + 2 * p), "u",  # exact integers: N may be huge
+                        f"a simulation of {_memory.format_count(N)} samples",
+                        "simulate fewer samples")
+        u = np.zeros((N, 0))
     if u is None:
         raise ShapeError(f"u: expected inputs of shape (N, {m}) (or N for a model without "
                          "inputs), got None")
