@@ -7,13 +7,14 @@ Q = 1e-18 s^2, falls below absolute floors and tolerances. xhat therefore decide
 scaled coordinates:
 
 1. outputs are divided by their noise levels (``sqrt(diag R)``) and the states balanced
-   against how they are driven (by Q and A) and seen (through C), by LAPACK's diagonal
-   balancing (``gebal``) of ``[[A, sqrt(diag Q)], [C, 0]]``;
-2. every decision (detectability, an undriven mode on the unit circle) is made there, relative
-   to the scaled matrices themselves;
-3. scipy's solver solves there, the states are rescaled once more by the standard deviations of
-   that first solution, and Newton's method on the residual (Kleinman's iteration, written as
-   a correction so that it converges to round-off) polishes the answer.
+   against how they are driven (by Q and A) and seen (through C), by an Osborne iteration (as
+   LAPACK's ``gebal``) on ``[[A, sqrt(diag Q)], [C, 0]]``;
+2. every decision (detectability, an undriven mode on the unit circle) is a rank test on an
+   equilibrated matrix, relative to its own largest singular value, so that no verdict depends
+   on the units of the rows and columns;
+3. scipy's solver solves in the balanced units, the states are rescaled once more by the
+   standard deviations of that first solution, and Newton's method on the residual (Kleinman's
+   iteration, written as a correction so that it converges to round-off) polishes the answer.
 
 Every scale factor is a power of two, so moving between units is exact in floating point.
 """
@@ -98,8 +99,7 @@ def balance(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray
                 s[i] = new
         if moved < 1e-12:  # converged: the balance is unique
             break
-    logs = np.log(s)
-    return power_of_two(np.exp(0.5 * logs)), ty
+    return power_of_two(np.sqrt(s)), ty
 
 
 def _equilibrate(M: np.ndarray, sweeps: int = 20) -> np.ndarray:
