@@ -105,3 +105,83 @@ def test_model_entries_beyond_float64_are_refused_naming_the_matrix():
         xhat.tank(kb=10**400)
     with pytest.raises(xhat.DataError, match=r"T: expected finite values"):
         xhat.LinearModel.from_continuous(-1.0, 1.0, 1.0, T=10**400, Q=1.0, R=1.0)
+
+
+# Continuous-time process noise, discretized by Van Loan's method (as MATLAB's kalmd)
+
+
+@pytest.mark.parametrize(("k", "T"), [(0.1, 1.0), (2.0, 0.3), (1000.0, 1.0), (1e-9, 2.0)])
+def test_continuous_noise_of_a_scalar_system_matches_the_closed_form(k, T):
+    qc = 0.7
+    m = xhat.LinearModel.from_continuous(-k, 1.0, 1.0, T=T, Qc=qc, R=0.1)
+    exact = qc * -np.expm1(-2 * k * T) / (2 * k)
+    assert m.Q[0, 0] == pytest.approx(exact, rel=1e-12)
+    assert m.A[0, 0] == pytest.approx(np.exp(-k * T), rel=1e-14)
+
+
+def test_continuous_noise_matches_quadrature_of_the_integral():
+    import scipy.integrate
+
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((3, 3))
+    G = rng.standard_normal((3, 3))
+    Qc = G @ G.T
+    T = 0.4
+    m = xhat.LinearModel.from_continuous(A, rng.standard_normal((3, 1)), np.eye(3)[:2], T=T,
+                                         Qc=Qc, R=np.eye(2))
+
+    def integrand(s):
+        E = scipy.linalg.expm(A * s)
+        return E @ Qc @ E.T
+
+    integral, _ = scipy.integrate.quad_vec(integrand, 0.0, T, epsabs=1e-13, epsrel=1e-13)
+    np.testing.assert_allclose(m.Q, integral, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(m.Q, m.Q.T)
+    np.testing.assert_allclose(m.A, scipy.linalg.expm(A * T), rtol=1e-12)
+
+
+def test_continuous_noise_is_positive_semi_definite_also_when_singular():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        A = rng.standard_normal((3, 3))
+        b = rng.standard_normal((3, 1))
+        m = xhat.LinearModel.from_continuous(A, None, np.ones(3), T=rng.uniform(0.01, 2.0),
+                                             Qc=b @ b.T, R=1.0)
+        w = np.linalg.eigvalsh(m.Q)
+        assert w[0] >= -1e-12 * w[-1]
+    # a state the noise does not reach, uncoupled, stays exactly noise-free
+    m = xhat.LinearModel.from_continuous(np.diag([-1.0, -2.0]), None, [1.0, 1.0], T=1.0,
+                                         Qc=np.diag([1.0, 0.0]), R=1.0)
+    assert m.Q[1, 1] == m.Q[0, 1] == 0.0
+    assert m.Q[0, 0] == pytest.approx(-np.expm1(-2.0) / 2, rel=1e-12)
+
+
+def test_continuous_noise_over_a_short_sample_is_intensity_times_time():
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((2, 2))
+    Qc = np.array([[2.0, 0.3], [0.3, 1.0]])
+    for T in (1e-4, 1e-6):
+        m = xhat.LinearModel.from_continuous(A, None, [1.0, 0.0], T=T, Qc=Qc, R=1.0)
+        # Q = Qc T + (A Qc + Qc A') T^2 / 2 + O(T^3)
+        np.testing.assert_allclose(m.Q, Qc * T + (A @ Qc + Qc @ A.T) * T**2 / 2,
+                                   rtol=1e-7 * T / 1e-4 + 1e-11)
+        np.testing.assert_allclose(m.Q / T, Qc, rtol=10 * T * np.abs(A).sum())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(Q=0.1, Qc=0.1), r"\bQ\b.*\bQc\b.*both"),
+        (dict(), r"\bQ\b.*\bQc\b.*neither"),
+        (dict(Qc=np.eye(3)), r"\bQc\b"),
+        (dict(Qc=[[1.0, 2.0], [2.0, 1.0]]), r"\bQc\b.*semi-definite"),
+        (dict(Qc=-np.eye(2)), r"\bQc\b.*negative"),
+        (dict(Qc=[[1.0, 0.5], [0.0, 1.0]]), r"\bQc\b.*symmetric"),
+        (dict(Qc=[[np.nan, 0.0], [0.0, 1.0]]), r"\bQc\b.*finite"),
+        (dict(Qc="abc"), r"\bQc\b"),
+    ],
+)
+def test_bad_continuous_noise_is_refused_naming_the_argument(kwargs, pattern):
+    with pytest.raises(xhat.XhatError, match=pattern) as info:
+        xhat.LinearModel.from_continuous(-np.eye(2), None, [1.0, 1.0], T=1.0, R=1.0, **kwargs)
+    assert isinstance(info.value, ValueError)

@@ -116,13 +116,20 @@ class LinearModel:
         D: Any = None,
         *,
         T: float,
-        Q: Any,
+        Q: Any = None,
         R: Any,
         S: Any = None,
+        Qc: Any = None,
     ) -> LinearModel:
         """Discretize ``dx/dt = A x + B u``, ``y = C x + D u`` exactly with a zero-order hold.
 
-        The noise covariances Q, R and S are given in discrete time, as the lab does.
+        The process noise is given either in discrete time, as the covariance ``Q`` of
+        ``w[k]`` (as the lab does), or in continuous time, as the intensity ``Qc`` of a white
+        noise ``dx/dt = A x + B u + w(t)``, ``E[w(t) w(s)'] = Qc delta(t - s)``; then ``Q`` is
+        its exact discretization ``int_0^T exp(A s) Qc exp(A' s) ds``, computed by Van Loan's
+        method as MATLAB's ``kalmd`` does: with ``M = [[-A, Qc], [0, A']] T`` and
+        ``expm(M) = [[., F12], [0, F22]]``, ``Ad = F22'`` and ``Q = Ad F12``. R and S are always
+        discrete.
 
         Parameters
         ----------
@@ -130,6 +137,18 @@ class LinearModel:
             Continuous-time matrices, shapes as in :class:`LinearModel`.
         T : float
             Sample time, positive.
+        Q : (n, n) array_like, optional
+            Discrete-time process noise covariance. Exactly one of Q and Qc must be given.
+        R : (p, p) array_like
+            Discrete-time measurement noise covariance.
+        S : (n, p) array_like, optional
+            Discrete-time cross-covariance ``E[w[k] v[k]']``.
+        Qc : (n, n) array_like, optional
+            Continuous-time process noise intensity, positive semi-definite.
+
+        Returns
+        -------
+        LinearModel
 
         Examples
         --------
@@ -137,15 +156,24 @@ class LinearModel:
         >>> m = xhat.LinearModel.from_continuous(-0.1, 2.0, 0.1, T=1.0, Q=0.1, R=0.1)
         >>> round(float(m.A[0, 0]), 12), round(float(m.B[0, 0]), 12)
         (0.904837418036, 1.903251639281)
+        >>> mc = xhat.LinearModel.from_continuous(-0.1, 2.0, 0.1, T=1.0, Qc=0.1, R=0.1)
+        >>> round(float(mc.Q[0, 0]), 12)  # 0.1 (1 - exp(-0.2)) / 0.2
+        0.090634623461
         """
         Tf = _positive_scalar(T, "T")
         Ac, Bc = _state_matrices(A, B)
         n, m = Bc.shape
+        if (Q is None) == (Qc is None):
+            raise ShapeError("Q, Qc: expected exactly one of the discrete-time covariance Q and "
+                             "the continuous-time intensity Qc, got "
+                             + ("both" if Q is not None else "neither"))
         # exp([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]: the ZOH discretization in one expm.
         block = np.zeros((n + m, n + m))
         block[:n, :n] = Ac
         block[:n, n:] = Bc
         E = scipy.linalg.expm(block * float(Tf))
+        if Qc is not None:
+            Q = _van_loan(Ac, as_covariance(Qc, "Qc", n), float(Tf))
         return cls(E[:n, :n], E[:n, n:], C, D, Q=Q, R=R, S=S)
 
 
@@ -185,6 +213,37 @@ def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
     n = A.shape[0]
     B = np.zeros((n, 0)) if B is None else as_matrix(B, "B", (n, None), vector_as="column")
     return A, B
+
+
+def _van_loan(A: np.ndarray, Qc: np.ndarray, T: float) -> np.ndarray:
+    """``int_0^T exp(A s) Qc exp(A' s) ds`` by one matrix exponential (Van Loan, 1978).
+
+    The block holds ``-A T`` too, whose exponential overflows for a fast stable mode sampled
+    slowly (``exp(1000)``) although the answer is tame; then the integral is taken over
+    ``T / 2^j`` and doubled back j times: ``Q(2t) = Q(t) + Ad(t) Q(t) Ad(t)'``.
+    """
+    n = A.shape[0]
+    size = float(np.abs(A).sum(axis=0).max()) * T
+    halvings = 0 if size <= _VAN_LOAN_SIZE else int(np.ceil(np.log2(size / _VAN_LOAN_SIZE)))
+    t = T / 2.0**halvings
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = Qc
+    M[n:, n:] = A.T
+    F = scipy.linalg.expm(M * t)
+    Ad = F[n:, n:].T
+    Qd = Ad @ F[:n, n:]
+    Qd = 0.5 * (Qd + Qd.T)
+    with np.errstate(over="ignore", invalid="ignore"):  # an unstable A T: checked by the model
+        for _ in range(halvings):
+            Qd = Qd + Ad @ Qd @ Ad.T
+            Qd = 0.5 * (Qd + Qd.T)
+            Ad = Ad @ Ad
+    return Qd
+
+
+# Largest 1-norm of A T put into one Van Loan exponential: exp(100) ~ 1e43 is far from overflow.
+_VAN_LOAN_SIZE = 100.0
 
 
 def _positive_scalar(value: Any, name: str) -> float:
