@@ -27,6 +27,7 @@ _WHERE = {
     "LinearModel": "model", "tank": "model",
     "Trajectory": "simulate", "simulate": "simulate",
     "SmootherResult": "smoother", "rts_smoother": "smoother",
+    "KalmanFilter": "streaming",
     "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
     "steady_state": "steady", "steady_state_filter": "steady",
 }
@@ -38,6 +39,7 @@ __all__ = [
     "DataError",
     "Estimator",
     "InfeasibleError",
+    "KalmanFilter",
     "KalmanResult",
     "LMIDesign",
     "LinearModel",
@@ -115,3 +117,4 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .simulate import Trajectory, simulate
     from .smoother import SmootherResult, rts_smoother
     from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter
+    from .streaming import KalmanFilter

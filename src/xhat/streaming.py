@@ -1,0 +1,301 @@
+"""The Kalman filter one sample at a time, for data that arrive as a stream."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from ._validate import (
+    all_finite,
+    as_covariance,
+    as_real_array,
+    as_state,
+    check_model,
+    describe,
+    refuse_huge,
+)
+from .exceptions import DataError, NumericalError, ShapeError
+from .model import LinearModel
+
+__all__ = ["KalmanFilter"]
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class _Step:
+    """What one update produced (read-only arrays)."""
+
+    filtered_mean: np.ndarray
+    filtered_covariance: np.ndarray
+    predicted_mean: np.ndarray
+    predicted_covariance: np.ndarray
+    gain: np.ndarray
+    innovation: np.ndarray
+    innovation_covariance: np.ndarray
+    nis: float
+
+
+class KalmanFilter:
+    """The time-varying Kalman filter of :func:`xhat.kalman_filter`, one sample at a time.
+
+    A class because its state is the point: each :meth:`update` takes the measurement (and
+    input) of sample k and moves the prediction from ``x(k|k-1)`` to ``x(k+1|k)``, with the
+    same equations as :func:`xhat.kalman_filter` (Joseph form, NaN for a missing component,
+    D and S honored), so that a stream fed sample by sample gives the batch filter's estimates
+    to round-off. It is the form for real-time use, and for users of pykalman's
+    ``filter_update`` or filterpy's predict/update. Each step is a few small numpy operations
+    (microseconds, not the compiled batch loop): for a whole record at once use
+    :func:`xhat.kalman_filter`.
+
+    After each update the attributes below describe that step; they are read-only arrays
+    (a new update replaces them, never writes into them). Before the first update the
+    filtered and innovation attributes are None and the prediction is the prior.
+
+    Parameters
+    ----------
+    model : LinearModel
+    x0 : (n,) array_like
+        Prior mean of ``x[0]``.
+    P0 : (n, n) array_like
+        Prior covariance of ``x[0]``, positive semi-definite.
+
+    Attributes
+    ----------
+    predicted_mean : (n,) array
+        ``x(k+1|k)`` after the update of sample k (``x0`` before any).
+    predicted_covariance : (n, n) array
+        ``P(k+1|k)`` (``P0`` before any).
+    filtered_mean : (n,) array or None
+        ``x(k|k)``.
+    filtered_covariance : (n, n) array or None
+        ``P(k|k)``.
+    gain : (n, p) array or None
+        Predictor gain ``L[k]``; columns of missing components are zero.
+    innovation : (p,) array or None
+        ``y[k] - C x(k|k-1) - D u[k]``; NaN where ``y[k]`` is missing.
+    innovation_covariance : (p, p) array or None
+        ``C P(k|k-1) C' + R``.
+    nis : float
+        Normalized innovation squared of the observed components, ``e_o' Re_o^-1 e_o``; NaN
+        before the first update and for a sample with nothing observed.
+    count : int
+        Number of updates so far.
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> kf = xhat.KalmanFilter(xhat.tank(), x0=10.0, P0=0.2)
+    >>> for y_k in [2.0, np.nan, 2.1]:
+    ...     x_next = kf.update(y_k, 1.0)
+    >>> kf.count, x_next.shape
+    (3, (1,))
+    >>> r = xhat.kalman_filter(xhat.tank(), [2.0, np.nan, 2.1], np.ones(3), x0=10.0, P0=0.2)
+    >>> bool(np.allclose(x_next, r.predicted_means[-1], rtol=1e-12))
+    True
+    """
+
+    def __init__(self, model: LinearModel, *, x0: Any, P0: Any) -> None:
+        check_model(model)
+        self._model = model
+        self._x = _frozen(as_state(x0, "x0", model.n))
+        self._P = _frozen(as_covariance(P0, "P0", model.n))
+        self._step: _Step | None = None
+        self._count = 0
+
+    def __repr__(self) -> str:
+        m = self._model
+        return f"KalmanFilter(n={m.n}, p={m.p}, m={m.m}, count={self._count})"
+
+    @property
+    def model(self) -> LinearModel:
+        """The model the filter runs."""
+        return self._model
+
+    @property
+    def count(self) -> int:
+        """Number of updates so far."""
+        return self._count
+
+    @property
+    def predicted_mean(self) -> np.ndarray:
+        """``x(k+1|k)``, (n,) (the prior mean before any update)."""
+        return self._x
+
+    @property
+    def predicted_covariance(self) -> np.ndarray:
+        """``P(k+1|k)``, (n, n) (the prior covariance before any update)."""
+        return self._P
+
+    @property
+    def filtered_mean(self) -> np.ndarray | None:
+        """``x(k|k)``, (n,); None before the first update."""
+        return None if self._step is None else self._step.filtered_mean
+
+    @property
+    def filtered_covariance(self) -> np.ndarray | None:
+        """``P(k|k)``, (n, n); None before the first update."""
+        return None if self._step is None else self._step.filtered_covariance
+
+    @property
+    def gain(self) -> np.ndarray | None:
+        """Predictor gain ``L[k]``, (n, p), zero columns for missing components."""
+        return None if self._step is None else self._step.gain
+
+    @property
+    def innovation(self) -> np.ndarray | None:
+        """``y[k] - C x(k|k-1) - D u[k]``, (p,), NaN where ``y[k]`` is missing."""
+        return None if self._step is None else self._step.innovation
+
+    @property
+    def innovation_covariance(self) -> np.ndarray | None:
+        """``C P(k|k-1) C' + R``, (p, p)."""
+        return None if self._step is None else self._step.innovation_covariance
+
+    @property
+    def nis(self) -> float:
+        """Normalized innovation squared of the observed components (NaN if none)."""
+        return np.nan if self._step is None else self._step.nis
+
+    def update(self, y_k: Any, u_k: Any = None) -> np.ndarray:
+        """Take sample k and return the prediction ``x(k+1|k)``.
+
+        Parameters
+        ----------
+        y_k : (p,) array_like
+            The measurement of sample k (a number for a one-output model); NaN marks a missing
+            component, which is skipped.
+        u_k : (m,) array_like, optional
+            The input of sample k; required when the model's B or D is nonzero.
+
+        Returns
+        -------
+        (n,) array
+            ``x(k+1|k)``, a copy (the attributes hold the rest of the step).
+
+        Raises
+        ------
+        ShapeError, DataError
+            For a measurement or input of the wrong shape, or not finite (NaN in ``y_k``
+            excepted). The filter is left as it was.
+        NumericalError
+            When the step breaks down (innovation covariance not positive definite, a
+            variance lost to round-off, an overflow). The filter is left as it was;
+            :func:`xhat.kalman_filter` with ``method="square_root"`` is the robust route.
+
+        Examples
+        --------
+        >>> import xhat
+        >>> kf = xhat.KalmanFilter(xhat.tank(), x0=10.0, P0=0.2)
+        >>> round(float(kf.update(2.0, 1.0)[0]), 6), round(kf.nis, 6)
+        (11.129045, 9.803922)
+        """
+        model = self._model
+        y = _measurement(y_k, model.p)
+        u = _input(u_k, model.m, model.inputs_required)
+        step, x_next, P_next = _step(model, self._x, self._P, y, u, self._count)
+        # everything computed and checked: only now does the filter change
+        self._step, self._x, self._P = step, x_next, P_next
+        self._count += 1
+        return x_next.copy()
+
+
+def _measurement(value: Any, p: int) -> np.ndarray:
+    if value is None:
+        raise ShapeError(f"y_k: expected a measurement of shape ({p},), got None; use NaN for "
+                         "a missing component")
+    arr = as_real_array(value, "y_k", allow_nan=True, allow_inf=True)
+    arr = _vector(arr, "y_k", p)
+    if not all_finite(arr):
+        inf = np.flatnonzero(np.isinf(arr))
+        if inf.size:
+            raise DataError(f"y_k: infinite value in component {int(inf[0])}; use NaN for a "
+                            "missing measurement")
+    refuse_huge(arr, "y_k")
+    return arr
+
+
+def _input(value: Any, m: int, required: bool) -> np.ndarray:
+    if value is None:
+        if required:
+            raise ShapeError(f"u_k: expected an input of shape ({m},) since the model's B or D "
+                             "is nonzero, got None")
+        return np.zeros(m)
+    arr = _vector(as_real_array(value, "u_k"), "u_k", m)
+    refuse_huge(arr, "u_k")
+    return arr
+
+
+def _vector(arr: np.ndarray, name: str, size: int) -> np.ndarray:
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    elif arr.ndim == 2 and 1 in arr.shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (size,):
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({size},) for one "
+                         f"sample but found {arr.shape} ({describe(arr)}); feed one sample "
+                         "per update, or use xhat.kalman_filter for a record")
+    return arr
+
+
+def _step(model: LinearModel, x: np.ndarray, P: np.ndarray, y: np.ndarray, u: np.ndarray,
+          k: int) -> tuple[_Step, np.ndarray, np.ndarray]:
+    """One step of the predictor recursion of ``kalman_filter``, in numpy."""
+    A, B, C, D, Q, R, S = (model.A, model.B, model.C, model.D, model.Q, model.R, model.S)
+    n = model.n
+    obs = ~np.isnan(y)
+    Co, Ro, So = C[obs], R[np.ix_(obs, obs)], S[:, obs]
+    with np.errstate(over="ignore", invalid="ignore"):
+        innovation = y - C @ x - D @ u
+        Re = C @ P @ C.T + R
+        Re = 0.5 * (Re + Re.T)
+        Reo = Re[np.ix_(obs, obs)]
+        eo = innovation[obs]
+        PCt = P @ Co.T
+        if not all_finite(Reo):
+            raise NumericalError(f"the innovation covariance C P C' + R at sample {k} "
+                                 "overflowed")
+        try:
+            factor = scipy.linalg.cho_factor(Reo, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            raise NumericalError(f"innovation covariance C P C' + R at sample {k} is not "
+                                 "positive definite; use xhat.kalman_filter with "
+                                 "method='square_root'") from None
+        Mo = scipy.linalg.cho_solve(factor, PCt.T, check_finite=False).T
+        Go = scipy.linalg.cho_solve(factor, (A @ PCt + So).T, check_finite=False).T
+        nis = float(eo @ scipy.linalg.cho_solve(factor, eo, check_finite=False)) if obs.any() \
+            else np.nan
+        x_filtered = x + Mo @ eo
+        x_next = A @ x + B @ u + Go @ eo
+        # Joseph forms, as kalman_filter: symmetric positive semi-definite under round-off
+        F = np.eye(n) - Mo @ Co
+        Pf = F @ P @ F.T + Mo @ Ro @ Mo.T
+        F = A - Go @ Co
+        Pn = F @ P @ F.T + Q - So @ Go.T - Go @ So.T + Go @ Ro @ Go.T
+    Pf, Pn = 0.5 * (Pf + Pf.T), 0.5 * (Pn + Pn.T)
+    for what, value in (("state estimate", x_next), ("filtered state estimate", x_filtered),
+                        ("predicted covariance P", Pn), ("filtered covariance", Pf)):
+        if not all_finite(value):
+            raise NumericalError(f"the {what} overflowed at sample {k}: the measurements, "
+                                 "inputs or state are too large for floating point with this "
+                                 "model (rescale the units), or an unstable mode the "
+                                 "measurements do not see grows without bound")
+    for what, value in (("predicted covariance P", Pn), ("filtered covariance", Pf)):
+        if (np.diag(value) < 0).any():
+            raise NumericalError(f"the {what} lost definiteness at sample {k} (a negative "
+                                 "variance from round-off); use xhat.kalman_filter with "
+                                 "method='square_root'")
+    gain = np.zeros((n, model.p))
+    gain[:, obs] = Go
+    step = _Step(
+        filtered_mean=_frozen(x_filtered), filtered_covariance=_frozen(Pf),
+        predicted_mean=_frozen(x_next), predicted_covariance=_frozen(Pn),
+        gain=_frozen(gain), innovation=_frozen(innovation), innovation_covariance=_frozen(Re),
+        nis=nis)
+    return step, step.predicted_mean, step.predicted_covariance
