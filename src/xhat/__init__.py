@@ -28,6 +28,7 @@ _WHERE = {
     "Trajectory": "simulate", "simulate": "simulate",
     "SmootherResult": "smoother", "rts_smoother": "smoother",
     "KalmanFilter": "streaming",
+    "Forecast": "forecast", "forecast": "forecast",
     "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
     "steady_state": "steady", "steady_state_filter": "steady",
 }
@@ -38,6 +39,7 @@ __all__ = [
     "Constraints",
     "DataError",
     "Estimator",
+    "Forecast",
     "InfeasibleError",
     "KalmanFilter",
     "KalmanResult",
@@ -56,6 +58,7 @@ __all__ = [
     "batch_estimate",
     "batch_problem",
     "diagnostics",
+    "forecast",
     "kalman",
     "kalman_filter",
     "lmi_gain",
@@ -110,6 +113,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         SolverError,
         XhatError,
     )
+    from .forecast import Forecast, forecast
     from .kalman import KalmanResult, kalman_filter
     from .lmi import LMIDesign, lmi_gain, robust_gain
     from .mhe import MHEResult, MovingHorizonEstimator
