@@ -29,6 +29,7 @@ _WHERE = {
     "SmootherResult": "smoother", "rts_smoother": "smoother",
     "KalmanFilter": "streaming",
     "Forecast": "forecast", "forecast": "forecast",
+    "on_grid": "frames", "to_pandas": "frames",
     "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
     "steady_state": "steady", "steady_state_filter": "steady",
 }
@@ -62,12 +63,14 @@ __all__ = [
     "kalman",
     "kalman_filter",
     "lmi_gain",
+    "on_grid",
     "robust_gain",
     "rts_smoother",
     "simulate",
     "steady_state",
     "steady_state_filter",
     "tank",
+    "to_pandas",
 ]
 
 
@@ -114,6 +117,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         XhatError,
     )
     from .forecast import Forecast, forecast
+    from .frames import on_grid, to_pandas
     from .kalman import KalmanResult, kalman_filter
     from .lmi import LMIDesign, lmi_gain, robust_gain
     from .mhe import MHEResult, MovingHorizonEstimator

@@ -347,13 +347,14 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
 
     A 1-D array is a single series of a one-output model.
     """
+    check_time_index(y, name)
     arr = as_real_array(y, name, allow_nan=True, allow_inf=True, copy=False)
     if arr.ndim == 1 and p == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim < 2 or arr.shape[-1] != p:
         raise ShapeError(
             f"Incompatible dimensions of {name}: expected (N, {p}) for a model with {p} "
-            f"output(s) but found {arr.shape}"
+            f"output(s) but found {arr.shape}{_transposed_hint(arr.shape, p)}"
         )
     if arr.shape[-2] == 0:
         raise ShapeError(f"{name}: expected at least one sample, got {arr.shape}")
@@ -378,13 +379,14 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
             raise ShapeError(f"{name}: expected inputs of shape ({size}, {m}) since the model's "
                              "B or D is nonzero, got None")
         return np.zeros((N, m))
+    check_time_index(u, name)
     arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False, mask_missing=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
     if (arr.ndim < 2 or arr.shape[-1] != m or arr.shape[-2] == 0
             or (N is not None and arr.shape[-2] != N)):
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({size}, {m}) but found "
-                         f"{arr.shape}")
+                         f"{arr.shape}{_transposed_hint(arr.shape, m, N)}")
     if not squares_fit(arr):
         if not all_finite(arr):
             idx = np.argwhere(~np.isfinite(arr))[0]
@@ -393,6 +395,34 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
                             "missing")
         refuse_huge(arr, name, "sample")
     return arr
+
+
+def check_time_index(value: Any, name: str) -> None:
+    """Refuse a pandas record whose time stamps are not evenly spaced: its rows are read as
+    consecutive samples, so a dropped row would silently shift every later sample."""
+    if type(value).__module__.partition(".")[0] != "pandas":  # pandas stays optional
+        return
+    index = getattr(value, "index", None)
+    if type(index).__name__ not in ("DatetimeIndex", "TimedeltaIndex") or len(index) < 2:
+        return
+    ticks = np.asarray(index.asi8)
+    steps = np.diff(ticks)
+    bad = (steps != steps[0]) | (steps <= 0) | (ticks[1:] == np.iinfo(np.int64).min)
+    if not bad.any():
+        return
+    i = int(np.flatnonzero(bad)[0]) + 1
+    raise DataError(f"{name}: the time stamps are not evenly spaced: row {i} is at {index[i]} "
+                    f"after {index[i - 1]}, while the first step is {index[1] - index[0]}; put "
+                    f"the record on the sample grid with xhat.on_grid({name}, period) (a "
+                    "missing time stamp becomes a missing sample)")
+
+
+def _transposed_hint(shape: tuple[int, ...], width: int, N: int | None = None) -> str:
+    """The fix for a record given with time along its columns, when its shape says so."""
+    if (len(shape) >= 2 and shape[-2] == width and shape[-1] != width
+            and (N is None or shape[-1] == N)):
+        return "; transpose it (time runs along rows, one column per signal)"
+    return ""
 
 
 def as_probability(level: Any, name: str = "level") -> float:

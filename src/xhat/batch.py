@@ -55,6 +55,23 @@ class BatchResult:
     covariances: np.ndarray | None
     status: str
 
+    def to_pandas(self, *, which: str | None = None, index: Any = None,
+                  names: list[str] | tuple[str, ...] | None = None,
+                  level: float | None = None) -> Any:
+        """The estimates as a pandas DataFrame indexed like the data: see
+        :func:`xhat.to_pandas` (N+1 rows; bounds when unconstrained).
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> b = xhat.batch_estimate(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2)
+        >>> b.to_pandas(level=0.95).shape
+        (6, 3)
+        """
+        from .frames import to_pandas
+
+        return to_pandas(self, which=which, index=index, names=names, level=level)
+
 
 @dataclass(frozen=True, eq=False)
 class InformationForm:

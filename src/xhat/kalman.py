@@ -84,6 +84,23 @@ class KalmanResult:
         """
         return confidence_bounds(*self._moments(which), level)
 
+    def to_pandas(self, *, which: str | None = None, index: Any = None,
+                  names: list[str] | tuple[str, ...] | None = None,
+                  level: float | None = None) -> Any:
+        """The estimates as a pandas DataFrame indexed like the data: see
+        :func:`xhat.to_pandas` (which is "predicted", N+1 rows, or "filtered", N rows).
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> r = xhat.kalman_filter(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2)
+        >>> r.to_pandas(which="filtered", level=0.9).shape
+        (5, 3)
+        """
+        from .frames import to_pandas
+
+        return to_pandas(self, which=which, index=index, names=names, level=level)
+
     def _moments(self, which: str) -> tuple[np.ndarray, np.ndarray]:
         which = as_choice(which, "which", ("predicted", "filtered"))
         means, cov = ((self.predicted_means, self.predicted_covariances) if which == "predicted"

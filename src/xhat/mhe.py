@@ -108,6 +108,23 @@ class MHEResult:
     means: np.ndarray
     active: np.ndarray
 
+    def to_pandas(self, *, which: str | None = None, index: Any = None,
+                  names: list[str] | tuple[str, ...] | None = None,
+                  level: float | None = None) -> Any:
+        """The estimates as a pandas DataFrame indexed like the data: see
+        :func:`xhat.to_pandas` (N+1 rows, no bounds).
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> mhe = xhat.MovingHorizonEstimator(xhat.tank(), horizon=3, x0=10.0, P0=0.2)
+        >>> mhe.run(np.full(5, 2.0), np.ones(5)).to_pandas().shape
+        (6, 1)
+        """
+        from .frames import to_pandas
+
+        return to_pandas(self, which=which, index=index, names=names, level=level)
+
 
 @dataclass(frozen=True, eq=False)
 class _LinearMap:

@@ -44,6 +44,23 @@ class SmootherResult:
         """
         return confidence_bounds(self.means, self.covariances, level)
 
+    def to_pandas(self, *, which: str | None = None, index: Any = None,
+                  names: list[str] | tuple[str, ...] | None = None,
+                  level: float | None = None) -> Any:
+        """The estimates as a pandas DataFrame indexed like the data: see
+        :func:`xhat.to_pandas` (N+1 rows).
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> s = xhat.rts_smoother(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2)
+        >>> s.to_pandas(names=["h"]).columns.tolist()
+        ['h']
+        """
+        from .frames import to_pandas
+
+        return to_pandas(self, which=which, index=index, names=names, level=level)
+
 
 def rts_smoother(
     model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any

@@ -1,0 +1,325 @@
+"""pandas at the edges: results as DataFrames, and time-stamped logs put on the sample grid.
+
+The estimators take ``y`` and ``u`` as arrays with time along the rows, so a DataFrame or Series
+in that orientation is already accepted everywhere. This module adds the two steps a pandas user
+writes by hand otherwise: :func:`on_grid`, which turns a log with dropped rows into a record with
+missing samples (a dropped row is a sample that was not measured, never a row to close up), and
+:func:`to_pandas`, which gives an estimate back indexed like the data.
+
+pandas is imported here only, and only when these functions run.
+"""
+
+from __future__ import annotations
+
+import datetime
+import numbers
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ._validate import as_choice, describe
+from .exceptions import DataError, ShapeError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = ["on_grid", "to_pandas"]
+
+
+def to_pandas(
+    result: Any, *, which: str | None = None, index: Any = None,
+    names: Sequence[str] | None = None, level: float | None = None,
+) -> pd.DataFrame:
+    """An estimate as a DataFrame: one row per time, one column per state, optional bounds.
+
+    Parameters
+    ----------
+    result : KalmanResult, SmootherResult, BatchResult or MHEResult
+    which : {"predicted", "filtered"}, optional
+        For a KalmanResult: the predictions ``x(k|k-1)`` (N+1 rows, the default) or the filtered
+        estimates ``x(k|k)`` (N rows). Other results have one estimate (N+1 rows), named
+        "smoothed" (SmootherResult) or "estimated" (BatchResult, MHEResult); giving another is an
+        error.
+    index : pandas Index, Series or DataFrame, optional
+        The time index of the data (of a Series or DataFrame, its index). Rows of the N+1
+        estimates take it extended by one period when it is a RangeIndex, a DatetimeIndex or a
+        numeric index with a constant step (or with a ``freq``); an index of N+1 labels is used
+        as it is. By default the rows are 0, 1, ...
+    names : sequence of n str, optional
+        Column names of the states; ``x1 .. xn`` by default.
+    level : float in (0, 1), optional
+        Adds the columns ``<name>_lower`` and ``<name>_upper`` with the two-sided bounds
+        ``mean -+ z sqrt(diag(P))`` of that coverage (results that carry covariances only).
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``(rows, n)`` or ``(rows, 3 n)`` with bounds. For a batch of series (means of shape
+        ``(..., rows, n)``) the rows are a MultiIndex of the series number(s) and the time.
+
+    Examples
+    --------
+    >>> import numpy as np, pandas as pd, xhat
+    >>> y = pd.Series([2.0, 2.1, np.nan, 2.2], index=pd.date_range("2024-01-01", periods=4,
+    ...                                                              freq="min"))
+    >>> r = xhat.kalman_filter(xhat.tank(), y, np.ones(4), x0=10.0, P0=0.2)
+    >>> df = xhat.to_pandas(r, index=y, names=["h"], level=0.95)
+    >>> list(df.columns), len(df), str(df.index[-1])
+    (['h', 'h_lower', 'h_upper'], 5, '2024-01-01 00:04:00')
+    """
+    import pandas as pd
+
+    means, covariances, extended = _estimate(result, which, level is not None)
+    n = means.shape[-1]
+    cols = _names(names, n)
+    rows = means.shape[-2]
+    time = _time_index(index, rows, extended)
+    blocks = [means]
+    labels = list(cols)
+    if level is not None:
+        from .kalman import confidence_bounds
+
+        lower, upper = confidence_bounds(means, covariances, level)
+        for j, name in enumerate(cols):
+            blocks += [lower[..., j:j + 1], upper[..., j:j + 1]]
+            labels += [f"{name}_lower", f"{name}_upper"]
+    data = np.concatenate(blocks, axis=-1).reshape(-1, len(labels))
+    batch = means.shape[:-2]
+    if batch:
+        series = [pd.RangeIndex(s) for s in batch]
+        names_ = ["series"] if len(batch) == 1 else [f"series{i}" for i in range(len(batch))]
+        time = pd.MultiIndex.from_product([*series, time], names=[*names_, time.name])
+    return pd.DataFrame(data, index=time, columns=labels)
+
+
+def _estimate(result: Any, which: str | None,
+              bounds: bool) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """Means, covariances (None when not needed) and whether there are N+1 rows."""
+    from .batch import BatchResult
+    from .kalman import KalmanResult
+    from .mhe import MHEResult
+    from .smoother import SmootherResult
+
+    if isinstance(result, KalmanResult):
+        which = as_choice("predicted" if which is None else which, "which",
+                          ("predicted", "filtered"))
+        if bounds:
+            means, cov = result._moments(which)
+            return means, cov, which == "predicted"
+        means = result.predicted_means if which == "predicted" else result.filtered_means
+        return means, None, which == "predicted"
+    kinds = {SmootherResult: "smoothed", BatchResult: "estimated", MHEResult: "estimated"}
+    kind = next((k for cls, k in kinds.items() if isinstance(result, cls)), None)
+    if kind is None:
+        raise ShapeError("result: expected a KalmanResult, SmootherResult, BatchResult or "
+                         f"MHEResult, got {describe(result)}")
+    if which is not None:
+        as_choice(which, "which", (kind,))
+    cov = getattr(result, "covariances", None)
+    if bounds and cov is None:
+        raise ShapeError(f"level: a {type(result).__name__} "
+                         + ("of a constrained problem " if isinstance(result, BatchResult)
+                            else "") + "has no covariances, so no bounds; leave level out")
+    return result.means, cov if bounds else None, True
+
+
+def _names(names: Sequence[str] | None, n: int) -> list[str]:
+    if names is None:
+        return [f"x{i + 1}" for i in range(n)]
+    if isinstance(names, str) or not isinstance(names, Sequence):
+        raise ShapeError(f"names: expected a sequence of {n} str, got {describe(names)}")
+    out = list(names)
+    if len(out) != n or not all(isinstance(s, str) for s in out):
+        raise ShapeError(f"names: expected {n} str (one per state), got {describe(names)}")
+    if len(set(out)) != n:
+        raise ShapeError(f"names: expected {n} distinct names, got {out}")
+    return out
+
+
+def _time_index(index: Any, rows: int, extended: bool) -> pd.Index:
+    """The row labels: ``index`` (of N or, for N+1 rows, N+1 labels), extended if needed."""
+    import pandas as pd
+
+    if index is None:
+        return pd.RangeIndex(rows)
+    if isinstance(index, pd.Series | pd.DataFrame):
+        index = index.index
+    if not isinstance(index, pd.Index):
+        try:
+            index = pd.Index(index)
+        except Exception:
+            raise ShapeError(f"index: expected a pandas Index, got {describe(index)}") from None
+    if isinstance(index, pd.MultiIndex):
+        raise ShapeError("index: expected the time index of one series, got a MultiIndex")
+    if len(index) == rows:
+        return index
+    if not (extended and len(index) == rows - 1):
+        need = f"{rows - 1} or {rows}" if extended else str(rows)
+        raise ShapeError(f"index: expected {need} labels (the data's time index), got "
+                         f"{len(index)}")
+    step = _step(index)
+    if step is None:
+        raise ShapeError(f"index: cannot extend {type(index).__name__} by one period for the "
+                         f"last prediction (it has no constant step); give {rows} labels")
+    return index.append(pd.Index([index[-1] + step])).rename(index.name)
+
+
+def _step(index: pd.Index) -> Any:
+    """The constant step of an index, or None."""
+    import pandas as pd
+
+    if isinstance(index, pd.RangeIndex):
+        return index.step
+    if isinstance(index, pd.DatetimeIndex | pd.TimedeltaIndex) and index.freq is not None:
+        return index.freq
+    if len(index) < 2 or not (isinstance(index, pd.DatetimeIndex | pd.TimedeltaIndex)
+                              or pd.api.types.is_numeric_dtype(index.dtype)):
+        return None
+    diffs = np.diff(np.asarray(index))
+    if not (diffs == diffs[0]).all() or not diffs[0] > diffs[0] * 0:
+        return None
+    return index[1] - index[0]
+
+
+def on_grid(frame: Any, period: Any) -> Any:
+    """A time-stamped log on the regular sample grid: a missing time stamp becomes a row of NaN.
+
+    The grid starts at the first time stamp and has one row every ``period`` up to the last.
+    A row dropped from the log (a sample not recorded) becomes a missing sample, which every
+    estimator skips; closing the rows up instead would shift the later samples in time.
+
+    Parameters
+    ----------
+    frame : pandas DataFrame or Series
+        Indexed by time: a DatetimeIndex, or numbers (seconds, sample counts, ...).
+    period : pandas Timedelta, str, datetime.timedelta or number
+        The sample time. For a DatetimeIndex a number is in seconds; for a numeric index it is
+        in the index's units.
+
+    Returns
+    -------
+    pandas DataFrame or Series
+        The same columns on the grid (integer columns become float where a row is added); a
+        DatetimeIndex gets ``freq=period``.
+
+    Raises
+    ------
+    DataError
+        A time stamp duplicated, out of order, missing (NaT, NaN) or off the grid, naming the
+        first of them.
+
+    Examples
+    --------
+    >>> import pandas as pd, xhat
+    >>> t = pd.to_datetime(["2024-01-01 00:00", "2024-01-01 00:01", "2024-01-01 00:03"])
+    >>> xhat.on_grid(pd.Series([2.0, 2.1, 2.3], index=t), "1min").tolist()
+    [2.0, 2.1, nan, 2.3]
+    """
+    import pandas as pd
+
+    if not isinstance(frame, pd.DataFrame | pd.Series):
+        raise ShapeError(f"frame: expected a pandas DataFrame or Series, got {describe(frame)}")
+    index = frame.index
+    if len(index) == 0:
+        raise ShapeError("frame: expected at least one row, got none")
+    if isinstance(index, pd.DatetimeIndex):
+        step = _timedelta(period)
+        ticks = index.asi8 if index.unit == "ns" else index.as_unit("ns").asi8
+        missing = np.asarray(index.isna())
+        offsets, exact = _positions_int(ticks, step.value, missing)
+    elif (pd.api.types.is_numeric_dtype(index.dtype) and not pd.api.types.is_bool_dtype(
+            index.dtype) and not isinstance(index, pd.MultiIndex)):
+        step = _number(period)
+        t = np.asarray(index, dtype=np.float64)
+        missing = np.isnan(t)
+        offsets, exact = _positions_float(t, step, missing)
+    else:
+        raise ShapeError(f"frame: expected a DatetimeIndex or a numeric time index, got "
+                         f"{type(index).__name__} of dtype {index.dtype}")
+    _check_stamps(index, offsets, exact, missing, period)
+    size = int(offsets[-1]) + 1
+    try:
+        out = frame.set_axis(pd.Index(offsets)).reindex(range(size))
+    except MemoryError:
+        raise DataError(f"frame: the grid from {index[0]} to {index[-1]} every {period} has "
+                        f"{size} rows, more than fit in memory") from None
+    if isinstance(index, pd.DatetimeIndex):
+        grid = pd.date_range(index[0], periods=size, freq=step, name=index.name)
+    else:
+        grid = pd.Index(index[0] + step * np.arange(size), name=index.name)
+    return out.set_axis(grid)
+
+
+def _timedelta(period: Any) -> Any:
+    import pandas as pd
+
+    # before numbers: numpy's timedelta64 is registered as an integer
+    if isinstance(period, str | datetime.timedelta | np.timedelta64 | pd.Timedelta):
+        try:
+            period = pd.Timedelta(period)
+        except (ValueError, TypeError, OverflowError):
+            raise ShapeError(f"period: expected a time span such as '1s' or '10min', got "
+                             f"{period!r}") from None
+    elif isinstance(period, numbers.Real) and not isinstance(period, bool):
+        value = float(period)
+        if not np.isfinite(value) or value <= 0:
+            raise ShapeError(f"period: expected a positive time, got {period!r}")
+        period = pd.Timedelta(seconds=value)
+    else:
+        raise ShapeError(f"period: expected a time span (pandas Timedelta, str such as '1s', "
+                         f"or seconds), got {describe(period)}")
+    if period is pd.NaT or period.value <= 0:
+        raise ShapeError(f"period: expected a positive time span, got {period}")
+    return period
+
+
+def _number(period: Any) -> float:
+    if (isinstance(period, bool | np.timedelta64) or not isinstance(period, numbers.Real)):
+        raise ShapeError(f"period: expected a positive number (the index's units), got "
+                         f"{describe(period)}")
+    value = float(period)
+    if not (np.isfinite(value) and value > 0):
+        raise ShapeError(f"period: expected a positive number, got {period!r}")
+    return value
+
+
+def _positions_int(ticks: np.ndarray, step: int,
+                   missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grid positions of integer time stamps, and whether each is exactly on the grid."""
+    rel = ticks - ticks[0]
+    return rel // step, rel % step == 0
+
+
+def _positions_float(t: np.ndarray, step: float,
+                     missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grid positions of real time stamps; on the grid up to the round-off of the stamps."""
+    with np.errstate(invalid="ignore"):
+        k = np.rint((t - t[0]) / step)
+        # the stamps themselves carry round-off of their own magnitude (0.1 * 3 is not 0.3)
+        slack = 64 * np.finfo(np.float64).eps * np.maximum(np.abs(t), np.abs(t[0]) + step)
+        exact = np.abs(t - (t[0] + k * step)) <= slack
+    k[~np.isfinite(k)] = 0
+    return k.astype(np.int64), exact
+
+
+def _check_stamps(index: Any, offsets: np.ndarray, exact: np.ndarray, missing: np.ndarray,
+                  period: Any) -> None:
+    """Refuse a missing, duplicated, unordered or off-grid stamp, naming the first."""
+    bad = missing.copy()
+    step = np.diff(offsets)
+    bad[1:] |= step <= 0
+    bad |= ~exact
+    if not bad.any():
+        return
+    i = int(np.flatnonzero(bad)[0])
+    stamp = index[i]
+    if missing[i]:
+        what = "is missing"
+    elif not exact[i]:
+        what = f"is off the grid of period {period} that starts at {index[0]}"
+    elif offsets[i] == offsets[i - 1]:
+        what = f"repeats row {i - 1}" if exact[i - 1] else f"is off the grid of period {period}"
+    else:
+        what = f"comes after the later {index[i - 1]} (row {i - 1}); sort the rows by time"
+    raise DataError(f"frame: time stamp {stamp} (row {i}) {what}")
