@@ -176,6 +176,53 @@ class LinearModel:
             Q = _van_loan(Ac, as_covariance(Qc, "Qc", n), float(Tf))
         return cls(E[:n, :n], E[:n, n:], C, D, Q=Q, R=R, S=S)
 
+    @classmethod
+    def from_control(
+        cls,
+        sys: Any,
+        *,
+        Q: Any,
+        R: Any,
+        S: Any = None,
+        noise_inputs: Any = None,
+        T: Any = None,
+    ) -> LinearModel:
+        """A model from a python-control or scipy.signal ``StateSpace``, as MATLAB's ``kalman``.
+
+        ``noise_inputs`` lists the inputs of ``sys`` that are the process noise w
+        (``G = B[:, noise_inputs]``, ``H = D[:, noise_inputs]``, ``E[w w'] = Q``,
+        ``E[w v'] = S``); the model gets state noise ``G Q G'``, measurement noise
+        ``R + H Q H' + H S + S' H'`` and cross-covariance ``G Q H' + G S``. See
+        :func:`xhat.interop.from_control` for every parameter; ``T`` discretizes a continuous
+        ``sys`` exactly.
+
+        Examples
+        --------
+        >>> import control, xhat
+        >>> sys = control.ss(0.9, [[1.9, 1.0]], 0.1, [[0.0, 0.0]], True)
+        >>> xhat.LinearModel.from_control(sys, Q=0.1, R=0.1, noise_inputs=[1]).B
+        array([[1.9]])
+        """
+        from .interop import from_control
+
+        return from_control(sys, Q=Q, R=R, S=S, noise_inputs=noise_inputs, T=T)
+
+    def to_control(self, T: Any = None, *, noise_inputs: bool = False) -> Any:
+        """The system ``(A, B, C, D)`` as a python-control ``StateSpace`` with ``dt=T`` or True.
+
+        ``noise_inputs=True`` appends n inputs for the process noise (``G = I``); see
+        :func:`xhat.interop.model_to_control`.
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.tank().to_control().dt
+        True
+        """
+        from .interop import model_to_control
+
+        return model_to_control(self, T, noise_inputs=noise_inputs)
+
 
 def tank(
     kv: float = 0.1, kb: float = 2.0, T: float = 1.0, Q: float = 0.1, R: float = 0.1

@@ -214,6 +214,35 @@ class Estimator:
                      "large for floating point with this system, or it is unstable", axis=-2)
         return out.reshape(*batch, *out.shape[1:])
 
+    def to_control(self, T: Any = None) -> Any:
+        """The estimator as a python-control ``StateSpace`` (``dt=T``, or True when omitted).
+
+        Inputs ``u[i]``, ``y[j]``; outputs ``y_est[j]``, ``x_est[i]``; see
+        :func:`xhat.interop.estimator_to_control`.
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.kalman(xhat.tank()).to_control(T=1.0).dt
+        1.0
+        """
+        from .interop import estimator_to_control
+
+        return estimator_to_control(self, T)
+
+    def to_scipy(self, T: Any = None) -> Any:
+        """The estimator as a discrete ``scipy.signal.StateSpace`` (``dt=T``, or True).
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.kalman(xhat.tank()).to_scipy().dt
+        True
+        """
+        from .interop import estimator_to_scipy
+
+        return estimator_to_scipy(self, T)
+
 
 def _refuse_missing(y: np.ndarray) -> None:
     if not all_finite(y):
