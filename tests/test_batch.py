@@ -132,8 +132,10 @@ def test_bad_input():
         batch_estimate(model, y, u, x0=10.0, P0=0.2, constraints={"x_min": 0})
     with pytest.raises(xhat.XhatError, match="P0"):
         batch_estimate(model, y, u, x0=10.0, P0=0.0)
-    with pytest.raises(xhat.XhatError, match="Q"):
-        batch_estimate(xhat.tank(Q=0.0), y, u, x0=10.0, P0=0.2)
+    # a singular Q is no error (tests/test_batch_singular.py): no noise, the smoother's estimate
+    np.testing.assert_allclose(batch_estimate(xhat.tank(Q=0.0), y, u, x0=10.0, P0=0.2).means,
+                               rts_smoother(xhat.tank(Q=0.0), y, u, x0=10.0, P0=0.2).means,
+                               rtol=1e-12)
     with pytest.raises(xhat.XhatError, match="y"):
         batch_estimate(model, np.ones((10, 2)), u, x0=10.0, P0=0.2)
     with pytest.raises(xhat.XhatError, match="x_min"):

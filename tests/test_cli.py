@@ -361,8 +361,14 @@ def test_infeasible_and_misshapen_bounds(files, capsys):
 def test_singular_q_for_full_information(files, capsys):
     folder, _, data = files
     model = _json(folder / "exact.json", TANK | {"Q": [[0.0]]})
-    fails(capsys, folder, _estimate_args(model, data, folder / "e.csv", "--method", "batch"),
-          f"{model}: Q: full-information estimation", "positive definite")
+    # a singular Q: the full-information estimate is the smoother's, not an error
+    assert run(_estimate_args(model, data, folder / "b.csv", "--method", "batch")) == 0
+    assert run(_estimate_args(model, data, folder / "s.csv", "--method", "smoother")) == 0
+    (hb, b), (hs, s) = _table(folder / "b.csv"), _table(folder / "s.csv")
+    assert hb == hs == ["k", "xhat1", "lower1", "upper1"]
+    np.testing.assert_allclose(b, s, rtol=1e-12)
+    fails(capsys, folder, _estimate_args(model, data, folder / "e.csv", "--method", "mhe"),
+          f"{model}: Q: constrained full-information and moving-horizon", "positive definite")
 
 
 def test_prior_missing_from_the_model_file(files, capsys):

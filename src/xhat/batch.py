@@ -19,7 +19,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _batch_kernels, _kernels, _memory, _qp
-from ._validate import all_finite, as_batch, as_batch_state, as_covariance, as_state, model_and_data
+from ._validate import (
+    DEFINITE_RTOL,
+    all_finite,
+    as_batch,
+    as_batch_state,
+    as_covariance,
+    as_state,
+    model_and_data,
+)
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError
 from .kalman import check_estimates
@@ -134,9 +142,9 @@ def _step_weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndar
         chol = np.linalg.cholesky(joint)
     except np.linalg.LinAlgError:
         raise ShapeError(
-            "Q: full-information estimation weighs the noise by [[Q, S], [S', R]]^-1, so it "
-            "needs Q positive definite; got a singular joint covariance (use rts_smoother, "
-            "which handles singular Q)"
+            "Q: constrained full-information and moving-horizon estimation weigh the noise by "
+            "[[Q, S], [S', R]]^-1, so they need it positive definite; got a singular joint "
+            "covariance (batch_estimate without constraints and rts_smoother handle it)"
         ) from None
     eye = np.eye(n + len(o))
     W = np.linalg.solve(chol.T, np.linalg.solve(chol, eye))
@@ -262,7 +270,10 @@ def batch_estimate(
     Parameters
     ----------
     model : LinearModel
-        Q and P0 must be positive definite (the cost weighs their inverses).
+        P0 must be positive definite (the cost weighs its inverse). A singular joint noise
+        covariance ``[[Q, S], [S', R]]`` (noise entering through G, say) confines w to the range
+        of Q; unconstrained, that problem is solved by the RTS recursion, whose estimate it is,
+        and J weighs the noise by a generalized inverse. Constraints need it definite.
     y : (..., N, p) array_like
         Leading dimensions are independent series (one factorization serves them all).
     u : (N, m) or (..., N, m) array_like, optional
@@ -296,6 +307,8 @@ def batch_estimate(
                          f"{type(constraints).__name__}")
     constrained = constraints is not None and not constraints.is_empty
     missing = not all_finite(y3)
+    if not constrained and not _noise_definite(model):
+        return _reshape(_smoothed(model, y, u, x0, P0, y3, u3, x03, batch), batch)
     if not constrained and not (missing and len(y3) > 1):
         return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
     runs = []
@@ -340,6 +353,62 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
+    return BatchResult(X, w, v, cost, cov, "solved")
+
+
+def _noise_definite(model: LinearModel) -> bool:
+    """Whether ``[[Q, S], [S', R]]`` is positive definite, judged on its correlation matrix (as
+    the model's validator judges covariances), so that the verdict is free of units."""
+    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    sd = np.sqrt(np.diag(joint))
+    if not (sd > 0).all():
+        return False
+    return bool(np.linalg.eigvalsh(joint / np.outer(sd, sd))[0] > DEFINITE_RTOL)
+
+
+def _generalized_inverse(joint: np.ndarray) -> np.ndarray:
+    """A generalized inverse ``X`` (``joint X joint = joint``) of a covariance, which weighs a
+    noise in its range as the inverse would: ``D^-1 pinv(corr) D^-1`` with the correlation
+    matrix ``corr``, so that the rank decided by pinv's relative cut is free of units."""
+    sd = np.sqrt(np.diag(joint))
+    sd = np.where(sd > 0, sd, 1.0)  # a zero variance has a zero row and column
+    X = np.linalg.pinv(joint / np.outer(sd, sd), hermitian=True) / np.outer(sd, sd)
+    return 0.5 * (X + X.T)
+
+
+def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarray,
+              u3: np.ndarray, x03: np.ndarray, batch: tuple[int, ...]) -> BatchResult:
+    """The unconstrained estimate for a singular noise covariance, stacked (S, ...).
+
+    With w confined to the range of Q the normal equations of the states are singular, but the
+    minimizer is still the mean of the states given the record: the RTS smoother's estimate
+    and covariances, which need no inverse of Q. J weighs the noise by a generalized inverse.
+    """
+    from .smoother import rts_smoother
+
+    s = rts_smoother(model, y, u, x0=x0, P0=P0)
+    K, n = s.means.shape[-2:]
+    X = s.means.reshape(-1, K, n)
+    cov = s.covariances
+    if batch and all(stride == 0 for stride in cov.strides[:len(batch)]):
+        cov = cov[(0,) * len(batch)]  # one sequence shared by every series
+    elif batch:
+        cov = cov.reshape(-1, K, n, n)
+    w = X[:, 1:] - X[:, :-1] @ model.A.T - u3 @ model.B.T
+    v = y3 - X[:, :-1] @ model.C.T - u3 @ model.D.T
+    d0 = X[:, 0] - x03
+    P0inv = _prior_information(as_covariance(P0, "P0", n))
+    cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
+    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    for i in range(len(X)):
+        observed, pattern = observation_patterns(~np.isnan(y3[i]))
+        for c, obs in enumerate(observed):
+            idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
+            Wg = _generalized_inverse(joint[np.ix_(idx, idx)])
+            rows = pattern == c
+            z = np.hstack([w[i, rows], v[i, rows][:, obs]])
+            cost[i] += float(np.einsum("ki,ij,kj->", z, Wg, z))
+    check_estimates(X, cost, "full-information cost")
     return BatchResult(X, w, v, cost, cov, "solved")
 
 
