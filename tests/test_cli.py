@@ -717,3 +717,90 @@ def test_random_models_and_records_never_reach_the_internal_error(tmp_path, case
     assert err.getvalue().count("\n") == code and "Traceback" not in err.getvalue()
     assert out.exists() == (code == 0)
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+# ------------------------------------------------------------------- time-stamped records
+NO_INPUT = {"A": [[0.9, 0.2], [0.0, 0.7]], "C": [[1.0, 0.0]], "Q": [[0.1, 0.0], [0.0, 0.2]],
+            "R": [[0.3]], "x0": [0.0, 0.0], "P0": [[1.0, 0.0], [0.0, 1.0]]}
+_DROPPED = [2, 3, 9, 17]
+
+
+def _stamped(folder, stamps, *, drop=(), name="t"):
+    """A no-input record with a time column (and the same record on the full grid with the
+    dropped rows' measurements left empty)."""
+    y = (np.sin(0.3 * np.arange(len(stamps))) + 1.0).tolist()
+    rows = [f"{s},{v!r}" for k, (s, v) in enumerate(zip(stamps, y, strict=True))
+            if k not in drop]
+    stamped = folder / "stamped.csv"
+    stamped.write_text(f"{name},y1\n" + "\n".join(rows) + "\n")
+    full = folder / "full.csv"
+    full.write_text("y1\n" + "\n".join("nan" if k in drop else repr(v) for k, v in enumerate(y))
+                    + "\n")
+    return stamped, full
+
+
+@pytest.mark.parametrize("method", ["kalman", "smoother", "batch", "mhe"])
+def test_time_column_with_dropped_rows_equals_the_record_with_missing_samples(
+        tmp_path, capsys, method):
+    model = _json(tmp_path / "m.json", NO_INPUT)
+    stamps = [f"{100 + 0.25 * k:.2f}" for k in range(24)]
+    stamped, full = _stamped(tmp_path, stamps, drop=_DROPPED)
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert run(_estimate_args(model, full, a, "--method", method)) == 0
+    assert run(_estimate_args(model, stamped, b, "--method", method, "--time-column", "t",
+                              "--period", "0.25")) == 0
+    assert "24 samples" in capsys.readouterr().out
+    assert a.read_text() == b.read_text()
+    assert len(a.read_text().splitlines()) == 26  # header and N+1 estimates
+
+
+def test_iso_time_stamps_use_the_model_files_sample_time(tmp_path, capsys):
+    spec = {"A": [[-0.5]], "C": [[1.0]], "Q": [[0.1]], "R": [[0.2]], "T": 0.5, "x0": [0.0],
+            "P0": [[1.0]]}
+    model = _json(tmp_path / "m.json", spec)
+    stamps = [f"2024-05-01T23:59:{50 + k // 2:02d}.{5 * (k % 2)}" if k < 20
+              else f"2024-05-02T00:00:{(k - 20) // 2:02d}.{5 * (k % 2)}" for k in range(30)]
+    stamped, full = _stamped(tmp_path, stamps, drop=[4, 21, 22])
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert run(_estimate_args(model, full, a)) == 0
+    assert run(_estimate_args(model, stamped, b, "--time-column", "t")) == 0
+    assert "3 missing time stamp(s)" in capsys.readouterr().out
+    assert a.read_text() == b.read_text()
+
+
+@pytest.mark.parametrize(("stamps", "words"), [
+    (["0", "1", "2.5", "3"], ("line 4", "'t'", "'2.5'", "off the grid of period 1 s")),
+    (["0", "1", "1", "3"], ("line 4", "'1'", "repeats line 3")),
+    (["0", "2", "1", "3"], ("line 4", "comes after the later '2' (line 3)", "sort")),
+    (["0", "1", "", "3"], ("line 4", "(empty) is missing")),
+    (["0", "1", "2024-01-01T00:00:02", "3"], ("line 4", "not a number of seconds")),
+])
+def test_bad_time_stamps_name_the_first_line(tmp_path, capsys, stamps, words):
+    model = _json(tmp_path / "m.json", NO_INPUT)
+    stamped, _ = _stamped(tmp_path, stamps)
+    fails(capsys, tmp_path, _estimate_args(model, stamped, tmp_path / "o.csv", "--time-column",
+                                           "t", "--period", "1"), *words)
+
+
+def test_time_column_needs_a_sample_time_and_a_column(tmp_path, capsys):
+    model = _json(tmp_path / "m.json", NO_INPUT)
+    stamped, full = _stamped(tmp_path, ["0", "1", "2"])
+    out = tmp_path / "o.csv"
+    fails(capsys, tmp_path, _estimate_args(model, stamped, out, "--time-column", "t"),
+          "no sample time T", "--period")
+    fails(capsys, tmp_path, _estimate_args(model, stamped, out, "--time-column", "time",
+                                           "--period", "1"),
+          "unknown column name 't'", "time column 'time'")
+    fails(capsys, tmp_path, _estimate_args(model, full, out, "--period", "1"),
+          "--period", "only with --time-column", code=2)
+    fails(capsys, tmp_path, _estimate_args(model, stamped, out, "--time-column", "t",
+                                           "--period", "0"), "--period", code=2)
+
+
+def test_a_missing_time_stamp_cannot_hide_missing_inputs(tmp_path, capsys):
+    model = _json(tmp_path / "tank.json", TANK)
+    data = tmp_path / "d.csv"
+    data.write_text("t,u1,y1\n0,1,2.0\n1,1,2.1\n3,1,2.2\n")
+    fails(capsys, tmp_path, _estimate_args(model, data, tmp_path / "o.csv", "--time-column", "t",
+                                           "--period", "1"),
+          "no line for the sample 2 periods after '0' (after line 3)", "inputs")

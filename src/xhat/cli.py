@@ -6,6 +6,7 @@
     xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv
                    [--method kalman|steady|smoother|batch|mhe] [--horizon N]
                    [--arrival kalman|steady|fixed] [--x-min V] [--x-max V] [--level L]
+                   [--time-column NAME [--period SECONDS]]
 
 Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
 for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
@@ -21,6 +22,7 @@ and the summary line then goes to stderr. Numbers in options are ASCII decimal.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import secrets
 import signal
@@ -91,6 +93,7 @@ _probability = _option(_decimal, _is_level, "a number in (0, 1), not 1 to within
 _any_int = _option(_integer, lambda v: True, "an integer")  # its range is the command's to check
 _positive_int = _option(_integer, lambda v: v >= 1, "a positive integer")
 _nonnegative_int = _option(_integer, lambda v: v >= 0, "an integer >= 0")
+_period = _option(_decimal, lambda v: math.isfinite(v) and v > 0, "a positive number of seconds")
 
 
 def _numbers(text: str) -> np.ndarray:
@@ -180,6 +183,12 @@ def _parser() -> _Parser:
                      help="upper bound on the estimates (batch and mhe)")
     est.add_argument("--level", type=_probability,
                      help="confidence level of the bounds (default 0.95)")
+    est.add_argument("--time-column", metavar="NAME",
+                     help="CSV column of time stamps (seconds or ISO 8601), put on the sample "
+                          "grid: a missing stamp is a missing sample")
+    est.add_argument("--period", type=_period, metavar="SECONDS",
+                     help="sample time of the grid (default: the model file's T; with "
+                          "--time-column only)")
     return parser
 
 
@@ -354,6 +363,8 @@ def _estimate_options(args: argparse.Namespace) -> None:
         if value is not None and method not in methods:
             raise _UsageError(f"xhat estimate: argument {option}: applies only to --method "
                               f"{' or '.join(methods)}, not {method}")
+    if args.period is not None and args.time_column is None:
+        raise _UsageError("xhat estimate: argument --period: applies only with --time-column")
     constrained = args.x_min is not None or args.x_max is not None
     if args.level is not None and (method == "mhe" or (method == "batch" and constrained)):
         raise _UsageError(f"xhat estimate: argument --level: --method {method}"
@@ -433,21 +444,26 @@ def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, a
 
 def _estimate(args: argparse.Namespace) -> None:
     from .io import read_record, write_estimates
-    from .modelfile import read_model
+    from .modelfile import read_model_period
 
     _estimate_options(args)
     method = args.method
     out = _output(args.out, {"--model": args.model, "--data": args.data})
     if out.suffix.lower() == ".mat":
         raise XhatError(f"--out {args.out}: estimate writes CSV; give a .csv file name")
-    model, prior = read_model(args.model)
+    model, prior, T = read_model_period(args.model)
+    period = args.period if args.period is not None else T
+    if args.time_column is not None and period is None:
+        raise DataError(f"{args.model}: no sample time T; --time-column puts the record on the "
+                        "sample grid, so give its period with --period SECONDS")
     needed = ("x0",) if method == "steady" else ("x0", "P0")
     for key in needed:
         if key not in prior:
             raise DataError(f"{args.model}: no key {key!r}; --method {method} takes the prior "
                             f"{' and '.join(needed)} from the model file")
     constraints = _constraints(args, model.n)
-    record = read_record(args.data, n=model.n, m=model.m, p=model.p)
+    record = read_record(args.data, n=model.n, m=model.m, p=model.p, time=args.time_column,
+                         period=period)
     u = _record_inputs(record, model, args.data, args.model)
     if method == "steady" and np.isnan(record.y).any():
         k, j = (int(i) for i in np.argwhere(np.isnan(record.y))[0])
@@ -468,10 +484,13 @@ def _estimate(args: argparse.Namespace) -> None:
     _write(out, lambda t: write_estimates(t, result.means, result.lower, result.upper))
     N = record.y.shape[0]
     summary = [f"xhat: {method}: {N} samples, n = {model.n}"]
+    if args.time_column is not None and record.lines is not None:
+        gaps = int(np.count_nonzero(record.lines == 0))
+        summary[0] += f", {gaps} missing time stamp(s)"
     if method == "kalman":
         summary.append(f"log-likelihood {result.log_likelihood:.6g}")
     if record.x is not None:
-        rmse = float(np.sqrt(np.mean((result.means[:-1] - record.x) ** 2)))
+        rmse = float(np.sqrt(np.nanmean((result.means[:-1] - record.x) ** 2)))
         summary.append(f"rmse {rmse:.6g} against {_span('x', model.n)}")
     _report("; ".join(summary) + f"; wrote {out}", out)
 

@@ -226,18 +226,18 @@ def on_grid(frame: Any, period: Any) -> Any:
     if isinstance(index, pd.DatetimeIndex):
         step = _timedelta(period)
         ticks = index.asi8 if index.unit == "ns" else index.as_unit("ns").asi8
-        missing = np.asarray(index.isna())
-        offsets, exact = _positions_int(ticks, step.value, missing)
+        offsets, bad, why = grid_positions(ticks, step.value, np.asarray(index.isna()))
     elif (pd.api.types.is_numeric_dtype(index.dtype) and not pd.api.types.is_bool_dtype(
             index.dtype) and not isinstance(index, pd.MultiIndex)):
         step = _number(period)
         t = np.asarray(index, dtype=np.float64)
-        missing = np.isnan(t)
-        offsets, exact = _positions_float(t, step, missing)
+        offsets, bad, why = grid_positions(t, step, np.isnan(t))
     else:
         raise ShapeError(f"frame: expected a DatetimeIndex or a numeric time index, got "
                          f"{type(index).__name__} of dtype {index.dtype}")
-    _check_stamps(index, offsets, exact, missing, period)
+    if bad is not None:
+        raise DataError(f"frame: time stamp {index[bad]} (row {bad}) "
+                        + _reason(why, bad, period, index[0], index[bad - 1]))
     size = int(offsets[-1]) + 1
     try:
         out = frame.set_axis(pd.Index(offsets)).reindex(range(size))
@@ -284,42 +284,44 @@ def _number(period: Any) -> float:
     return value
 
 
-def _positions_int(ticks: np.ndarray, step: int,
-                   missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Grid positions of integer time stamps, and whether each is exactly on the grid."""
-    rel = ticks - ticks[0]
-    return rel // step, rel % step == 0
+def grid_positions(t: np.ndarray, step: Any,
+                   missing: np.ndarray) -> tuple[np.ndarray, int | None, str]:
+    """The grid positions of time stamps ``t`` on the grid ``t[0] + k step``, and the first
+    stamp that is missing, off the grid, repeated or out of order (its row and which of
+    "missing", "off", "repeat", "order"), or None.
 
-
-def _positions_float(t: np.ndarray, step: float,
-                     missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Grid positions of real time stamps; on the grid up to the round-off of the stamps."""
-    with np.errstate(invalid="ignore"):
-        k = np.rint((t - t[0]) / step)
-        # the stamps themselves carry round-off of their own magnitude (0.1 * 3 is not 0.3)
-        slack = 64 * np.finfo(np.float64).eps * np.maximum(np.abs(t), np.abs(t[0]) + step)
-        exact = np.abs(t - (t[0] + k * step)) <= slack
-    k[~np.isfinite(k)] = 0
-    return k.astype(np.int64), exact
-
-
-def _check_stamps(index: Any, offsets: np.ndarray, exact: np.ndarray, missing: np.ndarray,
-                  period: Any) -> None:
-    """Refuse a missing, duplicated, unordered or off-grid stamp, naming the first."""
-    bad = missing.copy()
-    step = np.diff(offsets)
-    bad[1:] |= step <= 0
-    bad |= ~exact
-    if not bad.any():
-        return
-    i = int(np.flatnonzero(bad)[0])
-    stamp = index[i]
-    if missing[i]:
-        what = "is missing"
-    elif not exact[i]:
-        what = f"is off the grid of period {period} that starts at {index[0]}"
-    elif offsets[i] == offsets[i - 1]:
-        what = f"repeats row {i - 1}" if exact[i - 1] else f"is off the grid of period {period}"
+    Integer stamps (nanoseconds, say) with an integer step are placed exactly; real ones up to
+    the round-off of their own magnitude (``0.1 * 3`` is not ``0.3``).
+    """
+    if t.dtype.kind in "iu":
+        rel = t - t[0]
+        offsets, exact = rel // step, rel % step == 0
     else:
-        what = f"comes after the later {index[i - 1]} (row {i - 1}); sort the rows by time"
-    raise DataError(f"frame: time stamp {stamp} (row {i}) {what}")
+        with np.errstate(invalid="ignore", over="ignore"):
+            k = np.rint((t - t[0]) / step)
+            slack = 64 * np.finfo(np.float64).eps * np.maximum(np.abs(t), np.abs(t[0]) + step)
+            exact = np.abs(t - (t[0] + k * step)) <= slack
+        k[~np.isfinite(k)] = 0
+        offsets = k.astype(np.int64)
+    order = np.zeros(len(t), dtype=bool)
+    order[1:] = np.diff(offsets) <= 0
+    bad = missing | ~exact | order
+    if missing[0] or not bad.any():
+        return offsets, (0 if missing[0] else None), "missing"
+    i = int(np.flatnonzero(bad)[0])
+    if missing[i]:
+        return offsets, i, "missing"
+    if not exact[i]:
+        return offsets, i, "off"
+    return offsets, i, "repeat" if offsets[i] == offsets[i - 1] else "order"
+
+
+def _reason(why: str, i: int, period: Any, first: Any, previous: Any) -> str:
+    """The end of the message on a bad stamp at row ``i``."""
+    if why == "missing":
+        return "is missing"
+    if why == "off":
+        return f"is off the grid of period {period} that starts at {first}"
+    if why == "repeat":
+        return f"repeats row {i - 1}"
+    return f"comes after the later {previous} (row {i - 1}); sort the rows by time"

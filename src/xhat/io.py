@@ -69,7 +69,8 @@ class Record:
     x : (N, n) array or None
         True states when known (simulated data).
     lines : (N,) int array or None
-        The line of the CSV file each sample was read from, for messages; None otherwise.
+        The line of the CSV file each sample was read from, for messages (0 for a sample no
+        line holds: a missing time stamp); None otherwise.
     """
 
     u: np.ndarray
@@ -80,6 +81,8 @@ class Record:
     def locate(self, k: int) -> str:
         """Where sample ``k`` came from: ``"line 7"`` of a CSV file, else ``"row 6"``."""
         if self.lines is not None:
+            if self.lines[k] == 0:  # put on the grid for a missing time stamp
+                return f"sample {k} (a missing time stamp)"
             return f"line {int(self.lines[k])}"
         return f"row {k + 1}"
 
@@ -475,6 +478,7 @@ class _Table:
     columns: dict[str, np.ndarray | None]  # "u", "x", "y" -> (N, k) or None when absent
     lines: np.ndarray
     header_line: int
+    times: list[str] | None = None  # the time column's cells, when asked for
 
 
 def _csv_rows(src: Path, text: str) -> list[tuple[int, list[str]]]:
@@ -489,16 +493,23 @@ def _csv_rows(src: Path, text: str) -> list[tuple[int, list[str]]]:
     return rows
 
 
-def _csv_header(src: Path, line: int, cells: list[str]) -> list[str]:
+def _csv_header(src: Path, line: int, cells: list[str], time: str | None = None) -> list[str]:
     names = [c.strip() for c in cells]
     count = {"u": 0, "x": 0, "y": 0}
     seen: dict[str, int] = {}
     for j, name in enumerate(names):
+        if time is not None and name == time:
+            if "t" in seen:
+                raise DataError(f"{src}: line {line}: duplicate time column {_quote(name)} "
+                                f"(columns {seen['t'] + 1} and {j + 1})")
+            seen["t"] = j
+            continue
         match = _COLUMN.fullmatch(name)
         if not match:
             what = "empty column name" if not name else f"unknown column name {_quote(name)}"
+            also = "" if time is None else f" and the time column {_quote(time)}"
             raise DataError(f"{src}: line {line}, column {j + 1}: {what}; expected u1.., x1.., "
-                            "y1.. (inputs, true states, measurements)")
+                            f"y1.. (inputs, true states, measurements){also}")
         kind, index = match.group(1).lower(), int(match.group(2))
         key = f"{kind}{index}"
         if key in seen:
@@ -513,16 +524,20 @@ def _csv_header(src: Path, line: int, cells: list[str]) -> list[str]:
     return names
 
 
-def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
-    """Parse and check a CSV record; ``need`` is the column kind that must be present."""
+def _csv_table(src: Path, raw: bytes, *, need: str, time: str | None = None) -> _Table:
+    """Parse and check a CSV record; ``need`` is the column kind that must be present, ``time``
+    the name of a time column, kept as text."""
     rows = _csv_rows(src, _decode(src, raw))
     while rows and not any(c.strip() for c in rows[0][1]):
         rows.pop(0)  # leading lines of blanks
     if not rows:
         raise DataError(f"{src}: the file is empty; expected a header such as 'u1,y1'")
     header_line, cells = rows[0]
-    names = _csv_header(src, header_line, cells)
-    kinds = [name[0].lower() for name in names]
+    names = _csv_header(src, header_line, cells, time)
+    kinds = ["t" if name == time else name[0].lower() for name in names]
+    if time is not None and "t" not in kinds:
+        raise DataError(f"{src}: line {header_line}: no time column {_quote(time)}; the "
+                        f"columns are {','.join(names)}")
     if need not in kinds:
         raise DataError(f"{src}: line {header_line}: no {_KIND[need]} column; expected "
                         f"{need}1, {need}2, ...")
@@ -533,6 +548,7 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
     if not body:
         raise DataError(f"{src}: no data rows after the header (line {header_line})")
     table = np.empty((len(body), ncol))
+    times: list[str] = []
     for i, (line, row) in enumerate(body):
         if len(row) != ncol:
             hint = " (is the line cut short?)" if len(row) < ncol else ""
@@ -540,6 +556,10 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
                             f"found {len(row)}{hint}")
         for j, cell in enumerate(row):
             text = cell.strip(_SPACES)
+            if kinds[j] == "t":
+                times.append(text)
+                table[i, j] = math.nan
+                continue
             where = f"{src}: line {line}, column {names[j]!r}"
             if not text:
                 value = math.nan
@@ -561,7 +581,8 @@ def _csv_table(src: Path, raw: bytes, *, need: str) -> _Table:
             table[i, j] = value
     columns = {k: (table[:, [j for j, c in enumerate(kinds) if c == k]] if k in kinds else None)
                for k in "uxy"}
-    return _Table(columns, np.array([ln for ln, _ in body]), header_line)
+    return _Table(columns, np.array([ln for ln, _ in body]), header_line,
+                  times if time is not None else None)
 
 
 # ------------------------------------------------------------------- reading: .mat records
@@ -635,7 +656,8 @@ def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
 
 # -------------------------------------------------------------------------- reading: records
 def read_record(path: str | os.PathLike[str], *, n: int | None = None,
-                m: int | None = None, p: int | None = None) -> Record:
+                m: int | None = None, p: int | None = None, time: str | None = None,
+                period: float | None = None) -> Record:
     """Read a record from CSV (header ``u1.. x1.. y1..``) or a MATLAB ``.mat`` file.
 
     CSV: one header line naming the columns ``u1..um`` (inputs, optional), ``x1..xn`` (true
@@ -657,6 +679,12 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     n, m, p : int, optional
         States, inputs and outputs of the model the record is for; they split a ``data``
         matrix and decide how a MATLAB row vector is read.
+    time, period : str and float, optional
+        A CSV column of time stamps (seconds, or ISO 8601 date-times such as
+        ``2024-05-01T08:00:00.250``) and the sample time in seconds: the rows are put on the
+        grid that starts at the first stamp, one sample every ``period``. A missing stamp is a
+        sample without measurements (its ``y`` NaN, its ``lines`` entry 0; inputs cannot be
+        missing); a stamp off the grid, repeated, out of order or empty is an error.
 
     Returns
     -------
@@ -678,16 +706,117 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     >>> rec = xio.read_record(path)
     >>> rec.u.shape, rec.y[:, 0].tolist(), rec.locate(1)
     ((2, 1), [1.5, nan], 'line 3')
+    >>> with open(path, "w") as fh:
+    ...     _ = fh.write("t,y1\\n0.0,1.5\\n0.5,1.6\\n1.5,1.8\\n")
+    >>> xio.read_record(path, time="t", period=0.5).y[:, 0].tolist()
+    [1.5, 1.6, nan, 1.8]
     """
     src = Path(path)
     raw = _read_bytes(src, "data", MAX_RECORD_BYTES)
     if src.suffix.lower() == ".mat":
         return _read_mat(src, raw, n=n, m=m, p=p)
-    table = _csv_table(src, raw, need="y")
+    if time is not None and src.suffix.lower() == ".mat":
+        raise DataError(f"{src}: a time column applies to a CSV record, not a MATLAB file")
+    table = _csv_table(src, raw, need="y", time=time)
     u, x, y = (table.columns[k] for k in "uxy")
     assert y is not None  # _csv_table checked
-    return Record(u=u if u is not None else np.zeros((y.shape[0], 0)), y=y, x=x,
-                  lines=table.lines)
+    record = Record(u=u if u is not None else np.zeros((y.shape[0], 0)), y=y, x=x,
+                    lines=table.lines)
+    if time is None:
+        return record
+    if period is None or not (math.isfinite(period) and period > 0):
+        raise DataError(f"{src}: the time column {_quote(time)} needs a positive sample time, "
+                        f"got {period!r}")
+    assert table.times is not None
+    return _on_grid(src, record, time, table.times, period)
+
+
+def _stamps(src: Path, column: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
+    """Time stamps as seconds (NaN for an empty cell): numbers, or ISO 8601 date-times counted
+    from the first (all of one kind)."""
+    import datetime as dt
+
+    first = next((c for c in cells if c), None)
+    if first is None:
+        raise DataError(f"{src}: column {_quote(column)}: no time stamps")
+    try:
+        _decimal(first)
+        numeric = True
+    except ValueError:
+        numeric = False
+    out = np.full(len(cells), math.nan)
+    origin: dt.datetime | None = None
+    for i, text in enumerate(cells):
+        if not text:
+            continue
+        where = f"{src}: line {int(lines[i])}, column {_quote(column)}"
+        try:
+            if numeric:
+                value = float(_decimal(text))
+                if not math.isfinite(value):
+                    raise ValueError("")
+                out[i] = value
+                continue
+            stamp = dt.datetime.fromisoformat(text)
+        except ValueError:
+            kind = "a number of seconds" if numeric else "an ISO 8601 date-time"
+            raise DataError(f"{where}: time stamp {_quote(text)} is not {kind} like the first, "
+                            f"{_quote(first)}") from None
+        if origin is None:
+            origin = stamp
+        if (stamp.tzinfo is None) != (origin.tzinfo is None):
+            raise DataError(f"{where}: time stamp {_quote(text)} mixes a time zone with stamps "
+                            "without one")
+        out[i] = (stamp - origin).total_seconds()
+    return out
+
+
+def _on_grid(src: Path, record: Record, column: str, cells: list[str],
+             period: float) -> Record:
+    """The record on the grid of its time stamps: a missing stamp becomes a missing sample."""
+    from .frames import grid_positions
+
+    lines = record.lines
+    assert lines is not None
+    t = _stamps(src, column, cells, lines)
+    offsets, bad, why = grid_positions(t, period, np.isnan(t))
+    if bad is not None:
+        where = f"{src}: line {int(lines[bad])}, column {_quote(column)}: time stamp"
+        stamp = _quote(cells[bad]) if cells[bad] else "(empty)"
+        previous = f"{_quote(cells[bad - 1])} (line {int(lines[bad - 1])})" if bad else ""
+        reason = {"missing": "is missing",
+                  "off": f"is off the grid of period {period:g} s that starts at "
+                         f"{_quote(cells[0])}",
+                  "repeat": f"repeats line {int(lines[bad - 1])}" if bad else "",
+                  "order": f"comes after the later {previous}; sort the rows by time"}[why]
+        raise DataError(f"{where} {stamp} {reason}")
+    size = int(offsets[-1]) + 1
+    if size == len(offsets):
+        return record
+    if record.u.shape[1]:
+        k = int(np.flatnonzero(np.diff(offsets) > 1)[0])
+        k = int(offsets[k]) + 1
+        before = int(lines[np.searchsorted(offsets, k) - 1])
+        raise DataError(f"{src}: no line for the sample {k} periods after {_quote(cells[0])} "
+                        f"(after line {before}): a missing time stamp is a missing "
+                        "measurement, but the inputs u1.. cannot be missing")
+
+    def spread(arr: np.ndarray | None, fill: float) -> np.ndarray | None:
+        if arr is None:
+            return None
+        out = np.full((size, arr.shape[1]), fill, dtype=arr.dtype)
+        out[offsets] = arr
+        return out
+
+    try:
+        grid_lines = np.zeros(size, dtype=lines.dtype)
+        grid_lines[offsets] = lines
+        return Record(u=np.zeros((size, 0)), y=spread(record.y, math.nan),
+                      x=spread(record.x, math.nan), lines=grid_lines)
+    except (MemoryError, ValueError):
+        raise DataError(f"{src}: the time stamps from {_quote(cells[0])} to "
+                        f"{_quote(cells[-1])} every {period:g} s make {size} samples, more "
+                        "than fit in memory") from None
 
 
 def read_inputs(path: str | os.PathLike[str], *, m: int | None = None) -> np.ndarray:

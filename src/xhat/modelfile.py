@@ -26,7 +26,7 @@ from .exceptions import DataError, XhatError
 from .io import _brief, _decode, _quote, _read_bytes, atomic_write
 from .model import LinearModel
 
-__all__ = ["read_model", "write_model"]
+__all__ = ["read_model", "read_model_period", "write_model"]
 
 MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0")
 # Largest model file read (64 MiB): room for the dense matrices of about a thousand states
@@ -155,6 +155,24 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     >>> round(float(model.A[0, 0]), 6), sorted(prior)
     (0.904837, ['P0', 'x0'])
     """
+    model, prior, _ = read_model_period(path)
+    return model, prior
+
+
+def read_model_period(
+    path: str | os.PathLike[str],
+) -> tuple[LinearModel, dict[str, np.ndarray], float | None]:
+    """:func:`read_model`, and the file's sample time ``T`` (None when it has none).
+
+    Examples
+    --------
+    >>> import json, os, tempfile
+    >>> path = os.path.join(tempfile.mkdtemp(), "m.json")
+    >>> with open(path, "w") as fh:
+    ...     json.dump({"A": -0.1, "C": 1, "Q": 0.1, "R": 0.1, "T": 0.5}, fh)
+    >>> read_model_period(path)[2]
+    0.5
+    """
     src = Path(path)
     text = _decode(src, _read_bytes(src, "model", MAX_MODEL_BYTES))
     if not text.strip():
@@ -217,7 +235,7 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     except (ArithmeticError, Warning, np.linalg.LinAlgError) as exc:
         raise DataError(f"{src}: the model's numbers overflow floating point ({_brief(exc)}); "
                         "rescale the model") from None
-    return model, prior
+    return model, prior, values["T"]
 
 
 def _json_value_text(arr: np.ndarray, indent: int) -> str:
