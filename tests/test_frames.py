@@ -239,3 +239,43 @@ def test_on_grid_refuses_what_is_not_a_time_stamped_frame():
             xhat.on_grid(s, bad)
     with pytest.raises(xhat.ShapeError, match="period: expected a positive number"):
         xhat.on_grid(pd.Series([1.0], index=[0.0]), "1s")
+
+
+# --- many series: a MultiIndex (series, time) ---------------------------------------------------
+
+def _panel(y, t, names=("unit", "time")):
+    S, N, p = y.shape
+    index = pd.MultiIndex.from_product([[f"s{i}" for i in range(S)], t], names=names)
+    return pd.DataFrame(y.reshape(S * N, p), index=index, columns=[f"y{j}" for j in range(p)])
+
+
+def test_a_multiindex_frame_is_a_batch_of_series():
+    model = random_model(np.random.default_rng(21), 2, 2, 1)
+    rng = np.random.default_rng(22)
+    y = rng.standard_normal((3, 15, 2))
+    y[1, 4] = np.nan
+    u = rng.standard_normal((3, 15, 1))
+    t = pd.date_range("2024", periods=15, freq="min")
+    kw = {"x0": np.zeros(2), "P0": np.eye(2)}
+    ref = xhat.kalman_filter(model, y, u, **kw)
+    got = xhat.kalman_filter(model, _panel(y, t), _panel(u, t)["y0"], **kw)
+    np.testing.assert_array_equal(got.predicted_means, ref.predicted_means)
+    df = got.to_pandas(index=t)
+    assert df.shape == (3 * 16, 2) and df.index.names == ["series", None]
+    s = xhat.rts_smoother(model, _panel(y, t), u, **kw)
+    np.testing.assert_array_equal(s.means, xhat.rts_smoother(model, y, u, **kw).means)
+
+
+def test_a_multiindex_frame_must_hold_whole_series_of_one_length():
+    model = xhat.tank()
+    t = pd.RangeIndex(4)
+    frame = _panel(np.ones((2, 4, 1)), t)
+    with pytest.raises(xhat.ShapeError, match=r"y: the rows of series 's0' are not together"):
+        xhat.kalman_filter(model, frame.iloc[[0, 1, 4, 2, 3, 5, 6, 7]], np.ones(4), x0=X0,
+                           P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"y: series 's1' has 3 rows but series 's0' has 4"):
+        xhat.kalman_filter(model, frame.iloc[:7], np.ones(4), x0=X0, P0=P0)
+    stamps = pd.date_range("2024", periods=5, freq="s").delete([2])
+    gappy = _panel(np.ones((2, 4, 1)), stamps)
+    with pytest.raises(xhat.DataError, match=r"y\['s0'\]: the time stamps are not evenly"):
+        xhat.kalman_filter(model, gappy, np.ones(4), x0=X0, P0=P0)

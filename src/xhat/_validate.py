@@ -347,7 +347,7 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
 
     A 1-D array is a single series of a one-output model.
     """
-    check_time_index(y, name)
+    y = series_blocks(y, name)
     arr = as_real_array(y, name, allow_nan=True, allow_inf=True, copy=False)
     if arr.ndim == 1 and p == 1:
         arr = arr.reshape(-1, 1)
@@ -379,7 +379,7 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
             raise ShapeError(f"{name}: expected inputs of shape ({size}, {m}) since the model's "
                              "B or D is nonzero, got None")
         return np.zeros((N, m))
-    check_time_index(u, name)
+    u = series_blocks(u, name)
     arr = as_real_array(u, name, allow_nan=True, allow_inf=True, copy=False, mask_missing=False)
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
@@ -397,12 +397,42 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
     return arr
 
 
-def check_time_index(value: Any, name: str) -> None:
+def series_blocks(value: Any, name: str) -> Any:
+    """A pandas record as the estimators read it. Its time stamps must be evenly spaced
+    (:func:`_check_stamps`); a MultiIndex ``(series, time)`` holds one record per series,
+    returned as an ``(S, N, k)`` array, the series in the order they come. Anything else is
+    returned as it is."""
+    if type(value).__module__.partition(".")[0] != "pandas":  # pandas stays optional
+        return value
+    index = getattr(value, "index", None)
+    if type(index).__name__ != "MultiIndex":
+        _check_stamps(index, name)
+        return value
+    if len(index) == 0:
+        return value  # refused as an empty record by the caller
+    outer = index.droplevel(-1)
+    codes, labels = outer.factorize()
+    starts = np.flatnonzero(np.diff(codes)) + 1
+    if len(starts) != len(labels) - 1:  # a series' rows are not together
+        i = int(starts[np.argmax(codes[starts] < codes[starts - 1])]) if len(starts) else 0
+        raise ShapeError(f"{name}: the rows of series {outer[i]!r} are not together (row {i}); "
+                         "sort the rows by series, then time")
+    sizes = np.diff([0, *starts.tolist(), len(codes)])
+    if (sizes != sizes[0]).any():
+        j = int(np.argmax(sizes != sizes[0]))
+        raise ShapeError(f"{name}: series {labels[j]!r} has {sizes[j]} rows but series "
+                         f"{labels[0]!r} has {sizes[0]}; a batch needs records of one length "
+                         "(pad the shorter with NaN rows, or run each series alone)")
+    time, N = index.get_level_values(-1), int(sizes[0])
+    for k in range(len(labels)):  # each series' time stamps, as one record's would be
+        _check_stamps(time[k * N:(k + 1) * N], f"{name}[{labels[k]!r}]")
+    arr = value.to_numpy()
+    return arr.reshape(len(labels), N, -1)
+
+
+def _check_stamps(index: Any, name: str) -> None:
     """Refuse a pandas record whose time stamps are not evenly spaced: its rows are read as
     consecutive samples, so a dropped row would silently shift every later sample."""
-    if type(value).__module__.partition(".")[0] != "pandas":  # pandas stays optional
-        return
-    index = getattr(value, "index", None)
     if type(index).__name__ not in ("DatetimeIndex", "TimedeltaIndex") or len(index) < 2:
         return
     ticks = np.asarray(index.asi8)
