@@ -279,3 +279,15 @@ def test_a_multiindex_frame_must_hold_whole_series_of_one_length():
     gappy = _panel(np.ones((2, 4, 1)), stamps)
     with pytest.raises(xhat.DataError, match=r"y\['s0'\]: the time stamps are not evenly"):
         xhat.kalman_filter(model, gappy, np.ones(4), x0=X0, P0=P0)
+
+
+# --- common mistakes say the fix ---------------------------------------------------------------
+
+def test_a_scalar_prior_for_several_states_says_what_to_give():
+    model = random_model(np.random.default_rng(31), 2, 1, 1)
+    with pytest.raises(xhat.ShapeError, match=r"P0: expected \(2, 2\) but found a scalar.*"
+                                              r"give 0\.5 \* np\.eye\(2\)"):
+        xhat.kalman_filter(model, np.ones(3), np.ones(3), x0=np.zeros(2), P0=0.5)
+    with pytest.raises(xhat.ShapeError, match=r"x0: expected \(2,\) but found \(1,\); a scalar "
+                                              r"is a state only for n = 1"):
+        xhat.kalman_filter(model, np.ones(3), np.ones(3), x0=0.0, P0=np.eye(2))

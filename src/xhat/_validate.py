@@ -252,7 +252,12 @@ def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> n
     verdict does not change when the states are rescaled. Asymmetry up to ``SYMMETRY_RTOL`` of
     that scale is round-off and is averaged away; more is an error.
     """
-    arr = as_matrix(value, name, (n, n))
+    arr = as_real_array(value, name)
+    if arr.ndim == 0 and n > 1:
+        raise ShapeError(f"Incompatible dimensions of {name}: expected ({n}, {n}) but found a "
+                         f"scalar, which is a covariance only for one state; for {n} states "
+                         f"with that variance each, give {arr[()]:g} * np.eye({n})")
+    arr = as_matrix(arr, name, (n, n))
     if n == 1 and 0.0 <= arr[0, 0] <= 1e150 and (arr[0, 0] > 0.0 or not positive):
         return arr  # a variance: nothing more to check
     scale = float(np.max(np.abs(arr))) if arr.size else 0.0
@@ -303,13 +308,16 @@ def as_covariance(value: Any, name: str, n: int, *, positive: bool = False) -> n
 def as_state(value: Any, name: str, n: int) -> np.ndarray:
     """A state vector ``(n,)``; a scalar is accepted when ``n == 1``."""
     arr = as_real_array(value, name)
-    if arr.ndim == 0:
+    scalar = arr.ndim == 0
+    if scalar:
         arr = arr.reshape(1)
     if arr.ndim == 2 and 1 in arr.shape:
         arr = arr.reshape(-1)
     if arr.shape != (n,):
+        hint = (f"; a scalar is a state only for n = 1: give {n} values"
+                if scalar and n > 1 else "")
         raise ShapeError(f"Incompatible dimensions of {name}: expected ({n},) but found "
-                         f"{arr.shape}")
+                         f"{arr.shape}{hint}")
     refuse_huge(arr, name)
     return arr
 
