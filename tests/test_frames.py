@@ -291,3 +291,31 @@ def test_a_scalar_prior_for_several_states_says_what_to_give():
     with pytest.raises(xhat.ShapeError, match=r"x0: expected \(2,\) but found \(1,\); a scalar "
                                               r"is a state only for n = 1"):
         xhat.kalman_filter(model, np.ones(3), np.ones(3), x0=0.0, P0=np.eye(2))
+
+
+def test_hold_keeps_the_inputs_over_missing_time_stamps():
+    model = random_model(np.random.default_rng(41), 2, 1, 1)
+    _, y, u = record(model, 50, 42)
+    t = pd.date_range("2024", periods=50, freq="2s")
+    dropped = [5, 6, 7, 20, 49 - 1]
+    log = pd.DataFrame({"y": y[:, 0], "u": u[:, 0]}, index=t).drop(t[dropped])
+    grid = xhat.on_grid(log, "2s", hold=["u"])
+    held = u.copy()
+    for k in sorted(dropped):
+        held[k] = held[k - 1]
+    np.testing.assert_array_equal(grid["u"].to_numpy(), held[:, 0])
+    assert grid["y"].iloc[dropped].isna().all()
+    nan_rows = y.copy()
+    nan_rows[dropped] = np.nan
+    kw = {"x0": np.zeros(2), "P0": np.eye(2)}
+    got = xhat.kalman_filter(model, grid["y"], grid["u"], **kw)
+    ref = xhat.kalman_filter(model, nan_rows, held, **kw)
+    np.testing.assert_array_equal(got.filtered_means, ref.filtered_means)
+    with pytest.raises(xhat.DataError, match="inputs cannot be missing"):
+        xhat.kalman_filter(model, grid["y"], xhat.on_grid(log, "2s")["u"], **kw)
+    series = xhat.on_grid(log["u"], 2, hold=True)
+    np.testing.assert_array_equal(series.to_numpy(), held[:, 0])
+    with pytest.raises(xhat.ShapeError, match=r"hold: no column 'v'; the columns are"):
+        xhat.on_grid(log, "2s", hold="v")
+    with pytest.raises(xhat.ShapeError, match="hold: a Series has no columns"):
+        xhat.on_grid(log["u"], "2s", hold="u")

@@ -182,12 +182,13 @@ def _step(index: pd.Index) -> Any:
     return index[1] - index[0]
 
 
-def on_grid(frame: Any, period: Any) -> Any:
+def on_grid(frame: Any, period: Any, *, hold: Any = ()) -> Any:
     """A time-stamped log on the regular sample grid: a missing time stamp becomes a row of NaN.
 
     The grid starts at the first time stamp and has one row every ``period`` up to the last.
     A row dropped from the log (a sample not recorded) becomes a missing sample, which every
     estimator skips; closing the rows up instead would shift the later samples in time.
+    Inputs logged with the measurements can be kept over the gap with ``hold``.
 
     Parameters
     ----------
@@ -196,6 +197,11 @@ def on_grid(frame: Any, period: Any) -> Any:
     period : pandas Timedelta, str, datetime.timedelta or number
         The sample time. For a DatetimeIndex a number is in seconds; for a numeric index it is
         in the index's units.
+    hold : column label, sequence of labels, or True
+        Columns (inputs, typically) whose value is held over a missing time stamp, as a
+        zero-order hold keeps an input: a row added for a missing stamp takes them from the
+        row before it (the estimators refuse a missing input). True holds every column (of a
+        Series, its values). By default nothing is held.
 
     Returns
     -------
@@ -215,11 +221,15 @@ def on_grid(frame: Any, period: Any) -> Any:
     >>> t = pd.to_datetime(["2024-01-01 00:00", "2024-01-01 00:01", "2024-01-01 00:03"])
     >>> xhat.on_grid(pd.Series([2.0, 2.1, 2.3], index=t), "1min").tolist()
     [2.0, 2.1, nan, 2.3]
+    >>> log = pd.DataFrame({"y": [2.0, 2.1, 2.3], "u": [1.0, 0.5, 0.7]}, index=t)
+    >>> xhat.on_grid(log, "1min", hold="u")["u"].tolist()
+    [1.0, 0.5, 0.5, 0.7]
     """
     import pandas as pd
 
     if not isinstance(frame, pd.DataFrame | pd.Series):
         raise ShapeError(f"frame: expected a pandas DataFrame or Series, got {describe(frame)}")
+    held = _held(frame, hold)
     index = frame.index
     if len(index) == 0:
         raise ShapeError("frame: expected at least one row, got none")
@@ -241,6 +251,14 @@ def on_grid(frame: Any, period: Any) -> Any:
     size = int(offsets[-1]) + 1
     try:
         out = frame.set_axis(pd.Index(offsets)).reindex(range(size))
+        if held and size > len(offsets):
+            added = np.setdiff1d(np.arange(size), offsets)
+            before = offsets[np.searchsorted(offsets, added) - 1]  # the last row logged
+            if isinstance(out, pd.Series):
+                out.iloc[added] = out.iloc[before].to_numpy()
+            else:
+                cols = [out.columns.get_loc(c) for c in held]
+                out.iloc[added, cols] = out.iloc[before, cols].to_numpy()
     except MemoryError:
         raise DataError(f"frame: the grid from {index[0]} to {index[-1]} every {period} has "
                         f"{size} rows, more than fit in memory") from None
@@ -249,6 +267,26 @@ def on_grid(frame: Any, period: Any) -> Any:
     else:
         grid = pd.Index(index[0] + step * np.arange(size), name=index.name)
     return out.set_axis(grid)
+
+
+def _held(frame: Any, hold: Any) -> list[Any]:
+    """The columns to hold over missing time stamps (of a Series, ``[None]`` for its values)."""
+    import pandas as pd
+
+    if hold is True:
+        return [None] if isinstance(frame, pd.Series) else list(frame.columns)
+    if hold is False or (not isinstance(hold, str) and isinstance(hold, Sequence)
+                         and not hold):
+        return []
+    if isinstance(frame, pd.Series):
+        raise ShapeError(f"hold: a Series has no columns; expected True or False, got "
+                         f"{describe(hold)}")
+    labels = [hold] if isinstance(hold, str) or not isinstance(hold, Sequence) else list(hold)
+    for label in labels:
+        if label not in frame.columns:
+            raise ShapeError(f"hold: no column {label!r}; the columns are "
+                             f"{list(frame.columns)}")
+    return labels
 
 
 def _timedelta(period: Any) -> Any:
