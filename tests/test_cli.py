@@ -804,3 +804,19 @@ def test_a_missing_time_stamp_cannot_hide_missing_inputs(tmp_path, capsys):
     fails(capsys, tmp_path, _estimate_args(model, data, tmp_path / "o.csv", "--time-column", "t",
                                            "--period", "1"),
           "no line for the sample 2 periods after '0' (after line 3)", "inputs")
+
+
+def test_hold_inputs_keeps_the_last_inputs_over_a_missing_time_stamp(tmp_path, capsys):
+    model = _json(tmp_path / "tank.json", TANK)
+    data = tmp_path / "d.csv"
+    data.write_text("t,u1,y1\n0,1,2.0\n1,0.5,2.1\n4,1.5,2.2\n5,1,2.3\n")
+    full = tmp_path / "full.csv"
+    full.write_text("u1,y1\n1,2.0\n0.5,2.1\n0.5,nan\n0.5,nan\n1.5,2.2\n1,2.3\n")
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert run(_estimate_args(model, full, a, "--method", "smoother")) == 0
+    assert run(_estimate_args(model, data, b, "--method", "smoother", "--time-column", "t",
+                              "--period", "1", "--hold-inputs")) == 0
+    assert "6 samples, n = 1, 2 missing time stamp(s)" in capsys.readouterr().out
+    assert a.read_text() == b.read_text()
+    fails(capsys, tmp_path, _estimate_args(model, full, tmp_path / "o.csv", "--hold-inputs"),
+          "--hold-inputs", "only with --time-column", code=2)

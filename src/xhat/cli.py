@@ -6,7 +6,7 @@
     xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv
                    [--method kalman|steady|smoother|batch|mhe] [--horizon N]
                    [--arrival kalman|steady|fixed] [--x-min V] [--x-max V] [--level L]
-                   [--time-column NAME [--period SECONDS]]
+                   [--time-column NAME [--period SECONDS] [--hold-inputs]]
 
 Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
 for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
@@ -189,6 +189,9 @@ def _parser() -> _Parser:
     est.add_argument("--period", type=_period, metavar="SECONDS",
                      help="sample time of the grid (default: the model file's T; with "
                           "--time-column only)")
+    est.add_argument("--hold-inputs", action="store_true",
+                     help="keep the inputs of the line before a missing time stamp (a "
+                          "zero-order hold; with --time-column only)")
     return parser
 
 
@@ -363,8 +366,11 @@ def _estimate_options(args: argparse.Namespace) -> None:
         if value is not None and method not in methods:
             raise _UsageError(f"xhat estimate: argument {option}: applies only to --method "
                               f"{' or '.join(methods)}, not {method}")
-    if args.period is not None and args.time_column is None:
-        raise _UsageError("xhat estimate: argument --period: applies only with --time-column")
+    for option, given in (("--period", args.period is not None),
+                          ("--hold-inputs", args.hold_inputs)):
+        if given and args.time_column is None:
+            raise _UsageError(f"xhat estimate: argument {option}: applies only with "
+                              "--time-column")
     constrained = args.x_min is not None or args.x_max is not None
     if args.level is not None and (method == "mhe" or (method == "batch" and constrained)):
         raise _UsageError(f"xhat estimate: argument --level: --method {method}"
@@ -463,7 +469,7 @@ def _estimate(args: argparse.Namespace) -> None:
                             f"{' and '.join(needed)} from the model file")
     constraints = _constraints(args, model.n)
     record = read_record(args.data, n=model.n, m=model.m, p=model.p, time=args.time_column,
-                         period=period)
+                         period=period, hold_inputs=args.hold_inputs)
     u = _record_inputs(record, model, args.data, args.model)
     if method == "steady" and np.isnan(record.y).any():
         k, j = (int(i) for i in np.argwhere(np.isnan(record.y))[0])

@@ -657,7 +657,7 @@ def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
 # -------------------------------------------------------------------------- reading: records
 def read_record(path: str | os.PathLike[str], *, n: int | None = None,
                 m: int | None = None, p: int | None = None, time: str | None = None,
-                period: float | None = None) -> Record:
+                period: float | None = None, hold_inputs: bool = False) -> Record:
     """Read a record from CSV (header ``u1.. x1.. y1..``) or a MATLAB ``.mat`` file.
 
     CSV: one header line naming the columns ``u1..um`` (inputs, optional), ``x1..xn`` (true
@@ -684,7 +684,11 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
         ``2024-05-01T08:00:00.250``) and the sample time in seconds: the rows are put on the
         grid that starts at the first stamp, one sample every ``period``. A missing stamp is a
         sample without measurements (its ``y`` NaN, its ``lines`` entry 0; inputs cannot be
-        missing); a stamp off the grid, repeated, out of order or empty is an error.
+        missing unless held); a stamp off the grid, repeated, out of order or empty is an
+        error.
+    hold_inputs : bool
+        With ``time``: a missing time stamp keeps the inputs of the line before it, as a
+        zero-order hold does (otherwise a gap in a record with inputs is an error).
 
     Returns
     -------
@@ -728,7 +732,7 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
         raise DataError(f"{src}: the time column {_quote(time)} needs a positive sample time, "
                         f"got {period!r}")
     assert table.times is not None
-    return _on_grid(src, record, time, table.times, period)
+    return _on_grid(src, record, time, table.times, period, hold_inputs)
 
 
 def _stamps(src: Path, column: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
@@ -772,7 +776,7 @@ def _stamps(src: Path, column: str, cells: list[str], lines: np.ndarray) -> np.n
 
 
 def _on_grid(src: Path, record: Record, column: str, cells: list[str],
-             period: float) -> Record:
+             period: float, hold: bool) -> Record:
     """The record on the grid of its time stamps: a missing stamp becomes a missing sample."""
     from .frames import grid_positions
 
@@ -793,26 +797,29 @@ def _on_grid(src: Path, record: Record, column: str, cells: list[str],
     size = int(offsets[-1]) + 1
     if size == len(offsets):
         return record
-    if record.u.shape[1]:
+    if record.u.shape[1] and not hold:
         k = int(np.flatnonzero(np.diff(offsets) > 1)[0])
         k = int(offsets[k]) + 1
         before = int(lines[np.searchsorted(offsets, k) - 1])
         raise DataError(f"{src}: no line for the sample {k} periods after {_quote(cells[0])} "
                         f"(after line {before}): a missing time stamp is a missing "
-                        "measurement, but the inputs u1.. cannot be missing")
+                        "measurement, but the inputs u1.. cannot be missing (hold the last "
+                        "ones over a gap with --hold-inputs)")
 
-    def spread(arr: np.ndarray | None, fill: float) -> np.ndarray | None:
+    def spread(arr: np.ndarray | None) -> np.ndarray | None:
         if arr is None:
             return None
-        out = np.full((size, arr.shape[1]), fill, dtype=arr.dtype)
+        out = np.full((size, arr.shape[1]), math.nan, dtype=arr.dtype)
         out[offsets] = arr
         return out
 
     try:
         grid_lines = np.zeros(size, dtype=lines.dtype)
         grid_lines[offsets] = lines
-        return Record(u=np.zeros((size, 0)), y=spread(record.y, math.nan),
-                      x=spread(record.x, math.nan), lines=grid_lines)
+        # the inputs of the last line logged (a zero-order hold); only with hold, or none
+        last = np.searchsorted(offsets, np.arange(size), side="right") - 1
+        return Record(u=record.u[last], y=spread(record.y), x=spread(record.x),
+                      lines=grid_lines)
     except (MemoryError, ValueError):
         raise DataError(f"{src}: the time stamps from {_quote(cells[0])} to "
                         f"{_quote(cells[-1])} every {period:g} s make {size} samples, more "
