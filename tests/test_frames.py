@@ -116,6 +116,14 @@ def test_a_range_index_with_a_step_is_extended():
     assert xhat.to_pandas(r).index.tolist() == [0, 1, 2, 3, 4]
 
 
+def test_a_real_valued_time_index_is_extended_despite_round_off():
+    grid = xhat.on_grid(pd.Series(np.ones(30), index=0.1 * np.arange(30)), 0.1)
+    r = xhat.kalman_filter(xhat.tank(), grid, np.ones(30), x0=X0, P0=P0)
+    assert xhat.to_pandas(r, index=grid).index[-1] == pytest.approx(3.0, rel=1e-14)
+    with pytest.raises(xhat.ShapeError, match="cannot extend"):
+        xhat.to_pandas(r, index=pd.Index(np.r_[0.1 * np.arange(29), 3.5]))
+
+
 def test_bounds_are_the_interval_columns():
     model = random_model(np.random.default_rng(5), 2, 1, 1)
     _, y, u = record(model, 10, 6)

@@ -176,7 +176,14 @@ def _step(index: pd.Index) -> Any:
     if len(index) < 2 or not (isinstance(index, pd.DatetimeIndex | pd.TimedeltaIndex)
                               or pd.api.types.is_numeric_dtype(index.dtype)):
         return None
-    diffs = np.diff(np.asarray(index))
+    values = np.asarray(index)
+    diffs = np.diff(values)
+    if values.dtype.kind == "f":  # a grid such as 0.1 k, whose steps differ by round-off
+        step = (values[-1] - values[0]) / (len(values) - 1)
+        slack = 64 * np.finfo(np.float64).eps * float(np.max(np.abs(values)))
+        if not (np.isfinite(step) and step > 0 and (np.abs(diffs - step) <= slack).all()):
+            return None
+        return step
     if not (diffs == diffs[0]).all() or not diffs[0] > diffs[0] * 0:
         return None
     return index[1] - index[0]
