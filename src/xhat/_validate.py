@@ -487,6 +487,21 @@ def as_choice(value: Any, name: str, choices: Sequence[str]) -> str:
     return str(value)
 
 
+# The library's words for the two estimates of a filter, and MATLAB's (kalman's form) as aliases.
+ESTIMATE_KINDS = {"predicted": "predicted", "filtered": "filtered",
+                  "delayed": "predicted", "current": "filtered"}
+
+
+def as_estimate_kind(value: Any, name: str) -> str:
+    """"predicted" (x(k|k-1)) or "filtered" (x(k|k)); MATLAB's "delayed" and "current" are
+    accepted as aliases of them."""
+    if not isinstance(value, str) or value not in ESTIMATE_KINDS:
+        given = repr(value) if isinstance(value, str) else describe(value)
+        raise ShapeError(f"{name}: expected 'predicted' (x(k|k-1), MATLAB's 'delayed') or "
+                         f"'filtered' (x(k|k), MATLAB's 'current'), got {given}")
+    return ESTIMATE_KINDS[value]
+
+
 def as_positive_int(value: Any, name: str, *, minimum: int = 1) -> int:
     """An integer no smaller than ``minimum``."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer):

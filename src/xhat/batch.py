@@ -40,6 +40,10 @@ __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
 class BatchResult:
     """The full-information estimate.
 
+    Row k is sample k, counted from 0 (MATLAB's row k+1): ``means[k]`` estimates ``x[k]`` from
+    the whole record, ``x(k|N-1)`` (equal to the smoother's when unconstrained); row N, past
+    the record, is the filter's prediction ``x(N|N-1)``.
+
     Attributes
     ----------
     means : (N+1, n) array

@@ -29,9 +29,9 @@ __all__ = ["Forecast", "forecast"]
 class Forecast:
     """The next ``steps`` states and outputs after a record of N samples.
 
-    Row j is sample ``N + j`` given the record: ``means[j] = x(N+j|N-1)``, and row 0 is the
-    filter's last prediction ``x(N|N-1)``. With a batch every field has the leading batch
-    dimensions of the result it came from.
+    Row j is sample ``N + j`` given the record (samples counted from 0, MATLAB's row N+j+1):
+    ``means[j] = x(N+j|N-1)``, and row 0 is the filter's last prediction ``x(N|N-1)``. With a
+    batch every field has the leading batch dimensions of the result it came from.
 
     Attributes
     ----------

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._validate import as_choice, describe
+from ._validate import as_choice, as_estimate_kind, describe
 from .exceptions import DataError, ShapeError
 
 if TYPE_CHECKING:
@@ -38,9 +38,9 @@ def to_pandas(
     result : KalmanResult, SmootherResult, BatchResult or MHEResult
     which : {"predicted", "filtered"}, optional
         For a KalmanResult: the predictions ``x(k|k-1)`` (N+1 rows, the default) or the filtered
-        estimates ``x(k|k)`` (N rows). Other results have one estimate (N+1 rows), named
-        "smoothed" (SmootherResult) or "estimated" (BatchResult, MHEResult); giving another is an
-        error.
+        estimates ``x(k|k)`` (N rows); MATLAB's "delayed" and "current" are aliases of them.
+        Other results have one estimate (N+1 rows), named "smoothed" (SmootherResult) or
+        "estimated" (BatchResult, MHEResult); giving another is an error.
     index : pandas Index, Series or DataFrame, optional
         The time index of the data (of a Series or DataFrame, its index). Rows of the N+1
         estimates take it extended by one period when it is a RangeIndex, a DatetimeIndex or a
@@ -102,8 +102,7 @@ def _estimate(result: Any, which: str | None,
     from .smoother import SmootherResult
 
     if isinstance(result, KalmanResult):
-        which = as_choice("predicted" if which is None else which, "which",
-                          ("predicted", "filtered"))
+        which = as_estimate_kind("predicted" if which is None else which, "which")
         if bounds:
             means, cov = result._moments(which)
             return means, cov, which == "predicted"

@@ -15,6 +15,7 @@ from ._validate import (
     as_batch_state,
     as_choice,
     as_covariance,
+    as_estimate_kind,
     as_probability,
 )
 from .exceptions import NumericalError, ShapeError
@@ -27,14 +28,23 @@ __all__ = ["KalmanResult", "kalman_filter"]
 class KalmanResult:
     """What a Kalman filter run returns. Time-major; ``N`` samples, ``n`` states, ``p`` outputs.
 
+    Row k is sample k, counted from 0 (MATLAB's row k+1): ``y[k]`` is the k-th row of the
+    record, row k of ``predicted_means`` is ``x(k|k-1)`` (the estimate of ``x[k]`` from
+    ``y[0] .. y[k-1]``) and row k of ``filtered_means`` is ``x(k|k)`` (from ``y[0] .. y[k]``).
+    "predicted" and "filtered" are the library's words for the two; MATLAB's ``kalman`` calls
+    them "delayed" and "current", accepted as aliases wherever a ``which`` or ``form`` is asked.
+
     Attributes
     ----------
     predicted_means : (N+1, n) array
-        ``x(k|k-1)``, the lab's predictor ("delayed") estimates; row 0 is the prior mean.
+        ``x(k|k-1)``, the predictions (MATLAB's "delayed"); row 0 is the prior mean ``x0``, row N
+        the prediction of the sample after the record.
     predicted_covariances : (N+1, n, n) array
+        ``P(k|k-1)``; row 0 is ``P0``.
     filtered_means : (N, n) array
-        ``x(k|k)``, the "current" estimates.
+        ``x(k|k)``, the filtered estimates (MATLAB's "current").
     filtered_covariances : (N, n, n) array
+        ``P(k|k)``.
     gains : (N, n, p) array
         Predictor gain ``L[k]``; columns of missing measurements are zero.
     innovations : (N, p) array
@@ -68,7 +78,9 @@ class KalmanResult:
         level : float
             Coverage probability; ``z`` is the standard normal quantile of ``(1 + level) / 2``
             (1.96 for 0.95).
-        which : {"predicted", "filtered"}
+        which : {"predicted", "filtered", "delayed", "current"}
+            ``x(k|k-1)`` (predicted, MATLAB's "delayed") or ``x(k|k)`` (filtered, MATLAB's
+            "current"); the MATLAB words are aliases of the library's.
 
         Returns
         -------
@@ -102,7 +114,7 @@ class KalmanResult:
         return to_pandas(self, which=which, index=index, names=names, level=level)
 
     def _moments(self, which: str) -> tuple[np.ndarray, np.ndarray]:
-        which = as_choice(which, "which", ("predicted", "filtered"))
+        which = as_estimate_kind(which, "which")
         means, cov = ((self.predicted_means, self.predicted_covariances) if which == "predicted"
                       else (self.filtered_means, self.filtered_covariances))
         if cov is None:

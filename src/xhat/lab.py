@@ -125,7 +125,7 @@ def _fixed_gain(est, model: LinearModel, data: Trajectory):
 
 
 def _estimator(model: LinearModel, data: Trajectory):
-    return _fixed_gain(kalman(model, "delayed"), model, data)
+    return _fixed_gain(kalman(model, "predicted"), model, data)
 
 
 def _batch(model: LinearModel, data: Trajectory):

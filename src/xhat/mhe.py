@@ -96,6 +96,10 @@ def _dense_bytes(Kn: int, r: int, q: int, n: int) -> int:
 class MHEResult:
     """Moving-horizon estimates of a record.
 
+    Row k is sample k, counted from 0 (MATLAB's row k+1): ``means[k]`` estimates ``x[k]`` from
+    ``y[0] .. y[k-1]`` (through the last window), so it is a prediction like the Kalman filter's
+    ``predicted_means[k] = x(k|k-1)``, which it equals unconstrained with ``arrival="kalman"``.
+
     Attributes
     ----------
     means : (N+1, n) array

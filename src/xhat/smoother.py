@@ -20,10 +20,16 @@ __all__ = ["SmootherResult", "rts_smoother"]
 class SmootherResult:
     """Smoothed estimates ``x(k|N-1)`` for ``k = 0..N`` (the last is the filter's prediction).
 
+    Row k is sample k, counted from 0 (MATLAB's row k+1): ``means[k]`` is the estimate of
+    ``x[k]`` from the whole record ``y[0] .. y[N-1]``; row N, past the record, is the filter's
+    prediction ``x(N|N-1)``.
+
     Attributes
     ----------
     means : (N+1, n) array
+        ``x(k|N-1)``.
     covariances : (N+1, n, n) array
+        ``P(k|N-1)``.
     filter : KalmanResult
         The forward pass the smoother ran on.
     """

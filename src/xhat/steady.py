@@ -15,7 +15,7 @@ from ._validate import (
     as_batch,
     as_batch_record,
     as_batch_state,
-    as_choice,
+    as_estimate_kind,
     as_matrix,
     as_positive_int,
     as_square,
@@ -115,9 +115,12 @@ _SOLVED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 class Estimator:
     """The steady-state estimator as a state-space system, as MATLAB's ``kalman`` returns it.
 
-    Input ``[u; y]``, state ``xe``; outputs ``[y_est; x_est]`` (p + n rows). For
-    ``form="delayed"`` the state and the state output are ``x(k|k-1)``; for ``"current"`` the
-    outputs are ``y(k|k)`` and ``x(k|k)``.
+    Input ``[u; y]``, state ``xe``; outputs ``[y_est; x_est]`` (p + n rows). The state is
+    always ``x(k|k-1)``. For ``form="predicted"`` (MATLAB's "delayed") the outputs at sample k
+    are ``y(k|k-1)`` and ``x(k|k-1)``; for ``"filtered"`` (MATLAB's "current") they are
+    ``y(k|k)`` and ``x(k|k)``. Row k of :meth:`simulate`'s output is sample k (0-based: MATLAB's
+    ``lsim`` row k+1): started at ``x0 = x(0|-1)``, its state columns are ``x(k|k-1)``, the
+    ``predicted_means[k]`` of :func:`kalman_filter` started at ``P0 = P``.
 
     :func:`kalman` builds one; one built directly is validated like a model (shapes consistent
     with ``n_inputs``, finite entries, ``form`` one of the two) and keeps read-only copies.
@@ -129,8 +132,10 @@ class Estimator:
     L, P : arrays
         Steady-state predictor gain and a priori covariance.
     M, Z : arrays
-        Filter gain and a posteriori covariance (used by the "current" form).
-    form : str
+        Filter gain and a posteriori covariance (used by the "filtered" form).
+    form : {"predicted", "filtered"}
+        The library's word, also when the estimator was asked for by MATLAB's "delayed" or
+        "current".
     n_inputs : int
         m, the number of model inputs at the front of ``[u; y]``.
     inputs_required : bool
@@ -162,7 +167,7 @@ class Estimator:
                       D=as_matrix(self.D, "D", (p + n, m + p)),
                       L=as_matrix(self.L, "L", (n, p)), P=as_matrix(self.P, "P", (n, n)),
                       M=as_matrix(self.M, "M", (n, p)), Z=as_matrix(self.Z, "Z", (n, n)))
-        form = as_choice(self.form, "form", ("delayed", "current"))
+        form = as_estimate_kind(self.form, "form")
         if not isinstance(self.inputs_required, bool | np.bool_):
             raise ShapeError(f"inputs_required: expected a bool, got "
                              f"{type(self.inputs_required).__name__}")
@@ -251,17 +256,20 @@ def _refuse_missing(y: np.ndarray) -> None:
                         "estimator has a fixed gain, use kalman_filter for records with gaps")
 
 
-def kalman(model: LinearModel, form: str = "delayed") -> Estimator:
+def kalman(model: LinearModel, form: str = "predicted") -> Estimator:
     """The steady-state estimator in MATLAB's ``kalman(sys, Q, R, N, form)`` convention.
 
-    ``xe[k+1] = (A - L C) xe[k] + [B - L D, L] [u; y]``. The "delayed" form outputs
-    ``[C; I] xe + [[D, 0]; [0, 0]] [u; y]``; the "current" form outputs ``y(k|k)`` and ``x(k|k)``
-    with ``x(k|k) = xe + M (y - C xe - D u)``.
+    ``xe[k+1] = (A - L C) xe[k] + [B - L D, L] [u; y]``. The "predicted" form outputs
+    ``[C; I] xe + [[D, 0]; [0, 0]] [u; y]``, that is ``y(k|k-1)`` and ``x(k|k-1)``; the
+    "filtered" form outputs ``y(k|k)`` and ``x(k|k)`` with ``x(k|k) = xe + M (y - C xe - D u)``.
 
     Parameters
     ----------
     model : LinearModel
-    form : {"delayed", "current"}
+    form : {"predicted", "filtered", "delayed", "current"}
+        The library's words, as in :meth:`KalmanResult.interval`: "predicted" for ``x(k|k-1)``,
+        "filtered" for ``x(k|k)``. MATLAB's "delayed" and "current" are aliases of them (the
+        estimator is the same, and its ``form`` holds the library's word).
 
     Returns
     -------
@@ -274,18 +282,19 @@ def kalman(model: LinearModel, form: str = "delayed") -> Estimator:
     >>> round(float(est.A[0, 0]), 3), [round(float(b), 4) for b in est.B[0]]
     (0.865, [1.9033, 0.3981])
     """
-    form = as_choice(form, "form", ("delayed", "current"))
+    form = as_estimate_kind(form, "form")
     ss = steady_state(model)
     return estimator_from_gain(model, ss.L, ss.P, form)
 
 
 def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
-                        form: str = "delayed") -> Estimator:
+                        form: str = "predicted") -> Estimator:
     """The estimator system of a given predictor gain L and its a priori covariance P.
 
     ``kalman`` calls this with the Riccati solution; a gain designed otherwise (by LMIs, say)
     gets the same system. M and Z follow from P as for the Kalman filter.
     """
+    form = as_estimate_kind(form, "form")
     A, B, C, D = model.A, model.B, model.C, model.D
     n, m, p = model.n, model.m, model.p
     Re = C @ P @ C.T + model.R
@@ -294,7 +303,7 @@ def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
     Z = 0.5 * (Z + Z.T)
     Ae = A - L @ C
     Be = np.hstack([B - L @ D, L])
-    if form == "delayed":
+    if form == "predicted":
         Ce = np.vstack([C, np.eye(n)])
         De = np.vstack([np.hstack([D, np.zeros((p, p))]), np.zeros((n, m + p))])
     else:
