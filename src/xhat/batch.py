@@ -362,7 +362,15 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
 
 def _noise_definite(model: LinearModel) -> bool:
     """Whether ``[[Q, S], [S', R]]`` is positive definite, judged on its correlation matrix (as
-    the model's validator judges covariances), so that the verdict is free of units."""
+    the model's validator judges covariances), so that the verdict is free of units. Models are
+    immutable: decided once per model."""
+    cache = _WEIGHTS.setdefault(model, {})
+    if "definite" not in cache:
+        cache["definite"] = _joint_definite(model)
+    return cache["definite"]
+
+
+def _joint_definite(model: LinearModel) -> bool:
     joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
     sd = np.sqrt(np.diag(joint))
     if not (sd > 0).all():
