@@ -91,3 +91,15 @@ def test_a_simulation_too_long_for_memory_is_refused_with_its_size():
     for N, size in ((10**12, "32 TB"), (10**400, r"about 10\^401 bytes")):
         with pytest.raises(xhat.ShapeError, match=f"u: a simulation of .* would need {size}"):
             xhat.simulate(model, N, 0.0)
+
+
+@pytest.mark.parametrize("method", ["standard", "square_root"])
+def test_an_error_in_a_later_piece_names_the_records_sample(monkeypatch, method):
+    # the unseen unstable mode overflows its variance at step 511 whatever the piece size
+    monkeypatch.setattr(filter_module, "PIECE_BYTES", 1 << 12)
+    model = xhat.LinearModel(np.diag([2.0, 0.5]), None, [[0.0, 1.0]], Q=np.eye(2), R=1.0)
+    with pytest.raises(xhat.NumericalError, match="overflowed at sample 511:"):
+        xhat.kalman_filter(model, np.ones(2000), x0=[0.0, 0.0], P0=np.eye(2), method=method,
+                           store="means")
+    with pytest.raises(xhat.NumericalError, match="overflowed at sample 511:"):
+        xhat.kalman_filter(model, np.ones(2000), x0=[0.0, 0.0], P0=np.eye(2), method=method)

@@ -277,7 +277,7 @@ def _standard_run(model: LinearModel, P0: np.ndarray, observed: np.ndarray, y3: 
         stop = min(N, start + piece)
         if steady is None:
             obs = observed[start:stop] if observed.size else observed
-            cov = covariance_sequence(model, P, obs, stop - start)
+            cov = covariance_sequence(model, P, obs, stop - start, first=start)
             if cov.K < stop - start and not (observed.size and not observed[stop:].all()):
                 # converged, and nothing is missing later: the last gains hold to the end
                 steady = _Covariances(1, cov.Pp[[-1, -1]], *(getattr(cov, f)[-1:] for f in
@@ -289,7 +289,8 @@ def _standard_run(model: LinearModel, P0: np.ndarray, observed: np.ndarray, y3: 
         # writes straight into the outputs (its slices are contiguous)
         into = (xp[:, start:stop + 1], xf[:, start:stop]) if nser == 1 else (None, None)
         part = _means(model, cov, np.ascontiguousarray(y3[:, start:stop]),
-                      np.ascontiguousarray(u3[:, start:stop]), x, "means", *into)
+                      np.ascontiguousarray(u3[:, start:stop]), x, "means", *into,
+                      first=start)
         if nser > 1:
             xp[:, start:stop + 1] = part["xp"]
             xf[:, start:stop] = part["xf"]
@@ -314,8 +315,11 @@ class _Covariances:
 
 
 def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray,
-                        N: int) -> _Covariances:
-    """Run the data-independent covariance recursion once, as far as it has to go."""
+                        N: int, *, first: int = 0) -> _Covariances:
+    """Run the data-independent covariance recursion once, as far as it has to go.
+
+    ``first`` is the record's sample number of step 0 (a piece of a longer record, or one
+    sample of a stream), so that an error names the sample the user knows."""
     n, p = model.n, model.p
     last = int(np.flatnonzero(~observed.all(axis=1))[-1]) if observed.size and not \
         observed.all() else -1
@@ -332,17 +336,17 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
             model.A, model.C, model.Q, model.R, model.S, P0, observed, last, N,
             Pp, Pf, G, M, Re, W, logdet)
         if failed >= 0:
-            check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
-            raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
-                                 "positive definite; try method='square_root'")
+            check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN, first=first)
+            raise NumericalError(f"innovation covariance C P C' + R at sample {first + failed} "
+                                 "is not positive definite; try method='square_root'")
         if failed <= -2:
             raise NumericalError(
-                f"the covariance recursion lost definiteness at sample {-2 - failed}: a "
+                f"the covariance recursion lost definiteness at sample {first - 2 - failed}: a "
                 "variance came out negative or below the round-off of the terms it is made of "
                 "(a prior far larger than the noise, or an almost noise-free sensor); use "
                 "method='square_root', which propagates a factor of P and cannot")
-        if K > 0:
-            check_finite(Pp[:K + 1], "the predicted covariance P", _UNSEEN)
+        if K > 0:  # (Pp[j] comes from step j - 1: the step that overflowed is named)
+            check_finite(Pp[1:K + 1], "the predicted covariance P", _UNSEEN, first=first)
             return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
         cap = min(N, 8 * cap)
 
@@ -351,21 +355,23 @@ _UNSEEN = ("an unstable mode that the measurements do not see grows without boun
            "must be detectable over the record")
 
 
-def check_finite(arr: np.ndarray, what: str, why: str, axis: int = 0) -> None:
-    """Raise NumericalError naming ``what`` and the first sample (index along ``axis``) where
-    ``arr`` overflowed: an overflow is an error, never a result."""
+def check_finite(arr: np.ndarray, what: str, why: str, axis: int = 0, *,
+                 first: int = 0) -> None:
+    """Raise NumericalError naming ``what`` and the first sample (index along ``axis``, plus
+    ``first``) where ``arr`` overflowed: an overflow is an error, never a result."""
     if all_finite(arr):
         return
     sample = int(np.argwhere(~np.isfinite(np.moveaxis(arr, axis, 0)))[0, 0])
     if axis != 0 and arr.shape[axis] > 1:
         sample = max(sample - 1, 0)  # means[k + 1] overflows at sample k
-    raise NumericalError(f"{what} overflowed at sample {sample}: {why}")
+    raise NumericalError(f"{what} overflowed at sample {first + sample}: {why}")
 
 
 def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray,
            x03: np.ndarray, store: str, xp: np.ndarray | None = None,
-           xf: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The mean recursion of every series; into ``xp``, ``xf`` when given (C-contiguous)."""
+           xf: np.ndarray | None = None, first: int = 0) -> dict[str, np.ndarray]:
+    """The mean recursion of every series; into ``xp``, ``xf`` when given (C-contiguous);
+    ``first`` is the record's sample number of step 0 (for error messages)."""
     nser, N, p = y3.shape
     n = model.n
     xp = np.empty((nser, N + 1, n)) if xp is None else xp
@@ -376,7 +382,7 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
     kernel = _filter_kernels.means_pass_scalar if scalar else _filter_kernels.means_pass
     kernel(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W, cov.logdet, cov.K,
            y3, u3, x03, xp, xf, innov, loglik, True)
-    check_estimates(xp, loglik)
+    check_estimates(xp, loglik, first=first)
     return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
 
 
@@ -386,7 +392,7 @@ _TOO_LARGE = ("the inputs, measurements or prior mean x0 are too large for float
 
 
 def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None,
-                    what: str = "log-likelihood") -> None:
+                    what: str = "log-likelihood", *, first: int = 0) -> None:
     """Refuse means (S, N+1, n) that overflowed, and a log-likelihood (or cost) that did (an
     innovation so large that its square is infinite), naming the first sample.
 
@@ -396,7 +402,7 @@ def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None,
     last rows tell, so the whole record is scanned only to name the sample.
     """
     if not all_finite(means[..., [0, -1], :]):
-        check_finite(means, "the state estimate", _TOO_LARGE, axis=-2)
+        check_finite(means, "the state estimate", _TOO_LARGE, axis=-2, first=first)
     if loglik is not None and not all_finite(loglik):
         raise NumericalError(f"the {what} overflowed: {_TOO_LARGE}")
 
@@ -465,10 +471,10 @@ def _square_root_run(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
             np.ascontiguousarray(u[start:stop]), x, factor, xpp, Pp, xfp, Pf, gains, innov,
             innov_cov, last_factor)
         if failed >= 0:
-            check_finite(Pp[:failed + 1], "the predicted covariance P", _UNSEEN)
+            check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN, first=start)
             raise NumericalError(f"innovation covariance at sample {start + failed} is "
                                  "numerically singular even in square-root form")
-        check_finite(Pp, "the predicted covariance P", _UNSEEN)
+        check_finite(Pp[1:], "the predicted covariance P", _UNSEEN, first=start)
         xp[start:stop + 1], xf[start:stop] = xpp, xfp
         loglik += part
         x, factor, start = xpp[-1].copy(), last_factor, stop

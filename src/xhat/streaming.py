@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from ._validate import (
     all_finite,
@@ -18,14 +17,10 @@ from ._validate import (
     refuse_huge,
 )
 from .exceptions import DataError, NumericalError, ShapeError
-from .model import LinearModel
+from .kalman import covariance_sequence
+from .model import LinearModel, _frozen
 
 __all__ = ["KalmanFilter"]
-
-
-def _frozen(arr: np.ndarray) -> np.ndarray:
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,9 +45,10 @@ class KalmanFilter:
     same equations as :func:`xhat.kalman_filter` (Joseph form, NaN for a missing component,
     D and S honored), so that a stream fed sample by sample gives the batch filter's estimates
     to round-off. It is the form for real-time use, and for users of pykalman's
-    ``filter_update`` or filterpy's predict/update. Each step is a few small numpy operations
-    (microseconds, not the compiled batch loop): for a whole record at once use
-    :func:`xhat.kalman_filter`.
+    ``filter_update`` or filterpy's predict/update. Each step runs the batch filter's own
+    compiled covariance recursion for one sample (with its checks for a variance lost to
+    round-off and for overflow) and a few small numpy operations for the means: microseconds a
+    step; for a whole record at once use :func:`xhat.kalman_filter`.
 
     After each update the attributes below describe that step; they are read-only arrays
     (a new update replaces them, never writes into them). Before the first update the
@@ -246,56 +242,26 @@ def _vector(arr: np.ndarray, name: str, size: int) -> np.ndarray:
 
 def _step(model: LinearModel, x: np.ndarray, P: np.ndarray, y: np.ndarray, u: np.ndarray,
           k: int) -> tuple[_Step, np.ndarray, np.ndarray]:
-    """One step of the predictor recursion of ``kalman_filter``, in numpy."""
-    A, B, C, D, Q, R, S = (model.A, model.B, model.C, model.D, model.Q, model.R, model.S)
-    n = model.n
+    """One step of ``kalman_filter``: its own compiled covariance recursion run for one sample
+    (Joseph forms, and the same checks for a variance lost to round-off or an overflow), then
+    the means."""
     obs = ~np.isnan(y)
-    Co, Ro, So = C[obs], R[np.ix_(obs, obs)], S[:, obs]
-    with np.errstate(over="ignore", invalid="ignore"):
-        innovation = y - C @ x - D @ u
-        Re = C @ P @ C.T + R
-        Re = 0.5 * (Re + Re.T)
-        Reo = Re[np.ix_(obs, obs)]
-        eo = innovation[obs]
-        PCt = P @ Co.T
-        if not all_finite(Reo):
-            raise NumericalError(f"the innovation covariance C P C' + R at sample {k} "
-                                 "overflowed")
-        try:
-            factor = scipy.linalg.cho_factor(Reo, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            raise NumericalError(f"innovation covariance C P C' + R at sample {k} is not "
-                                 "positive definite; use xhat.kalman_filter with "
-                                 "method='square_root'") from None
-        Mo = scipy.linalg.cho_solve(factor, PCt.T, check_finite=False).T
-        Go = scipy.linalg.cho_solve(factor, (A @ PCt + So).T, check_finite=False).T
-        nis = float(eo @ scipy.linalg.cho_solve(factor, eo, check_finite=False)) if obs.any() \
-            else np.nan
-        x_filtered = x + Mo @ eo
-        x_next = A @ x + B @ u + Go @ eo
-        # Joseph forms, as kalman_filter: symmetric positive semi-definite under round-off
-        F = np.eye(n) - Mo @ Co
-        Pf = F @ P @ F.T + Mo @ Ro @ Mo.T
-        F = A - Go @ Co
-        Pn = F @ P @ F.T + Q - So @ Go.T - Go @ So.T + Go @ Ro @ Go.T
-    Pf, Pn = 0.5 * (Pf + Pf.T), 0.5 * (Pn + Pn.T)
-    for what, value in (("state estimate", x_next), ("filtered state estimate", x_filtered),
-                        ("predicted covariance P", Pn), ("filtered covariance", Pf)):
+    cov = covariance_sequence(model, P, obs[None], 1, first=k)
+    innovation = y - model.C @ x - model.D @ u
+    e = np.where(obs, innovation, 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
+        x_filtered = x + cov.M[0] @ e
+        x_next = model.A @ x + model.B @ u + cov.G[0] @ e
+        nis = float(e @ cov.W[0] @ e) if obs.any() else np.nan
+    for what, value in (("state estimate", x_next), ("filtered state estimate", x_filtered)):
         if not all_finite(value):
             raise NumericalError(f"the {what} overflowed at sample {k}: the measurements, "
                                  "inputs or state are too large for floating point with this "
                                  "model (rescale the units), or an unstable mode the "
                                  "measurements do not see grows without bound")
-    for what, value in (("predicted covariance P", Pn), ("filtered covariance", Pf)):
-        if (np.diag(value) < 0).any():
-            raise NumericalError(f"the {what} lost definiteness at sample {k} (a negative "
-                                 "variance from round-off); use xhat.kalman_filter with "
-                                 "method='square_root'")
-    gain = np.zeros((n, model.p))
-    gain[:, obs] = Go
     step = _Step(
-        filtered_mean=_frozen(x_filtered), filtered_covariance=_frozen(Pf),
-        predicted_mean=_frozen(x_next), predicted_covariance=_frozen(Pn),
-        gain=_frozen(gain), innovation=_frozen(innovation), innovation_covariance=_frozen(Re),
-        nis=nis)
+        filtered_mean=_frozen(x_filtered), filtered_covariance=_frozen(cov.Pf[0].copy()),
+        predicted_mean=_frozen(x_next), predicted_covariance=_frozen(cov.Pp[1].copy()),
+        gain=_frozen(cov.G[0].copy()), innovation=_frozen(innovation),
+        innovation_covariance=_frozen(cov.Re[0].copy()), nis=nis)
     return step, step.predicted_mean, step.predicted_covariance
