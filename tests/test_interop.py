@@ -46,14 +46,14 @@ def test_the_labs_matlab_system_gives_the_tank_filter_exactly():
     # scipy.signal's dlti of the same system says the same
     dl = signal.StateSpace(a, [[b, 1.0]], c, [[0.0, 0.0]], dt=True)
     np.testing.assert_array_equal(
-        xhat.LinearModel.from_control(dl, Q=0.1, R=0.1, noise_inputs=1).Q, tank.Q)
+        xhat.LinearModel.from_control(dl, Q=0.1, R=0.1, noise_inputs=1).Qx, tank.Q)
 
 
 def test_noise_through_G_matches_python_control_dlqe():
     A, B, G, C, D, _, Qw, Rv, _ = _noise_system(np.random.default_rng(2), feedthrough=False)
     sys_ = control.ss(A, np.hstack([B, G]), C, np.hstack([D, np.zeros((2, 2))]), True)
     model = xhat.LinearModel.from_control(sys_, Q=Qw, R=Rv, noise_inputs=[1, 2])
-    assert np.linalg.matrix_rank(model.Q) == 2  # singular state noise, dlqe's usual case
+    assert np.linalg.matrix_rank(model.Qx) == 2  # singular state noise, dlqe's usual case
     ss = xhat.steady_state(model)
     L, P, E = control.dlqe(A, G, C, Qw, Rv)
     # dlqe's L is the predictor gain, x_e[n+1] = A x_e + B u + L (y - C x_e - D u): xhat's L,
@@ -72,16 +72,20 @@ def test_noise_through_G_and_H_with_cross_covariance_follows_matlabs_kalman():
     np.testing.assert_array_equal(model.B, B)
     np.testing.assert_array_equal(model.D, D)
     # MATLAB's kalman: Qb = G Q G', Rb = R + H N + N' H' + H Q H', Nb = G (Q H' + N) ...
-    np.testing.assert_allclose(model.Q, G @ Qw @ G.T, rtol=1e-13)
-    np.testing.assert_allclose(model.R, Rv + H @ Nn + Nn.T @ H.T + H @ Qw @ H.T, rtol=1e-13)
-    np.testing.assert_allclose(model.S, G @ (Qw @ H.T + Nn), rtol=1e-13)
+    np.testing.assert_allclose(model.Qx, G @ Qw @ G.T, rtol=1e-13)
+    np.testing.assert_allclose(model.Ry, Rv + H @ Nn + Nn.T @ H.T + H @ Qw @ H.T, rtol=1e-13)
+    np.testing.assert_allclose(model.Sxy, G @ (Qw @ H.T + Nn), rtol=1e-13)
+    # the model keeps the noise inputs and their covariances as MATLAB's kalman takes them
+    for got, want in ((model.G, G), (model.H, H), (model.Q, Qw), (model.S, Nn), (model.R, Rv)):
+        np.testing.assert_array_equal(got, want)
+    assert model.T == 0.5 and model.q == 2
     # ... which is the covariance of (G w, H w + v)
     T = np.block([[G, np.zeros((3, 2))], [H, np.eye(2)]])
     joint = T @ np.block([[Qw, Nn], [Nn.T, Rv]]) @ T.T
-    np.testing.assert_allclose(np.block([[model.Q, model.S], [model.S.T, model.R]]), joint,
+    np.testing.assert_allclose(np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]]), joint,
                                rtol=1e-12, atol=1e-14)
     # and python-control's Riccati solver with that cross term gives xhat's gain
-    P, _, K = control.dare(A.T, C.T, model.Q, model.R, model.S)
+    P, _, K = control.dare(A.T, C.T, model.Qx, model.Ry, model.Sxy)
     ss = xhat.steady_state(model)
     np.testing.assert_allclose(ss.P, P, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(ss.L, K.T, rtol=1e-9, atol=1e-12)
@@ -92,8 +96,9 @@ def test_round_trip_through_python_control(T):
     model = random_model(np.random.default_rng(4), 3, 2, 2)
     sys_ = model.to_control(T)
     assert sys_.dt == (True if T is None else T)
-    assert sys_.input_labels == ["u[0]", "u[1]"] and sys_.state_labels[0] == "x[0]"
+    assert sys_.input_labels == ["u1", "u2"] and sys_.state_labels[0] == "x1"
     back = xhat.LinearModel.from_control(sys_, Q=model.Q, R=model.R, S=model.S)
+    assert back.T == T and back.state_names == model.state_names
     for key in "ABCDQRS":
         np.testing.assert_array_equal(getattr(back, key), getattr(model, key), err_msg=key)
     # with the noise as inputs, python-control holds a model without inputs too
@@ -121,7 +126,8 @@ def test_continuous_systems_are_discretized_exactly_with_T():
     noisy = xhat.LinearModel.from_control(control.ss(Ac, Bc, C, 0), Q=2.0, R=1.0,
                                           noise_inputs=[1], T=0.5)
     np.testing.assert_array_equal(noisy.B, want.B[:, :1])
-    np.testing.assert_allclose(noisy.Q, 2.0 * np.outer(want.B[:, 1], want.B[:, 1]), rtol=1e-14)
+    np.testing.assert_allclose(noisy.Qx, 2.0 * np.outer(want.B[:, 1], want.B[:, 1]), rtol=1e-14)
+    np.testing.assert_array_equal(noisy.G[:, 0], want.B[:, 1])
 
 
 @pytest.mark.parametrize("form", ["delayed", "current"])

@@ -141,7 +141,7 @@ def _stacked_weights(model: LinearModel, observed: np.ndarray
 def _step_weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndarray]:
     n, p = model.n, model.p
     o = np.flatnonzero(observed)
-    joint = np.block([[model.Q, model.S[:, o]], [model.S[:, o].T, model.R[np.ix_(o, o)]]])
+    joint = np.block([[model.Qx, model.Sxy[:, o]], [model.Sxy[:, o].T, model.Ry[np.ix_(o, o)]]])
     try:
         chol = np.linalg.cholesky(joint)
     except np.linalg.LinAlgError:
@@ -371,7 +371,7 @@ def _noise_definite(model: LinearModel) -> bool:
 
 
 def _joint_definite(model: LinearModel) -> bool:
-    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     sd = np.sqrt(np.diag(joint))
     if not (sd > 0).all():
         return False
@@ -411,7 +411,7 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     d0 = X[:, 0] - x03
     P0inv = _prior_information(as_covariance(P0, "P0", n))
     cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
-    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     for i in range(len(X)):
         observed, pattern = observation_patterns(~np.isnan(y3[i]))
         for c, obs in enumerate(observed):

@@ -151,7 +151,7 @@ def forecast(
         raise ShapeError(f"Incompatible dimensions of u: expected ({steps}, {m}) or "
                          f"{(*batch, steps, m)} to match the result's series, but found "
                          f"{u.shape}")
-    A, B, C, D, Q, R = model.A, model.B, model.C, model.D, model.Q, model.R
+    A, B, C, D, Q, R = model.A, model.B, model.C, model.D, model.Qx, model.Ry
     with np.errstate(over="ignore", invalid="ignore"):
         means = np.empty((*batch, steps, n))
         for j in range(steps):

@@ -14,15 +14,17 @@ them) and the others the known inputs ``u``::
     y[k]   = C x[k] + D u[k] + H w[k] + v[k]  H = sys.D[:, noise_inputs]
 
 with ``E[w w'] = Q`` (q x q), ``E[v v'] = R`` and ``E[w v'] = S`` (q x p, MATLAB's Nn). The
-model's filters see the noise as it enters the state and the output, so the model gets the
-covariances MATLAB's ``kalman`` documents:
+model keeps G, H, Q and S as they are; its filters see the noise as it enters the state and the
+output, through the covariances MATLAB's ``kalman`` documents (the model's ``Qx``, ``Ry`` and
+``Sxy``):
 
 * state noise ``G Q G'`` (n x n, singular when q < n),
 * measurement noise ``R + H Q H' + H S + S' H'`` (must be positive definite),
 * cross-covariance ``G Q H' + G S`` (n x p).
 
 Without ``noise_inputs`` every input is a known input and Q is the state-noise covariance itself,
-as in :class:`~xhat.LinearModel`.
+as in :class:`~xhat.LinearModel`. The model keeps the system's sample time (``T``; None for
+python-control's unspecified ``dt=True``) and python-control's signal names.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import as_covariance, as_matrix, describe
+from ._validate import as_matrix, describe
 from .exceptions import ShapeError
 from .model import LinearModel
 
@@ -68,7 +70,7 @@ def from_control(
     Returns
     -------
     LinearModel
-        With the known inputs only; the noise is in its Q, R and S.
+        With the known inputs only as B and D, the noise inputs as G and H.
 
     Examples
     --------
@@ -76,8 +78,8 @@ def from_control(
     >>> a, b, c = 0.904837418036, 1.903251639281, 0.1
     >>> sys = control.ss(a, [[b, 1.0]], c, [[0.0, 0.0]], True)  # MATLAB ss(a, [b 1], c, 0, -1)
     >>> model = xhat.LinearModel.from_control(sys, Q=0.1, R=0.1, noise_inputs=[1])
-    >>> model.m, float(model.Q[0, 0])
-    (1, 0.1)
+    >>> model.m, model.q, float(model.Qx[0, 0]), model.G.tolist()
+    (1, 1, 0.1, [[1.0]])
     """
     A, B, C, D, dt = _matrices(sys)
     continuous = _is_continuous(sys, dt)
@@ -88,28 +90,42 @@ def from_control(
         # The exact ZOH discretization of every input column, noise inputs included.
         n, p = A.shape[0], C.shape[0]
         held = LinearModel.from_continuous(A, B, C, D, T=T, Q=np.zeros((n, n)), R=np.eye(p))
-        A, B = np.array(held.A), np.array(held.B)
+        A, B, period = np.array(held.A), np.array(held.B), held.T
     elif T is not None:
         raise ShapeError(f"T: only for a continuous-time sys, to discretize it; sys is already "
                          f"discrete (dt={dt!r}), got T={T!r}")
+    else:
+        period = _sample_time(dt)
+    states, inputs, outputs = _labels(sys, A.shape[0], B.shape[1], C.shape[0])
     if noise_inputs is None:
-        return LinearModel(A, B, C, D, Q=Q, R=R, S=S)
+        return LinearModel(A, B, C, D, Q=Q, R=R, S=S, T=period, state_names=states,
+                           input_names=inputs, output_names=outputs)
     noise = _indices(noise_inputs, B.shape[1])
     known = np.setdiff1d(np.arange(B.shape[1]), noise)
-    G, H = B[:, noise], D[:, noise]
-    q, p = len(noise), C.shape[0]
-    Qw = as_covariance(Q, "Q", q)
-    Rv = as_covariance(R, "R", p)
-    Sw = np.zeros((q, p)) if S is None else as_matrix(S, "S", (q, p), vector_as="column")
-    if Sw.any():
-        as_covariance(np.block([[Qw, Sw], [Sw.T, Rv]]), "[[Q, S], [S', R]]", q + p)
-    HS = H @ Sw
-    R_model = as_covariance(
-        _symmetric(Rv + H @ Qw @ H.T + HS + HS.T),
-        "R + H Q H' + H S + S' H' (the measurement noise, H = sys.D[:, noise_inputs])",
-        p, positive=True)
-    return LinearModel(A, B[:, known], C, D[:, known], Q=_symmetric(G @ Qw @ G.T), R=R_model,
-                       S=G @ (Qw @ H.T + Sw))
+    return LinearModel(A, B[:, known], C, D[:, known], Q=Q, R=R, S=S, G=B[:, noise],
+                       H=D[:, noise], T=period, state_names=states,
+                       input_names=None if inputs is None else [inputs[i] for i in known],
+                       output_names=outputs)
+
+
+def _sample_time(dt: Any) -> float | None:
+    """python-control's or scipy's dt as a sample time: None when unspecified (True, None)."""
+    if dt is None or dt is True or isinstance(dt, bool | np.bool_):
+        return None
+    value = float(dt)
+    return value if np.isfinite(value) and value > 0 else None
+
+
+def _labels(sys: Any, n: int, m: int, p: int
+            ) -> tuple[list[str] | None, list[str] | None, list[str] | None]:
+    """python-control's signal names (scipy's systems have none), when they suit a model."""
+    out = []
+    for attr, size in (("state_labels", n), ("input_labels", m), ("output_labels", p)):
+        names = getattr(sys, attr, None)
+        ok = (isinstance(names, list | tuple) and len(names) == size and len(set(names)) == size
+              and all(isinstance(s, str) and s for s in names))
+        out.append(list(names) if ok else None)
+    return out[0], out[1], out[2]
 
 
 def model_to_control(model: LinearModel, T: Any = None, *, noise_inputs: bool = False) -> Any:
@@ -119,12 +135,13 @@ def model_to_control(model: LinearModel, T: Any = None, *, noise_inputs: bool = 
     ----------
     model : LinearModel
     T : float, optional
-        Sample time; ``dt=True`` (discrete, unspecified) when omitted.
+        Sample time; the model's ``T`` when omitted, and ``dt=True`` (discrete, unspecified)
+        when the model has none.
     noise_inputs : bool
-        Append n noise inputs entering the state directly (``G = I``, ``H = 0``), so that
-        ``from_control(sys, Q=model.Q, R=model.R, S=model.S, noise_inputs=range(m, m + n))``
-        gives the model back. Needed for a model without inputs, which python-control cannot
-        represent.
+        Append the q noise inputs ``[G; H]`` (``G = I``, ``H = 0`` for a model without noise
+        inputs), so that ``from_control(sys, Q=model.Q, R=model.R, S=model.S,
+        noise_inputs=range(m, m + q))`` gives the model back. Needed for a model without
+        inputs, which python-control cannot represent.
 
     Returns
     -------
@@ -138,22 +155,31 @@ def model_to_control(model: LinearModel, T: Any = None, *, noise_inputs: bool = 
     (1.0, 1, 1)
     """
     control = _import("control", "python-control")
-    dt = _dt(T)
+    dt = _dt(model.T if T is None else T)
     A, B, C, D = (np.array(a) for a in (model.A, model.B, model.C, model.D))
     if not isinstance(noise_inputs, bool | np.bool_):
         raise ShapeError(f"noise_inputs: expected a bool, got {describe(noise_inputs)}")
     if noise_inputs:
-        B = np.hstack([B, np.eye(model.n)])
-        D = np.hstack([D, np.zeros((model.p, model.n))])
+        B = np.hstack([B, model.G])
+        D = np.hstack([D, model.H])
     elif model.m == 0:
         raise ShapeError("model: has no inputs (m = 0), which a python-control StateSpace cannot "
                          "hold; use to_control(noise_inputs=True) for a system driven by the "
                          "process noise")
-    inputs = [f"u[{i}]" for i in range(model.m)] + [f"w[{i}]" for i in range(B.shape[1] -
-                                                                              model.m)]
-    return control.ss(A, B, C, D, dt, inputs=inputs,
-                      outputs=[f"y[{j}]" for j in range(model.p)],
-                      states=[f"x[{i}]" for i in range(model.n)])
+    inputs = list(model.input_names)
+    inputs += _fresh([f"w[{i}]" for i in range(B.shape[1] - model.m)], inputs)
+    return control.ss(A, B, C, D, dt, inputs=inputs, outputs=list(model.output_names),
+                      states=list(model.state_names))
+
+
+def _fresh(names: list[str], taken: list[str]) -> list[str]:
+    """``names`` made distinct from ``taken`` by a trailing underscore where they clash."""
+    out = []
+    for name in names:
+        while name in taken:
+            name += "_"
+        out.append(name)
+    return out
 
 
 def estimator_to_control(est: Any, T: Any = None) -> Any:
@@ -293,10 +319,6 @@ def _dt(T: Any) -> Any:
             or not np.isfinite(float(T)) or not float(T) > 0):
         raise ShapeError(f"T: expected a positive sample time, got {describe(T)}")
     return float(T)
-
-
-def _symmetric(M: np.ndarray) -> np.ndarray:
-    return 0.5 * (M + M.T)
 
 
 def _import(module: str, package: str) -> Any:

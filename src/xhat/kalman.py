@@ -333,7 +333,7 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
         W = np.empty((cap, p, p))
         logdet = np.empty(cap)
         K, failed = _filter_kernels.covariance_pass(
-            model.A, model.C, model.Q, model.R, model.S, P0, observed, last, N,
+            model.A, model.C, model.Qx, model.Ry, model.Sxy, P0, observed, last, N,
             Pp, Pf, G, M, Re, W, logdet)
         if failed >= 0:
             check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN, first=first)
@@ -450,7 +450,7 @@ def _square_root_run(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
     """One series by the array algorithm; with store='means' in pieces, carrying the factor."""
     n, p = model.n, model.p
     N = y.shape[0]
-    noise = psd_factor(np.block([[model.R, model.S.T], [model.S, model.Q]]))
+    noise = psd_factor(np.block([[model.Ry, model.Sxy.T], [model.Sxy, model.Qx]]))
     keep = store == "all"
     piece = N if keep else min(N, _piece(n, p))
     xp = np.empty((N + 1, n))

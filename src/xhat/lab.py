@@ -80,7 +80,7 @@ class MethodResult:
         if self.covariances is None or not self.predictor:
             return None
         e = data.y - self.means @ model.C.T - data.u @ model.D.T
-        S = model.C @ self.covariances @ model.C.T + model.R
+        S = model.C @ self.covariances @ model.C.T + model.Ry
         return diagnostics.nis(e, S, axis=None, confidence=0.99)
 
 

@@ -191,7 +191,7 @@ def _refine(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, L: np.nd
 
 def _in_units(m: LinearModel, tx: np.ndarray, ty: np.ndarray) -> LinearModel:
     """The model (without inputs, which no LMI needs) in the units ``tx x``, ``ty y``."""
-    A, C, Q, R, S = rescale(m.A, m.C, m.Q, m.R, m.S, tx, ty)
+    A, C, Q, R, S = rescale(m.A, m.C, m.Qx, m.Ry, m.Sxy, tx, ty)
     return LinearModel(A, None, C, Q=Q, R=R, S=S)
 
 
@@ -284,8 +284,8 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     # Solve in the model's own units (states balanced, outputs at unit noise, by powers of
     # two), where the solver's tolerance means the same for every state; P and L are moved
     # back exactly at the end.
-    tx, ty = balance(model.A, model.C, model.Q, model.R)
-    A, C, Q, R, S = rescale(model.A, model.C, model.Q, model.R, model.S, tx, ty)
+    tx, ty = balance(model.A, model.C, model.Qx, model.Ry)
+    A, C, Q, R, S = rescale(model.A, model.C, model.Qx, model.Ry, model.Sxy, tx, ty)
     n, p = model.n, model.p
     # Decorrelate: w - S R^-1 v is uncorrelated with v.
     SRinv = np.linalg.solve(R, S.T).T
@@ -485,7 +485,7 @@ def robust_gain(
     tx, ty = balance(*(np.mean([getattr(m, k) for m in models], axis=0) for k in "ACQR"))
     models = [_in_units(m, tx, ty) for m in models]
     n, p = models[0].n, models[0].p
-    thetas = [np.block([[m.Q, m.S], [m.S.T, m.R]]) for m in models]
+    thetas = [np.block([[m.Qx, m.Sxy], [m.Sxy.T, m.Ry]]) for m in models]
     scale = max(float(np.linalg.norm(t, 2)) for t in thetas)
     inflate = np.zeros((n + p, n + p))
     inflate[:n, :n] = ROBUST_MARGIN * np.eye(n)
@@ -517,9 +517,9 @@ def robust_gain(
         # One model: the LMI is the Riccati LMI, whose optimum is the Kalman gain; polish it
         # to round-off (the covariance of that gain is then its own exact bound).
         m = models[0]
-        SRinv = np.linalg.solve(m.R, m.S.T).T
-        Q_s = m.Q - SRinv @ m.S.T
-        Pn, L_s, _ = _refine(m.A - SRinv @ m.C, m.C, 0.5 * (Q_s + Q_s.T), m.R, L - SRinv)
+        SRinv = np.linalg.solve(m.Ry, m.Sxy.T).T
+        Q_s = m.Qx - SRinv @ m.Sxy.T
+        Pn, L_s, _ = _refine(m.A - SRinv @ m.C, m.C, 0.5 * (Q_s + Q_s.T), m.Ry, L - SRinv)
         L, Pn = L_s + SRinv, Pn / scale
     P, c, slacks, radii = _certify(models, thetas, scale, Pn, L, solver, str(problem.status),
                                    exact=len(models) == 1 and radius is None)

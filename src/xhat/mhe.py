@@ -593,7 +593,7 @@ class MovingHorizonEstimator:
         model = self.model
         w = self._riccati
         _, failed = _filter_kernels.covariance_pass(
-            model.A, model.C, model.Q, model.R, model.S, P_i, observed[None], 0, 1,
+            model.A, model.C, model.Qx, model.Ry, model.Sxy, P_i, observed[None], 0, 1,
             w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
         if failed >= 0:
             raise NumericalError(f"innovation covariance at sample {t} is not positive "

@@ -21,11 +21,24 @@ def _frozen(arr: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False, init=False)
 class LinearModel:
-    """``x[k+1] = A x[k] + B u[k] + w[k]``, ``y[k] = C x[k] + D u[k] + v[k]``.
+    """``x[k+1] = A x[k] + B u[k] + G w[k]``, ``y[k] = C x[k] + D u[k] + H w[k] + v[k]``.
 
-    ``w ~ N(0, Q)``, ``v ~ N(0, R)`` and ``E[w v'] = S``. The model is immutable and validated
-    when built: shapes must agree, Q must be positive semi-definite, R positive definite and the
+    ``w ~ N(0, Q)`` (q of them), ``v ~ N(0, R)`` and ``E[w v'] = S``. Without G and H the noise
+    enters every state directly (``G = I``, ``H = 0``, q = n), as in the lab. The model is
+    immutable and validated when built: shapes must agree, Q must be positive semi-definite, R
+    positive definite (semi-definite with noise inputs, when ``Ry`` below is definite) and the
     joint covariance ``[[Q, S], [S', R]]`` positive semi-definite.
+
+    With noise inputs G (n x q) and H (p x q), as MATLAB's ``kalman(ss(A, [B G], C, [D H]),
+    Qn, Rn, Nn)`` takes them, every estimator sees the noise as it enters the state and the
+    output (MATLAB's documented equations):
+
+    * ``Qx = G Q G'`` (n x n), the covariance of the state noise ``G w`` (singular when q < n);
+    * ``Ry = R + H Q H' + H S + S' H'`` (p x p), of the output noise ``H w + v``, which must be
+      positive definite;
+    * ``Sxy = G Q H' + G S`` (n x p), their cross-covariance.
+
+    Without G and H these are Q, R and S themselves.
 
     Parameters
     ----------
@@ -36,10 +49,20 @@ class LinearModel:
         A 1-D array is one output row.
     D : (p, m) array_like, optional
         Feed-through; zero when omitted.
-    Q, R : (n, n) and (p, p) array_like
+    Q, R : (q, q) and (p, p) array_like
         Process and measurement noise covariances. A scalar system may use plain floats.
-    S : (n, p) array_like, optional
+    S : (q, p) array_like, optional
         Cross-covariance ``E[w v']``; zero when omitted.
+    G : (n, q) array_like, optional
+        How the process noise enters the state; the identity when omitted.
+    H : (p, q) array_like, optional
+        How the process noise enters the output; zero when omitted.
+    T : float, optional
+        Sample time, kept for time stamps and conversions (python-control's ``dt``); None when
+        unspecified.
+    state_names, input_names, output_names : sequence of str, optional
+        Signal names (n, m and p of them), used to label frames and converted systems;
+        ``x1..xn``, ``u1..um`` and ``y1..yp`` when omitted.
 
     Examples
     --------
@@ -47,6 +70,9 @@ class LinearModel:
     >>> model = xhat.LinearModel(0.9, 1.9, 0.1, Q=0.1, R=0.1)
     >>> model.n, model.m, model.p
     (1, 1, 1)
+    >>> two = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=0.5, R=1.0, G=[[0.5], [1]])
+    >>> two.Qx.tolist()
+    [[0.125, 0.25], [0.25, 0.5]]
     """
 
     A: np.ndarray
@@ -56,6 +82,15 @@ class LinearModel:
     Q: np.ndarray
     R: np.ndarray
     S: np.ndarray
+    G: np.ndarray
+    H: np.ndarray
+    T: float | None
+    state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    Qx: np.ndarray = field(repr=False)
+    Ry: np.ndarray = field(repr=False)
+    Sxy: np.ndarray = field(repr=False)
     _inputs_required: bool = field(repr=False)
 
     def __init__(
@@ -68,6 +103,12 @@ class LinearModel:
         Q: Any,
         R: Any,
         S: Any = None,
+        G: Any = None,
+        H: Any = None,
+        T: Any = None,
+        state_names: Any = None,
+        input_names: Any = None,
+        output_names: Any = None,
     ) -> None:
         A, B = _state_matrices(A, B)
         n, m = B.shape
@@ -77,15 +118,63 @@ class LinearModel:
             raise ShapeError("C: expected at least one output row, got shape "
                              f"{C.shape}")
         D = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
-        Q = as_covariance(Q, "Q", n)
-        R = as_covariance(R, "R", p, positive=True)
-        S = np.zeros((n, p)) if S is None else as_matrix(S, "S", (n, p), vector_as="column")
+        inputs = G is not None or H is not None
+        if G is None:
+            G = np.eye(n) if H is None else np.zeros((n, as_matrix(H, "H", (p, None)).shape[1]))
+        else:
+            G = as_matrix(G, "G", (n, None), vector_as="column")
+        q = G.shape[1]
+        if q == 0:
+            raise ShapeError(f"G: expected at least one noise input column, got shape {G.shape}")
+        H = np.zeros((p, q)) if H is None else as_matrix(H, "H", (p, q), vector_as="row")
+        Q = as_covariance(Q, "Q", q)
+        # with H the output noise is H w + v: only its covariance Ry must be definite
+        R = as_covariance(R, "R", p, positive=not inputs)
+        S = np.zeros((q, p)) if S is None else as_matrix(S, "S", (q, p), vector_as="column")
         if S.any():
             joint = np.block([[Q, S], [S.T, R]])
-            as_covariance(joint, "[[Q, S], [S', R]]", n + p)
-        for key, value in dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S).items():
+            as_covariance(joint, "[[Q, S], [S', R]]", q + p)
+        if inputs:
+            Qx, Ry, Sxy = _noise_covariances(G, H, Q, R, S)
+        else:
+            Qx, Ry, Sxy = Q, R, S
+        fields = dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S, G=G, H=H, Qx=Qx, Ry=Ry, Sxy=Sxy)
+        for key, value in fields.items():
             object.__setattr__(self, key, _frozen(value))
+        object.__setattr__(self, "T", None if T is None else _positive_scalar(T, "T"))
+        for key, names, size, stem in (("state_names", state_names, n, "x"),
+                                       ("input_names", input_names, m, "u"),
+                                       ("output_names", output_names, p, "y")):
+            object.__setattr__(self, key, _names(names, size, key, stem))
         object.__setattr__(self, "_inputs_required", bool(B.any() or D.any()))
+
+    @property
+    def q(self) -> int:
+        """Number of process noise inputs (columns of G); n when the noise enters directly."""
+        return self.G.shape[1]
+
+    @property
+    def has_noise_inputs(self) -> bool:
+        """True when the model was given G or H (noise not entering every state directly)."""
+        return self.Qx is not self.Q
+
+    def replace(self, **changes: Any) -> LinearModel:
+        """A copy with some constructor arguments changed (the model itself is immutable).
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.tank().replace(T=0.5).T
+        0.5
+        """
+        args: dict[str, Any] = dict(
+            A=self.A, B=self.B, C=self.C, D=self.D, Q=self.Q, R=self.R, S=self.S, T=self.T,
+            state_names=self.state_names, input_names=self.input_names,
+            output_names=self.output_names)
+        if self.has_noise_inputs:
+            args.update(G=self.G, H=self.H)
+        args.update(changes)
+        return LinearModel(**args)
 
     @property
     def n(self) -> int:
@@ -120,6 +209,9 @@ class LinearModel:
         R: Any,
         S: Any = None,
         Qc: Any = None,
+        G: Any = None,
+        H: Any = None,
+        **names: Any,
     ) -> LinearModel:
         """Discretize ``dx/dt = A x + B u``, ``y = C x + D u`` exactly with a zero-order hold.
 
@@ -143,8 +235,17 @@ class LinearModel:
             Discrete-time measurement noise covariance.
         S : (n, p) array_like, optional
             Discrete-time cross-covariance ``E[w[k] v[k]']``.
-        Qc : (n, n) array_like, optional
-            Continuous-time process noise intensity, positive semi-definite.
+        Qc : (n, n) or (q, q) array_like, optional
+            Continuous-time process noise intensity, positive semi-definite; (q, q) with G.
+        G : (n, q) array_like, optional
+            Continuous-time noise input matrix. With Q the noise is held over each sample like
+            the inputs, and G is discretized as B is; with Qc the intensity ``G Qc G'`` is
+            discretized, and the model gets that (n, n) Q with no G.
+        H : (p, q) array_like, optional
+            Noise feed-through, with Q only (a continuous white noise has no sampled value).
+        **names
+            ``state_names``, ``input_names``, ``output_names`` as in :class:`LinearModel`.
+            The model keeps ``T`` as its sample time.
 
         Returns
         -------
@@ -167,14 +268,30 @@ class LinearModel:
             raise ShapeError("Q, Qc: expected exactly one of the discrete-time covariance Q and "
                              "the continuous-time intensity Qc, got "
                              + ("both" if Q is not None else "neither"))
+        if G is not None:
+            G = as_matrix(G, "G", (n, None), vector_as="column")
+        if Qc is not None and H is not None:
+            raise ShapeError("H: a continuous white noise has no sampled value to feed through; "
+                             "with Qc give no H (or give the discrete Q)")
+        held = Bc if G is None or Qc is not None else np.hstack([Bc, G])
         # exp([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]: the ZOH discretization in one expm.
-        block = np.zeros((n + m, n + m))
+        k = held.shape[1]
+        block = np.zeros((n + k, n + k))
         block[:n, :n] = Ac
-        block[:n, n:] = Bc
+        block[:n, n:] = held
         E = scipy.linalg.expm(block * float(Tf))
+        Bd = E[:n, n:n + m]
         if Qc is not None:
-            Q = _van_loan(Ac, as_covariance(Qc, "Qc", n), float(Tf))
-        return cls(E[:n, :n], E[:n, n:], C, D, Q=Q, R=R, S=S)
+            if G is None:
+                Qc = as_covariance(Qc, "Qc", n)
+            else:
+                Qc = as_covariance(Qc, "Qc", G.shape[1])
+                Qc = G @ Qc @ G.T
+            Q = _van_loan(Ac, 0.5 * (Qc + Qc.T), float(Tf))
+            G = None
+        elif G is not None:
+            G = E[:n, n + m:]
+        return cls(E[:n, :n], Bd, C, D, Q=Q, R=R, S=S, G=G, H=H, T=Tf, **names)
 
     @classmethod
     def from_control(
@@ -208,16 +325,18 @@ class LinearModel:
         return from_control(sys, Q=Q, R=R, S=S, noise_inputs=noise_inputs, T=T)
 
     def to_control(self, T: Any = None, *, noise_inputs: bool = False) -> Any:
-        """The system ``(A, B, C, D)`` as a python-control ``StateSpace`` with ``dt=T`` or True.
+        """The system ``(A, B, C, D)`` as a python-control ``StateSpace`` with ``dt=T``, the
+        model's own T, or True (unspecified), and the model's signal names.
 
-        ``noise_inputs=True`` appends n inputs for the process noise (``G = I``); see
+        ``noise_inputs=True`` appends the q noise inputs ``[G; H]``; see
         :func:`xhat.interop.model_to_control`.
 
         Examples
         --------
         >>> import xhat
-        >>> xhat.tank().to_control().dt
-        True
+        >>> sys = xhat.tank().to_control()
+        >>> sys.dt, sys.input_labels, sys.output_labels
+        (1.0, ['q_in'], ['q_out'])
         """
         from .interop import model_to_control
 
@@ -251,7 +370,9 @@ def tank(
     kb_f = as_real_array(kb, "kb")
     if kb_f.ndim != 0:
         raise ShapeError(f"kb: expected a number, got an array of shape {kb_f.shape}")
-    return LinearModel.from_continuous(-kv_f, float(kb_f), kv_f, T=T, Q=Q, R=R)
+    return LinearModel.from_continuous(-kv_f, float(kb_f), kv_f, T=T, Q=Q, R=R,
+                                       state_names=("V",), input_names=("q_in",),
+                                       output_names=("q_out",))
 
 
 def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -298,3 +419,34 @@ def _positive_scalar(value: Any, name: str) -> float:
     if arr.ndim != 0 or not arr > 0:
         raise ShapeError(f"{name}: expected a positive number, got {value!r}")
     return float(arr)
+
+
+def _noise_covariances(G: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                       S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``G Q G'``, ``R + H Q H' + H S + S' H'`` and ``G Q H' + G S``: the covariances of the
+    state noise ``G w`` and the output noise ``H w + v`` (MATLAB's ``kalman`` equations)."""
+    Qx = G @ Q @ G.T
+    HS = H @ S
+    Ry = R + H @ Q @ H.T + HS + HS.T
+    Ry = as_covariance(0.5 * (Ry + Ry.T),
+                       "R + H Q H' + H S + S' H' (the covariance of the output noise H w + v)",
+                       len(R), positive=True)
+    return 0.5 * (Qx + Qx.T), Ry, G @ (Q @ H.T + S)
+
+
+def _names(names: Any, size: int, key: str, stem: str) -> tuple[str, ...]:
+    """Signal names: ``size`` distinct non-empty strings, or ``stem1..stem<size>``."""
+    if names is None:
+        return tuple(f"{stem}{i + 1}" for i in range(size))
+    if isinstance(names, str):
+        names = [names]
+    try:
+        out = tuple(names)
+    except TypeError:
+        raise ShapeError(f"{key}: expected {size} names (strings), got "
+                         f"{type(names).__name__}") from None
+    if len(out) != size or not all(isinstance(s, str) and s for s in out):
+        raise ShapeError(f"{key}: expected {size} non-empty strings, got {list(out)!r}")
+    if len(set(out)) != size:
+        raise ShapeError(f"{key}: expected distinct names, got {list(out)!r}")
+    return out

@@ -28,7 +28,7 @@ from .model import LinearModel
 
 __all__ = ["read_model", "read_model_period", "write_model"]
 
-MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0")
+MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "G", "H", "T", "x0", "P0")
 # Largest model file read (64 MiB): room for the dense matrices of about a thousand states
 # written with all their digits, far less than a record may need.
 MAX_MODEL_BYTES = 1 << 26
@@ -177,7 +177,7 @@ def read_model_period(
     text = _decode(src, _read_bytes(src, "model", MAX_MODEL_BYTES))
     if not text.strip():
         raise DataError(f"{src}: the model file is empty; expected a JSON object with keys "
-                        "A, C, Q, R (and B, D, S, T, x0, P0)")
+                        "A, C, Q, R (and B, D, S, G, H, T, x0, P0)")
     try:
         obj = json.loads(text, object_pairs_hook=_no_duplicates)
     except _DuplicateKey as exc:
@@ -200,7 +200,7 @@ def read_model_period(
     for key in _REQUIRED:
         if obj.get(key) is None:
             raise DataError(f"{src}: missing key {key!r}; a model needs A, C, Q and R (B, D, S, "
-                            "T, x0 and P0 are optional)")
+                            "G, H, T, x0 and P0 are optional)")
     values: dict[str, Any] = {}
     for key in MODEL_KEYS:
         if obj.get(key) is None:
@@ -218,7 +218,7 @@ def read_model_period(
             raise DataError(f"{src}: {_key_line(text, key)}{key}: {value}")
         values[key] = value
     matrices = {k: values[k] for k in ("A", "B", "C", "D")}
-    noise = {k: values[k] for k in ("Q", "R", "S")}
+    noise = {k: values[k] for k in ("Q", "R", "S", "G", "H")}
     try:
         with _float_trouble_as_errors():
             if values["T"] is None:
@@ -285,6 +285,10 @@ def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None
     entries["Q"], entries["R"] = model.Q, model.R
     if model.S.any():
         entries["S"] = model.S
+    if model.has_noise_inputs:
+        entries["G"] = model.G
+        if model.H.any():
+            entries["H"] = model.H
     if x0 is not None:
         entries["x0"] = as_state(x0, "x0", model.n)
     if P0 is not None:

@@ -153,7 +153,7 @@ def check_detectable(model, name: str = "model", *, noise: bool = True) -> None:
     >>> import xhat
     >>> check_detectable(xhat.LinearModel(1.0, None, 1.0, Q=1e-12, R=1.0))  # accepted
     """
-    A, C, Q, R, S = model.A, model.C, model.Q, model.R, model.S
+    A, C, Q, R, S = model.A, model.C, model.Qx, model.Ry, model.Sxy
     eye = np.eye(A.shape[0])
     for lam in np.linalg.eigvals(A):
         if abs(lam) >= 1.0 - UNIT_CIRCLE_TOL and _rank_deficient(

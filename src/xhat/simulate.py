@@ -92,7 +92,7 @@ def simulate(
         raise ShapeError(f"seed: expected a non-negative integer, a numpy Generator or None, "
                          f"got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    joint = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     # eigh rather than Cholesky: Q may be singular (noise-free states); in the joint
     # covariance's own units, so that rescaled models draw exactly rescaled noise.
     factor = psd_factor(joint)

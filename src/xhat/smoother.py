@@ -139,7 +139,7 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     J = np.empty((N, n, n))
     Ps = np.empty((N + 1, n, n))
     mask = np.where(np.isnan(innovations), np.nan, 0.0)  # only the gaps matter
-    failed = _kernels.rts_covariances(model.A, model.C, model.R, model.S, mask,
+    failed = _kernels.rts_covariances(model.A, model.C, model.Ry, model.Sxy, mask,
                                       np.ascontiguousarray(Pp), np.ascontiguousarray(Pf), J, Ps)
     if failed >= 0:
         raise NumericalError(

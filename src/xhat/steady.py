@@ -87,8 +87,8 @@ def steady_state(model: LinearModel) -> SteadyState:
     if cached is not None:
         return cached
     check_detectable(model)
-    A, C, R, S = model.A, model.C, model.R, model.S
-    P = solve_filter_riccati(A, C, model.Q, R, S)
+    A, C, R, S = model.A, model.C, model.Ry, model.Sxy
+    P = solve_filter_riccati(A, C, model.Qx, R, S)
     Re = C @ P @ C.T + R
     L = np.linalg.solve(Re.T, (A @ P @ C.T + S).T).T
     M = np.linalg.solve(Re.T, (P @ C.T).T).T
@@ -297,7 +297,7 @@ def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
     form = as_estimate_kind(form, "form")
     A, B, C, D = model.A, model.B, model.C, model.D
     n, m, p = model.n, model.m, model.p
-    Re = C @ P @ C.T + model.R
+    Re = C @ P @ C.T + model.Ry
     M = np.linalg.solve(Re.T, (P @ C.T).T).T
     Z = P - M @ C @ P
     Z = 0.5 * (Z + Z.T)
@@ -351,7 +351,7 @@ def steady_state_filter(
     y3, u3, batch = as_batch(model, y, u)
     _refuse_missing(y3)
     x03 = as_batch_state(x0, "x0", model.n, batch)
-    Re = model.C @ ss.P @ model.C.T + model.R
+    Re = model.C @ ss.P @ model.C.T + model.Ry
     chol = np.linalg.cholesky(Re)
     W = scipy.linalg.cho_solve((chol, True), np.eye(model.p))
     one = np.ones((1, 1, 1))
