@@ -739,6 +739,13 @@ def _stamped(folder, stamps, *, drop=(), name="t"):
     return stamped, full
 
 
+def _split_time(path):
+    """The first column of a CSV file, and the text of the others."""
+    lines = path.read_text().splitlines(keepends=True)
+    cut = [line.split(",", 1) for line in lines]
+    return [first for first, _ in cut], "".join(rest for _, rest in cut)
+
+
 @pytest.mark.parametrize("method", ["kalman", "smoother", "batch", "mhe"])
 def test_time_column_with_dropped_rows_equals_the_record_with_missing_samples(
         tmp_path, capsys, method):
@@ -750,7 +757,9 @@ def test_time_column_with_dropped_rows_equals_the_record_with_missing_samples(
     assert run(_estimate_args(model, stamped, b, "--method", method, "--time-column", "t",
                               "--period", "0.25")) == 0
     assert "24 samples" in capsys.readouterr().out
-    assert a.read_text() == b.read_text()
+    times, rest = _split_time(b)
+    assert rest == a.read_text()
+    assert times == ["t"] + [repr(100 + 0.25 * k) for k in range(25)]
     assert len(a.read_text().splitlines()) == 26  # header and N+1 estimates
 
 
@@ -765,7 +774,9 @@ def test_iso_time_stamps_use_the_model_files_sample_time(tmp_path, capsys):
     assert run(_estimate_args(model, full, a)) == 0
     assert run(_estimate_args(model, stamped, b, "--time-column", "t")) == 0
     assert "3 missing time stamp(s)" in capsys.readouterr().out
-    assert a.read_text() == b.read_text()
+    times, rest = _split_time(b)
+    assert rest == a.read_text()
+    assert times == ["t", *stamps, "2024-05-02T00:00:05.0"]  # the gaps written like the rest
 
 
 @pytest.mark.parametrize(("stamps", "words"), [
@@ -817,6 +828,8 @@ def test_hold_inputs_keeps_the_last_inputs_over_a_missing_time_stamp(tmp_path, c
     assert run(_estimate_args(model, data, b, "--method", "smoother", "--time-column", "t",
                               "--period", "1", "--hold-inputs")) == 0
     assert "6 samples, n = 1, 2 missing time stamp(s)" in capsys.readouterr().out
-    assert a.read_text() == b.read_text()
+    times, rest = _split_time(b)
+    assert rest == a.read_text()
+    assert times == ["t", "0.0", "1.0", "2.0", "3.0", "4.0", "5.0", "6.0"]
     fails(capsys, tmp_path, _estimate_args(model, full, tmp_path / "o.csv", "--hold-inputs"),
           "--hold-inputs", "only with --time-column", code=2)

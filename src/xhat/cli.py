@@ -167,7 +167,8 @@ def _parser() -> _Parser:
     est = sub.add_parser("estimate", help="estimate the states of a record",
                          description="Estimate xhat[0..N] from a record with the prior x0, P0 "
                                      "of the model file and write k, xhat1..n and, where the "
-                                     "method has covariances, lower1..n, upper1..n.")
+                                     "method has covariances, lower1..n, upper1..n (after "
+                                     "the time of each row with --time-column).")
     est.add_argument("--model", required=True, metavar="M.json", help="model file")
     est.add_argument("--data", required=True, metavar="DATA", help="record (.csv or .mat)")
     est.add_argument("--out", required=True, metavar="EST.csv", help="output CSV")
@@ -185,7 +186,8 @@ def _parser() -> _Parser:
                      help="confidence level of the bounds (default 0.95)")
     est.add_argument("--time-column", metavar="NAME",
                      help="CSV column of time stamps (seconds or ISO 8601), put on the sample "
-                          "grid: a missing stamp is a missing sample")
+                          "grid: a missing stamp is a missing sample; the output starts with "
+                          "the column NAME, the grid time of each row in the same notation")
     est.add_argument("--period", type=_period, metavar="SECONDS",
                      help="sample time of the grid (default: the model file's T; with "
                           "--time-column only)")
@@ -448,6 +450,19 @@ def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, a
     return _Estimate(mhe.run(y, u).means, None, None)
 
 
+def _time_column(args: argparse.Namespace, n: int) -> None:
+    """The time column may not take the name of another column of the output."""
+    from .io import _estimate_columns
+
+    name = args.time_column
+    constrained = args.x_min is not None or args.x_max is not None
+    bounds = not (args.method == "mhe" or (args.method == "batch" and constrained))
+    columns = _estimate_columns(n, bounds)
+    if name in columns:
+        raise DataError(f"--time-column {name}: the output has a column {name!r} of its own "
+                        f"({', '.join(columns)}); rename the time column of {args.data}")
+
+
 def _estimate(args: argparse.Namespace) -> None:
     from .io import read_record, write_estimates
     from .modelfile import read_model_period
@@ -467,6 +482,8 @@ def _estimate(args: argparse.Namespace) -> None:
         if key not in prior:
             raise DataError(f"{args.model}: no key {key!r}; --method {method} takes the prior "
                             f"{' and '.join(needed)} from the model file")
+    if args.time_column is not None:
+        _time_column(args, model.n)
     constraints = _constraints(args, model.n)
     record = read_record(args.data, n=model.n, m=model.m, p=model.p, time=args.time_column,
                          period=period, hold_inputs=args.hold_inputs)
@@ -487,7 +504,10 @@ def _estimate(args: argparse.Namespace) -> None:
     if not all(np.isfinite(a).all() for a in parts):
         raise NumericalError(f"{args.data} with {args.model}: --method {method} gave non-finite "
                              "estimates (overflow); rescale the model or the data")
-    _write(out, lambda t: write_estimates(t, result.means, result.lower, result.upper))
+    # With a time column every row carries its grid time, the gaps' and the prediction's too.
+    _write(out, lambda t: write_estimates(t, result.means, result.lower, result.upper,
+                                          times=record.times,
+                                          time_column=args.time_column or "t"))
     N = record.y.shape[0]
     summary = [f"xhat: {method}: {N} samples, n = {model.n}"]
     if args.time_column is not None and record.lines is not None:

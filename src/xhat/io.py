@@ -33,7 +33,8 @@ import stat
 import string
 import tempfile
 from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from decimal import Decimal, localcontext
 from pathlib import Path
 from typing import Any
 
@@ -71,12 +72,17 @@ class Record:
     lines : (N,) int array or None
         The line of the CSV file each sample was read from, for messages (0 for a sample no
         line holds: a missing time stamp); None otherwise.
+    times : tuple of N + 1 str, or None
+        Read with a time column: the time of each sample on the grid, then of the sample one
+        period after the last (where the prediction ``x(N|N-1)`` is), in the column's notation
+        (see :func:`read_record`); None otherwise.
     """
 
     u: np.ndarray
     y: np.ndarray
     x: np.ndarray | None = None
     lines: np.ndarray | None = None
+    times: tuple[str, ...] | None = None
 
     def locate(self, k: int) -> str:
         """Where sample ``k`` came from: ``"line 7"`` of a CSV file, else ``"row 6"``."""
@@ -309,9 +315,16 @@ def write_record(path: str | os.PathLike[str], record: Record) -> Path:
     return atomic_write(path, write)
 
 
+def _estimate_columns(n: int, bounds: bool) -> list[str]:
+    """The columns :func:`write_estimates` writes after any time column."""
+    prefixes = ("xhat", "lower", "upper") if bounds else ("xhat",)
+    return ["k", *(f"{prefix}{i + 1}" for prefix in prefixes for i in range(n))]
+
+
 def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
-                    upper: Any = None) -> Path:
-    """Write estimates as CSV with columns ``k, xhat1..xhatn`` (and ``lower1..n, upper1..n``).
+                    upper: Any = None, *, times: Any = None, time_column: str = "t") -> Path:
+    """Write estimates as CSV with columns ``k, xhat1..xhatn`` (and ``lower1..n, upper1..n``),
+    after a column ``time_column`` of ``times`` when they are given.
 
     Parameters
     ----------
@@ -320,10 +333,22 @@ def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
         ``xhat[k]`` for ``k = 0..K-1``.
     lower, upper : (K, n) array_like, optional
         Confidence bounds, both or neither.
+    times : sequence of K str, optional
+        The time of each row, written as given (``str`` of each item): a record's
+        :attr:`Record.times`, say.
+    time_column : str
+        The name of the time column (with ``times`` only); it may not be one of the others.
 
     Returns
     -------
     pathlib.Path
+
+    Raises
+    ------
+    ShapeError
+        For arrays, or ``times``, of the wrong shape or length.
+    DataError
+        For a ``time_column`` that is the name of another column.
 
     Examples
     --------
@@ -332,6 +357,9 @@ def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
     ...                            np.zeros((2, 1)), np.full((2, 1), 2.0))
     >>> path.read_text().splitlines()[:2]
     ['k,xhat1,lower1,upper1', '0,1.0,0.0,2.0']
+    >>> path = xio.write_estimates(path, np.ones((2, 1)), times=["0.5", "0.75"])
+    >>> path.read_text().splitlines()
+    ['t,k,xhat1', '0.5,0,1.0', '0.75,1,1.0']
     """
     xs = np.asarray(means, dtype=float)
     if xs.ndim != 2:
@@ -343,16 +371,31 @@ def write_estimates(path: str | os.PathLike[str], means: Any, lower: Any = None,
         if arr.shape != xs.shape:
             raise ShapeError(f"Incompatible dimensions of {name}: expected {xs.shape} but found "
                              f"{arr.shape}")
-    header = ["k", *_columns("xhat", xs)]
-    for name in ("lower", "upper")[:len(bounds)]:
-        header += _columns(name, xs)
+    header = _estimate_columns(xs.shape[1], bool(bounds))
+    stamps: list[str] = []
+    if times is not None:
+        if isinstance(times, str) or not hasattr(times, "__len__"):
+            raise ShapeError(f"times: expected a sequence of {len(xs)} time stamps, one per row "
+                             f"of means, got {type(times).__name__}")
+        stamps = [str(s) for s in times]
+        if len(stamps) != len(xs):
+            raise ShapeError(f"times: expected {len(xs)} time stamps, one per row of means, "
+                             f"got {len(stamps)}")
+        if not isinstance(time_column, str) or time_column in header:
+            raise DataError(f"time_column: expected the name of a column other than "
+                            f"{', '.join(header)}, got {time_column!r}")
+        header = [time_column, *header]
     table = np.hstack([xs, *bounds])
 
     def write(fh: Any) -> None:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
-        for k, row in enumerate(table):
-            w.writerow([k, *(_cell(v) for v in row)])
+        if times is None:
+            for k, row in enumerate(table):
+                w.writerow([k, *(_cell(v) for v in row)])
+        else:
+            for k, (stamp, row) in enumerate(zip(stamps, table, strict=True)):
+                w.writerow([stamp, k, *(_cell(v) for v in row)])
 
     return atomic_write(path, write)
 
@@ -685,7 +728,15 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
         grid that starts at the first stamp, one sample every ``period``. A missing stamp is a
         sample without measurements (its ``y`` NaN, its ``lines`` entry 0; inputs cannot be
         missing unless held); a stamp off the grid, repeated, out of order or empty is an
-        error.
+        error. The record's ``times`` are then the grid's times, one more than the samples
+        (the last is one period after the last sample), in the column's notation: a sample
+        that has a line keeps that line's stamp (a number as the shortest text that reads
+        back as the same float, a date-time as written), and any other gets the grid time
+        ``first + k * period`` computed in decimal, a number written the same way, a
+        date-time in the form and with the UTC offset of the stamp of the line before it
+        (more digits only if its time needs them; an ISO form other than calendar dates
+        with hours, minutes, seconds and an offset ``Z``, ``+hh:mm``, ``+hhmm`` or ``+hh``,
+        extended or basic, such as a week date, gets the extended form).
     hold_inputs : bool
         With ``time``: a missing time stamp keeps the inputs of the line before it, as a
         zero-order hold does (otherwise a gap in a record with inputs is an error).
@@ -712,15 +763,16 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     ((2, 1), [1.5, nan], 'line 3')
     >>> with open(path, "w") as fh:
     ...     _ = fh.write("t,y1\\n0.0,1.5\\n0.5,1.6\\n1.5,1.8\\n")
-    >>> xio.read_record(path, time="t", period=0.5).y[:, 0].tolist()
-    [1.5, 1.6, nan, 1.8]
+    >>> rec = xio.read_record(path, time="t", period=0.5)
+    >>> rec.y[:, 0].tolist(), rec.times
+    ([1.5, 1.6, nan, 1.8], ('0.0', '0.5', '1.0', '1.5', '2.0'))
     """
     src = Path(path)
+    if time is not None and src.suffix.lower() == ".mat":
+        raise DataError(f"{src}: a time column applies to a CSV record, not a MATLAB file")
     raw = _read_bytes(src, "data", MAX_RECORD_BYTES)
     if src.suffix.lower() == ".mat":
         return _read_mat(src, raw, n=n, m=m, p=p)
-    if time is not None and src.suffix.lower() == ".mat":
-        raise DataError(f"{src}: a time column applies to a CSV record, not a MATLAB file")
     table = _csv_table(src, raw, need="y", time=time)
     u, x, y = (table.columns[k] for k in "uxy")
     assert y is not None  # _csv_table checked
@@ -735,9 +787,10 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     return _on_grid(src, record, time, table.times, period, hold_inputs)
 
 
-def _stamps(src: Path, column: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
+def _stamps(src: Path, column: str, cells: list[str],
+            lines: np.ndarray) -> tuple[np.ndarray, bool]:
     """Time stamps as seconds (NaN for an empty cell): numbers, or ISO 8601 date-times counted
-    from the first (all of one kind)."""
+    from the first (all of one kind); and whether they are numbers."""
     import datetime as dt
 
     first = next((c for c in cells if c), None)
@@ -772,7 +825,7 @@ def _stamps(src: Path, column: str, cells: list[str], lines: np.ndarray) -> np.n
             raise DataError(f"{where}: time stamp {_quote(text)} mixes a time zone with stamps "
                             "without one")
         out[i] = (stamp - origin).total_seconds()
-    return out
+    return out, numeric
 
 
 def _on_grid(src: Path, record: Record, column: str, cells: list[str],
@@ -782,7 +835,7 @@ def _on_grid(src: Path, record: Record, column: str, cells: list[str],
 
     lines = record.lines
     assert lines is not None
-    t = _stamps(src, column, cells, lines)
+    t, numeric = _stamps(src, column, cells, lines)
     offsets, bad, why = grid_positions(t, period, np.isnan(t))
     if bad is not None:
         where = f"{src}: line {int(lines[bad])}, column {_quote(column)}: time stamp"
@@ -796,7 +849,7 @@ def _on_grid(src: Path, record: Record, column: str, cells: list[str],
         raise DataError(f"{where} {stamp} {reason}")
     size = int(offsets[-1]) + 1
     if size == len(offsets):
-        return record
+        return replace(record, times=_grid_times(src, cells, t, numeric, offsets, period))
     if record.u.shape[1] and not hold:
         k = int(np.flatnonzero(np.diff(offsets) > 1)[0])
         k = int(offsets[k]) + 1
@@ -819,11 +872,129 @@ def _on_grid(src: Path, record: Record, column: str, cells: list[str],
         # the inputs of the last line logged (a zero-order hold); only with hold, or none
         last = np.searchsorted(offsets, np.arange(size), side="right") - 1
         return Record(u=record.u[last], y=spread(record.y), x=spread(record.x),
-                      lines=grid_lines)
+                      lines=grid_lines,
+                      times=_grid_times(src, cells, t, numeric, offsets, period))
     except (MemoryError, ValueError):
         raise DataError(f"{src}: the time stamps from {_quote(cells[0])} to "
                         f"{_quote(cells[-1])} every {period:g} s make {size} samples, more "
                         "than fit in memory") from None
+
+
+# Enough digits that first + k * period is exact for any stamp and period a CSV holds (a float's
+# repr has at most 17 significant digits; k at most 19).
+_TIME_DIGITS = 100
+# The ISO 8601 forms whose notation a new stamp copies: calendar dates, extended or basic, with
+# hours, minutes, seconds, a fraction and a UTC offset, each but the date optional.
+_ISO_FORM = re.compile(
+    r"(?P<date>[0-9]{4}(?P<dash>-?)[0-9]{2}(?P=dash)[0-9]{2})"
+    r"(?:(?P<sep>.)[0-9]{2}(?:(?P<colon>:?)(?P<minute>[0-9]{2})"
+    r"(?:(?P=colon)(?P<second>[0-9]{2})(?:(?P<mark>[.,])(?P<fraction>[0-9]+))?)?)?"
+    r"(?P<zone>[Zz]|[+-][0-9]{2}(?::?[0-9]{2})?)?)?",
+    re.ASCII | re.DOTALL)
+
+
+@dataclass(frozen=True)
+class _IsoForm:
+    """How a date-time stamp is written: its separators, its precision (0 the date alone, 1 the
+    hour, 2 minutes, 3 seconds, 4 a fraction of ``digits`` digits) and its offset as written."""
+
+    dash: str = "-"
+    sep: str = "T"
+    colon: str = ":"
+    precision: int = 3
+    digits: int = 0
+    mark: str = "."
+    zone: str = ""
+
+
+def _iso_form(text: str, stamp: Any) -> _IsoForm:
+    """The form of ``text``, which ``datetime.fromisoformat`` read as ``stamp``."""
+    match = _ISO_FORM.fullmatch(text)
+    if match is None:  # a week date, say: the extended calendar form, the offset as +hh:mm
+        return _IsoForm(zone="" if stamp.tzinfo is None else _offset_text(stamp))
+    fraction = match["fraction"] or ""
+    precision = (4 if fraction else 3 if match["second"] else 2 if match["minute"] else
+                 1 if match["sep"] else 0)
+    return _IsoForm(dash=match["dash"], sep=match["sep"] or "T", colon=match["colon"] or "",
+                    precision=precision, digits=len(fraction), mark=match["mark"] or ".",
+                    zone=match["zone"] or "")
+
+
+def _offset_text(stamp: Any) -> str:
+    """The UTC offset of an aware date-time as ``+hh:mm`` (``:ss`` and a fraction if any)."""
+    text = stamp.isoformat()
+    return text[len(stamp.replace(tzinfo=None).isoformat()):]
+
+
+def _iso_text(stamp: Any, fraction: Decimal, form: _IsoForm) -> str:
+    """The date-time ``stamp`` (whole seconds) plus ``fraction`` of a second, written in
+    ``form``, with more precision than the form only where the time needs it."""
+    date = f"{stamp.year:04d}{form.dash}{stamp.month:02d}{form.dash}{stamp.day:02d}"
+    digits = 0 if fraction == 0 else -int(fraction.normalize().as_tuple().exponent)
+    need = (4 if digits else 3 if stamp.second else 2 if stamp.minute else
+            1 if stamp.hour else 0)
+    precision = max(form.precision, need)
+    if precision == 0:
+        return date
+    clock = [f"{stamp.hour:02d}", f"{stamp.minute:02d}", f"{stamp.second:02d}"][:precision]
+    text = f"{date}{form.sep}{form.colon.join(clock)}"
+    if precision == 4:
+        places = max(digits, form.digits)
+        text += form.mark + f"{fraction:.{places}f}"[2:]
+    return text + form.zone
+
+
+def _grid_times(src: Path, cells: list[str], t: np.ndarray, numeric: bool,
+                offsets: np.ndarray, period: float) -> tuple[str, ...]:
+    """The time of each sample of the grid and of the one after the last, as text in the
+    notation of the time column's ``cells`` (``t`` read from them, at grid ``offsets``)."""
+    import datetime as dt
+
+    size = int(offsets[-1]) + 1
+    out = [""] * (size + 1)
+    free = np.ones(size + 1, dtype=bool)
+    free[offsets] = False
+    with localcontext(prec=_TIME_DIGITS):
+        step = Decimal(repr(float(period)))
+        if numeric:
+            for i, k in enumerate(offsets.tolist()):
+                out[k] = repr(float(t[i]))
+            first = Decimal(cells[0])
+            for k in np.flatnonzero(free).tolist():
+                value = float(first + k * step)
+                if not math.isfinite(value):  # only one period past the last can be
+                    raise DataError(f"{src}: the time of the prediction, one period after the "
+                                    f"last stamp {_quote(cells[-1])}, is too large for a "
+                                    "float")
+                out[k] = repr(value)
+            return tuple(out)
+        for i, k in enumerate(offsets.tolist()):
+            out[k] = cells[i]
+        origin = dt.datetime.fromisoformat(cells[0])
+        match = _ISO_FORM.fullmatch(cells[0])
+        # the fraction as written: fromisoformat keeps only microseconds
+        start = (Decimal(f"0.{match['fraction']}") if match and match["fraction"]
+                 else Decimal(origin.microsecond).scaleb(-6))
+        origin = origin.replace(microsecond=0)
+        before = -1
+        for k in np.flatnonzero(free).tolist():
+            j = int(np.searchsorted(offsets, k)) - 1  # the last line before sample k
+            if j != before:  # the form of the stamp of that line
+                before = j
+                stamp = dt.datetime.fromisoformat(cells[j])
+                form = _iso_form(cells[j], stamp)
+            total = start + k * step
+            whole = int(total)
+            try:
+                when = origin + dt.timedelta(seconds=whole)
+                if stamp.tzinfo is not None:
+                    when = when.astimezone(stamp.tzinfo)
+            except OverflowError:  # only one period past the last can be
+                raise DataError(f"{src}: the time of the prediction, one period after the "
+                                f"last stamp {_quote(cells[-1])}, is past the year 9999, "
+                                "the last an ISO 8601 date-time can write") from None
+            out[k] = _iso_text(when, total - whole, form)
+    return tuple(out)
 
 
 def read_inputs(path: str | os.PathLike[str], *, m: int | None = None) -> np.ndarray:
