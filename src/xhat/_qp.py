@@ -292,6 +292,17 @@ def _active_set(P: _Scaled, fix_lo: np.ndarray, fix_hi: np.ndarray, act_lo: np.n
     return None
 
 
+def _equality_minimizer(P: _Scaled) -> np.ndarray | None:
+    """The minimizer under the equalities alone (rows with equal sides, fixed variables): an
+    equality is never inactive, so this, not the free minimizer, is where every route starts
+    (the free minimizer when there are none)."""
+    none = np.zeros(len(P.xlo), dtype=bool)
+    if not (P.fixed.any() or P.equal_rows.any()):
+        return _bounded_minimizer(P, np.zeros(len(P.xlo)), ~none)
+    pt = _kkt(P, P.fixed.copy(), none, P.equal_rows.copy(), np.zeros(len(P.lo), dtype=bool))
+    return None if pt is None else pt.x
+
+
 def _finish(P: _Scaled, x: np.ndarray) -> np.ndarray:
     """Back to the caller's variables; bounds (exact in the scaled variables, since D holds
     powers of two) are clipped onto, which moves a variable at most by the tolerance."""
@@ -325,30 +336,32 @@ def _clarabel(P: _Scaled, xu: np.ndarray):
     import clarabel
 
     s, lo, hi, rows = _shifted(P, xu)
-    up, dn = np.isfinite(hi), np.isfinite(lo)
-    Ac = sp.vstack([rows[up], -rows[dn]], format="csc")
-    b = np.concatenate([hi[up], -lo[dn]])
+    eq = np.isfinite(lo) & (lo == hi)  # a zero cone: an equality is no pair of inequalities
+    up, dn = np.isfinite(hi) & ~eq, np.isfinite(lo) & ~eq
+    Ac = sp.vstack([rows[eq], rows[up], -rows[dn]], format="csc")
+    b = np.concatenate([hi[eq], hi[up], -lo[dn]])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    cones = [clarabel.NonnegativeConeT(Ac.shape[0])]
+    cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(up.sum() + dn.sum()))]
     solver = clarabel.DefaultSolver(sp.triu(P.H, format="csc"), np.zeros(len(xu)), Ac, b,
                                     cones, settings)
     sol = solver.solve()
     status = str(sol.status)
     z = np.asarray(sol.z)
+    k = int(eq.sum())
     if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
-        # Farkas: z >= 0, Ac' z = 0, b' z < 0, each relative to the sizes involved
+        # Farkas: z >= 0 (free on equalities), Ac' z = 0, b' z < 0, relative to the sizes
         lhs = np.abs(Ac.T @ z)
         size = abs(Ac).T @ np.abs(z)
-        ok = (np.all(z >= 0) and np.all(lhs <= 1e-7 * np.max(size, initial=0.0))
+        ok = (np.all(z[k:] >= 0) and np.all(lhs <= 1e-7 * np.max(size, initial=0.0))
               and b @ z < -1e-7 * (np.abs(b) @ np.abs(z)))
         return "infeasible" if ok else None
     if status not in ("Solved", "AlmostSolved"):
         return None
     slack = np.asarray(sol.s)
-    on = z > slack
-    hi_act = np.zeros(len(hi), dtype=bool)
-    lo_act = np.zeros(len(lo), dtype=bool)
+    on = (z > slack)[k:]
+    hi_act = eq.copy()
+    lo_act = eq.copy()
     hi_act[up] = on[:up.sum()]
     lo_act[dn] = on[up.sum():]
     return xu + s * np.asarray(sol.x), lo_act, hi_act, status
@@ -420,7 +433,7 @@ def solve(H: sp.spmatrix, rhs: np.ndarray, A: sp.spmatrix, lower: np.ndarray,
     ([0.5, 0.75], 'solved')
     """
     P = _presolve(H, np.asarray(rhs, dtype=float).ravel(), A, lower, upper, where)
-    xu = _bounded_minimizer(P, np.zeros(len(P.xlo)), np.ones(len(P.xlo), dtype=bool))
+    xu = _equality_minimizer(P)
     if xu is None:
         raise NumericalError("the full-information Hessian lost definiteness; the problem is "
                              "too ill-conditioned")

@@ -129,7 +129,7 @@ def _stacked_weights(model: LinearModel, observed: np.ndarray
         n, p = model.n, model.p
         blocks = [_weights(model, obs) for obs in observed]
         stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks])) for k in blocks[0]
-                 if k != "W"}
+                 if k not in ("W", "E")}
         W = np.zeros((len(blocks), n + p, n + p))
         for c, (obs, b) in enumerate(zip(observed, blocks, strict=True)):
             idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
@@ -142,23 +142,14 @@ def _step_weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndar
     n, p = model.n, model.p
     o = np.flatnonzero(observed)
     joint = np.block([[model.Qx, model.Sxy[:, o]], [model.Sxy[:, o].T, model.Ry[np.ix_(o, o)]]])
-    try:
-        chol = np.linalg.cholesky(joint)
-    except np.linalg.LinAlgError:
-        raise ShapeError(
-            "Q: constrained full-information and moving-horizon estimation weigh the noise by "
-            "[[Q, S], [S', R]]^-1, so they need it positive definite; got a singular joint "
-            "covariance (batch_estimate without constraints and rts_smoother handle it)"
-        ) from None
-    eye = np.eye(n + len(o))
-    W = np.linalg.solve(chol.T, np.linalg.solve(chol, eye))
-    W = 0.5 * (W + W.T)
+    W, E = noise_weight(joint)
     G = np.vstack([model.A, model.C[o]])
     BD = np.vstack([model.B, model.D[o]])
     pad_y = np.zeros((n + len(o), p))
     pad_y[n:, o] = np.eye(len(o))
     return dict(
         W=W,
+        E=E,
         Hkk=G.T @ W @ G,
         Hnn=W[:n, :n],
         Hoff=-W[:n] @ G,
@@ -167,6 +158,28 @@ def _step_weights(model: LinearModel, observed: np.ndarray) -> dict[str, np.ndar
         Ju_k=-G.T @ W @ BD,
         Jy_k=G.T @ W @ pad_y,
     )
+
+
+def noise_weight(joint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The weight W of the joint noise ``z = [w; v]`` of one step, and the equalities E z = 0
+    that confine z to the range of its covariance.
+
+    A definite covariance gives its inverse and no equalities. A singular one (noise entering
+    through G, q < n, the usual case) gives ``E`` (s, n + p), a basis of the directions it has no
+    noise in, so that the estimate optimizes over the noise in its own space: ``E z = 0`` says
+    ``z = [G w; H w + v]`` for some w and v (x[k+1] = A x[k] + B u[k] + G w[k]). On that set W
+    weighs z as the inverse would (a generalized inverse), and it adds ``|E z|^2``, which is zero
+    there, so that W is definite and the normal equations stay banded and solvable. Both are
+    decided on the correlation matrix, so that they are free of units.
+    """
+    sd = np.sqrt(np.diag(joint))
+    sd = np.where(sd > 0, sd, 1.0)  # a zero variance has a zero row and column: an equality
+    lam, V = np.linalg.eigh(joint / np.outer(sd, sd))
+    null = lam <= DEFINITE_RTOL * max(float(lam[-1]), 1.0)
+    inv = np.where(null, 1.0, 1.0 / np.where(null, 1.0, lam))
+    W = (V * inv) @ V.T / np.outer(sd, sd)
+    E = V[:, null].T / sd[None, :]
+    return 0.5 * (W + W.T), E
 
 
 def observation_patterns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,7 +198,7 @@ def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
     observed, pattern = observation_patterns(mask)
     blocks = [_weights(model, obs) for obs in observed]
     stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks]))
-             for k in blocks[0] if k != "W"}
+             for k in blocks[0] if k not in ("W", "E")}
     n = model.n
     Hd = np.empty((N + 1, n, n))
     Hs = np.empty((N, n, n))
@@ -275,9 +288,11 @@ def batch_estimate(
     ----------
     model : LinearModel
         P0 must be positive definite (the cost weighs its inverse). A singular joint noise
-        covariance ``[[Q, S], [S', R]]`` (noise entering through G, say) confines w to the range
-        of Q; unconstrained, that problem is solved by the RTS recursion, whose estimate it is,
-        and J weighs the noise by a generalized inverse. Constraints need it definite.
+        covariance (noise entering through G with q < n, the usual case) confines the noise to
+        its own space, ``x[k+1] = A x[k] + B u[k] + G w[k]``: J weighs it by a generalized
+        inverse and the estimate optimizes over that space only (equalities on each step's
+        noise). Unconstrained, that problem is solved by the RTS recursion, whose estimate it
+        is; with constraints, the QP carries the equalities.
     y : (..., N, p) array_like
         Leading dimensions are independent series (one factorization serves them all).
     u : (N, m) or (..., N, m) array_like, optional
@@ -429,6 +444,10 @@ def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarra
     """One series with constraints: the sparse QP, solved exactly (``_solve_qp``)."""
     form = information_form(model, y, u, x0, P0inv)
     A, lower, upper = constraints.rows(model, y, u)
+    if not _noise_definite(model):
+        Ae, be = noise_equalities(model, form, y, u)
+        A, lower, upper = sp.vstack([A, Ae], format="csr"), np.concatenate([lower, be]), \
+            np.concatenate([upper, be])
     H = block_tridiagonal_matrix(form.Hd, form.Hs)
     flat, status = _solve_qp(H, form.rhs, A, lower, upper, model.n)
     X = flat.reshape(-1, model.n)
@@ -437,6 +456,40 @@ def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarra
         cost = full_information_cost(form, model, X, y, u, x0, P0inv)
     check_estimates(X[None], np.array([cost]), "full-information cost")
     return BatchResult(X[None], w[None], v[None], np.array([cost]), None, status)
+
+
+def noise_equalities(model: LinearModel, form: InformationForm, y: np.ndarray, u: np.ndarray
+                     ) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The rows ``E z_k = 0`` of every step (see :func:`noise_weight`) on the stacked states:
+    ``Ew x[k+1] - (Ew A + Ev C_o) x[k] = Ew B u[k] - Ev (y_o[k] - D_o u[k])``."""
+    n, N = model.n, y.shape[0]
+    blocks, rhs, rows = [], [], 0
+    yz = np.where(np.isnan(y), 0.0, y)
+    for c, obs in enumerate(form.observed):
+        E = _weights(model, obs)["E"]
+        steps = np.flatnonzero(form.pattern == c)
+        if not E.shape[0] or not steps.size:
+            continue
+        o = np.flatnonzero(obs)
+        Ew, Ev = E[:, :n], E[:, n:]
+        left = -(Ew @ model.A + Ev @ model.C[o])
+        s = E.shape[0]
+        r = rows + np.arange(steps.size * s).reshape(steps.size, s)
+        j = np.broadcast_to(np.arange(n), (s, n))
+        rr = np.broadcast_to(r[:, :, None], (steps.size, s, n))
+        for offset, coef in ((0, left), (1, Ew)):
+            cc = (steps[:, None, None] + offset) * n + j[None]
+            blocks.append((rr.ravel(), cc.ravel(), np.broadcast_to(coef, rr.shape).ravel()))
+        b = u[steps] @ (Ew @ model.B).T - (yz[steps][:, o] - u[steps] @ model.D[o].T) @ Ev.T
+        rhs.append((r.ravel(), b.ravel()))
+        rows += steps.size * s
+    A = sp.csr_matrix((np.concatenate([b[2] for b in blocks]),
+                       (np.concatenate([b[0] for b in blocks]),
+                        np.concatenate([b[1] for b in blocks]))), shape=(rows, (N + 1) * n))
+    b = np.empty(rows)
+    for r, v in rhs:
+        b[r] = v
+    return A, b
 
 
 def _stack(runs: list[BatchResult]) -> BatchResult:
@@ -507,6 +560,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     mask = ~np.isnan(y)
     terms = [cp.sum_squares(np.linalg.cholesky(P0inv).T @ (X[0] - x0))]
     observed, pattern = observation_patterns(mask)
+    equalities: list[Any] = []
     for c, obs in enumerate(observed):
         rows = np.flatnonzero(pattern == c)
         o = np.flatnonzero(obs)
@@ -515,4 +569,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
         v = np.where(mask, y, 0.0)[rows][:, o] - X[rows] @ model.C[o].T - u[rows] @ model.D[o].T
         z = cp.hstack([w[rows], v]) if len(o) else w[rows]
         terms.append(cp.sum_squares(z @ F.T))
-    return cp.Problem(cp.Minimize(sum(terms))), X
+        E = _weights(model, obs)["E"]
+        if E.shape[0]:  # a singular noise covariance: the noise stays in its own space
+            equalities.append(z @ E.T == 0)
+    return cp.Problem(cp.Minimize(sum(terms)), equalities), X

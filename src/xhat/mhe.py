@@ -233,8 +233,14 @@ class MovingHorizonEstimator:
         self._x0 = _no_overflow(as_state, x0, "x0", n)
         self._P0 = _no_overflow(as_covariance, P0, "P0", n)
         self._P0inv = _prior_information(self._P0)
-        self._blocks = _weights(model, np.ones(p, bool))  # refuses a singular Q up front
-        self._stack = {k: np.ascontiguousarray(v[None]) for k, v in self._blocks.items()}
+        self._blocks = _weights(model, np.ones(p, bool))
+        if self._blocks["E"].shape[0]:
+            raise ShapeError(
+                "Q: moving-horizon estimation weighs the noise by [[Qx, Sxy], [Sxy', Ry]]^-1, so "
+                "it needs it positive definite; got a singular joint covariance (noise through "
+                "G with q < n; kalman_filter, rts_smoother and batch_estimate handle it)")
+        self._stack = {k: np.ascontiguousarray(v[None]) for k, v in self._blocks.items()
+                       if k != "E"}
         c = self.constraints
         self._rows_per_sample = 0
         self._state_box = False
