@@ -321,6 +321,86 @@ def test_write_estimates_columns(tmp_path):
     assert not (tmp_path / "f.csv").exists()
 
 
+
+def test_write_estimates_with_a_time_column(tmp_path):
+    means = np.arange(6.0).reshape(3, 2)
+    path = write_estimates(tmp_path / "e.csv", means, means - 1, means + 1,
+                           times=["2024-05-01T08:00:00Z", "2024-05-01T08:00:01Z", "x, y"],
+                           time_column="when")
+    lines = path.read_text().splitlines()
+    assert lines[0] == "when,k,xhat1,xhat2,lower1,lower2,upper1,upper2"
+    assert lines[1] == "2024-05-01T08:00:00Z,0,0.0,1.0,-1.0,0.0,1.0,2.0"
+    assert lines[3].startswith('"x, y",2,4.0,')  # quoted as CSV needs
+    with pytest.raises(xhat.ShapeError, match="times: expected 3 time stamps, one per row of "
+                                              "means, got 2"):
+        write_estimates(tmp_path / "f.csv", means, times=["0", "1"])
+    with pytest.raises(xhat.ShapeError, match="times: expected a sequence"):
+        write_estimates(tmp_path / "f.csv", means, times="012")
+    with pytest.raises(xhat.DataError, match="time_column: expected the name of a column other "
+                                             "than k, xhat1, xhat2, got 'xhat2'"):
+        write_estimates(tmp_path / "f.csv", means, times=["0", "1", "2"], time_column="xhat2")
+    assert not (tmp_path / "f.csv").exists()
+
+
+def _grid_times(tmp_path, stamps, period, drop=()):
+    path = tmp_path / "t.csv"
+    path.write_text("t,y1\n" + "".join(f'"{s}",1\n' for k, s in enumerate(stamps)
+                                       if k not in drop))
+    return read_record(path, time="t", period=period).times
+
+
+@pytest.mark.parametrize(("stamps", "period", "expected"), [
+    # integers become floats' shortest text; 0.1 * 3 is not the grid time 0.3
+    (["0", "1", None, "3"], 1, ["0.0", "1.0", "2.0", "3.0", "4.0"]),
+    (["0.0", None, None, "0.3"], 0.1, ["0.0", "0.1", "0.2", "0.3", "0.4"]),
+    (["1714550400.1", None, "1714550400.3"], 0.1,
+     ["1714550400.1", "1714550400.2", "1714550400.3", "1714550400.4"]),
+    # basic form, and an offset without a colon
+    (["20240501T080000+0200", None, "20240501T080002+0200"], 1,
+     ["20240501T080000+0200", "20240501T080001+0200", "20240501T080002+0200",
+      "20240501T080003+0200"]),
+    # minutes only: seconds where the grid time has them; a space between date and time
+    (["2024-05-01 08:00+02", None, "2024-05-01 08:01+02"], 30,
+     ["2024-05-01 08:00+02", "2024-05-01 08:00:30+02", "2024-05-01 08:01+02",
+      "2024-05-01 08:01:30+02"]),
+    # dates alone while the time is midnight, then hours
+    (["2024-05-01", None, "2024-05-02"], 43200,
+     ["2024-05-01", "2024-05-01T12", "2024-05-02", "2024-05-02T12"]),
+    # a decimal comma; as many digits as the stamp before
+    (["2024-05-01T23:59:59,5Z", None, "2024-05-02T00:00:00,5Z"], 0.5,
+     ["2024-05-01T23:59:59,5Z", "2024-05-02T00:00:00,0Z", "2024-05-02T00:00:00,5Z",
+      "2024-05-02T00:00:01,0Z"]),
+    # more digits than microseconds are kept, and added to exactly
+    (["2024-05-01T08:00:00.123456789", None, "2024-05-01T08:00:02.123456789"], 1,
+     ["2024-05-01T08:00:00.123456789", "2024-05-01T08:00:01.123456789",
+      "2024-05-01T08:00:02.123456789", "2024-05-01T08:00:03.123456789"]),
+    # a week date: new stamps in the extended calendar form
+    (["2024-W18-3T08:00+01:00", None, "2024-W18-3T10:00+01:00"], 3600,
+     ["2024-W18-3T08:00+01:00", "2024-05-01T09:00:00+01:00", "2024-W18-3T10:00+01:00",
+      "2024-05-01T11:00:00+01:00"]),
+])
+def test_grid_times_keep_the_notation_of_the_time_column(tmp_path, stamps, period, expected):
+    drop = [k for k, s in enumerate(stamps) if s is None]
+    times = _grid_times(tmp_path, [s or "" for s in stamps], period, drop)
+    assert times == tuple(expected)
+    import datetime as dt
+
+    try:
+        first = dt.datetime.fromisoformat(expected[0])
+    except ValueError:  # seconds
+        return
+    # every date-time reads back as the grid time (to the microsecond Python keeps)
+    for k, text in enumerate(times):
+        assert dt.datetime.fromisoformat(text) - first == dt.timedelta(seconds=k * period)
+
+
+def test_grid_times_of_a_record_without_gaps_and_of_one_without_a_time_column(tmp_path):
+    assert _grid_times(tmp_path, ["0.5", "0.75"], 0.25) == ("0.5", "0.75", "1.0")
+    path = tmp_path / "d.csv"
+    path.write_text("y1\n1\n2\n")
+    assert read_record(path).times is None
+
+
 # --------------------------------------------------------------------------- model files
 def _two_state(**changes):
     spec = {"A": [[0.9, 0.1], [0.0, 0.8]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]],
