@@ -141,7 +141,7 @@ def test_constrained_singular_Q_optimizes_over_the_noise_in_its_own_space():
     import cvxpy as cp
 
     prob, X = xhat.batch_problem(model, y, u, x0=x0, P0=P0)
-    cp.Problem(prob.objective, prob.constraints + [X >= x_min]).solve(solver="CLARABEL")
+    cp.Problem(prob.objective, [*prob.constraints, X >= x_min]).solve(solver="CLARABEL")
     np.testing.assert_allclose(X.value, b.means[:], atol=1e-5 * np.abs(want).max())
 
 

@@ -29,9 +29,9 @@ class Trajectory:
     u : (N, m) array
         Inputs.
     w : (N, n) array
-        Process noise drawn.
+        Process noise drawn, as it enters the state (``G w`` for a model with noise inputs).
     v : (N, p) array
-        Measurement noise drawn.
+        Measurement noise drawn, as it enters the output (``H w + v``).
     """
 
     x: np.ndarray
@@ -92,13 +92,21 @@ def simulate(
         raise ShapeError(f"seed: expected a non-negative integer, a numpy Generator or None, "
                          f"got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     # eigh rather than Cholesky: Q may be singular (noise-free states); in the joint
     # covariance's own units, so that rescaled models draw exactly rescaled noise.
-    factor = psd_factor(joint)
-    noise = rng.standard_normal((N, n + p)) @ factor.T
-    w = np.ascontiguousarray(noise[:, :n])
-    v = np.ascontiguousarray(noise[:, n:])
+    if model.has_noise_inputs:
+        # drawn in the noise's own space and put through G and H, so that the state noise lies
+        # in the range of G to round-off (a factor of the singular G Q G' would leave it 1e-8)
+        q = model.q
+        factor = psd_factor(np.block([[model.Q, model.S], [model.S.T, model.R]]))
+        noise = rng.standard_normal((N, q + p)) @ factor.T
+        w = np.ascontiguousarray(noise[:, :q] @ model.G.T)
+        v = np.ascontiguousarray(noise[:, q:] + noise[:, :q] @ model.H.T)
+    else:
+        factor = psd_factor(np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]]))
+        noise = rng.standard_normal((N, n + p)) @ factor.T
+        w = np.ascontiguousarray(noise[:, :n])
+        v = np.ascontiguousarray(noise[:, n:])
     # x[k+1] = A x + [B I] [u; w],  y = C x + [D 0 I] [u; w; v]
     Bw = np.hstack([model.B, np.eye(n), np.zeros((n, p))])
     Dw = np.hstack([model.D, np.zeros((p, n)), np.eye(p)])
