@@ -367,8 +367,12 @@ def test_singular_q_for_full_information(files, capsys):
     (hb, b), (hs, s) = _table(folder / "b.csv"), _table(folder / "s.csv")
     assert hb == hs == ["k", "xhat1", "lower1", "upper1"]
     np.testing.assert_allclose(b, s, rtol=1e-12)
+    # with a bound far away, the constrained estimate over the noise's own space is the same
+    assert run(_estimate_args(model, data, folder / "c.csv", "--method", "batch",
+                              "--x-min", "-1e9")) == 0
+    np.testing.assert_allclose(_table(folder / "c.csv")[1][:, :2], s[:, :2], rtol=1e-10)
     fails(capsys, folder, _estimate_args(model, data, folder / "e.csv", "--method", "mhe"),
-          f"{model}: Q: constrained full-information and moving-horizon", "positive definite")
+          f"{model}: Q: moving-horizon estimation weighs", "positive definite")
 
 
 def test_prior_missing_from_the_model_file(files, capsys):

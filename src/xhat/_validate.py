@@ -375,6 +375,47 @@ def as_outputs(y: Any, p: int, name: str = "y") -> np.ndarray:
     return arr
 
 
+# What an estimator does with a missing (NaN) input: refuse it, or hold the last value given.
+INPUT_POLICIES = ("complete", "hold")
+
+
+def as_input_policy(value: Any) -> str:
+    """The ``inputs=`` policy of an estimator: "complete" (a missing input is an error) or
+    "hold" (a missing input keeps the last value, as a zero-order hold would)."""
+    return as_choice(value, "inputs", INPUT_POLICIES)
+
+
+def hold_missing(arr: np.ndarray, name: str) -> np.ndarray:
+    """``arr`` (..., N, m) with each NaN replaced by the last value before it in its component
+    (a copy when there is one); a NaN with no value before it is an error naming the sample."""
+    missing = np.isnan(arr)
+    if not missing.any():
+        return arr
+    first = missing[..., 0, :]
+    if first.any():
+        idx = np.argwhere(first)[0]
+        raise DataError(f"{name}: missing input at sample 0 (component {int(idx[-1])}) with "
+                        "inputs='hold': there is no earlier value to hold; give the first "
+                        "sample's inputs")
+    N = arr.shape[-2]
+    ticks = np.where(missing, 0, np.arange(N)[:, None])
+    last = np.maximum.accumulate(ticks, axis=-2)
+    return np.take_along_axis(arr, last, axis=-2)
+
+
+def held_inputs(u: Any, inputs: Any, m: int, name: str = "u") -> Any:
+    """``u`` as an estimator with the ``inputs=`` policy reads it: as it is for "complete"
+    (checked later, where a missing input is an error), each NaN filled with the last value
+    before it for "hold" (:func:`hold_missing`)."""
+    if as_input_policy(inputs) == "complete" or u is None:
+        return u
+    arr = as_real_array(series_blocks(u, name), name, allow_nan=True, allow_inf=True,
+                        copy=False, mask_missing=False)
+    if arr.ndim == 1 and m == 1:
+        arr = arr.reshape(-1, 1)
+    return hold_missing(arr, name) if arr.ndim >= 2 and arr.shape[-2] else arr
+
+
 def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u") -> np.ndarray:
     """Inputs ``(..., N, m)``. ``None`` means zero input, allowed only when not ``required``.
 
@@ -400,7 +441,7 @@ def as_inputs(u: Any, m: int, N: int | None, *, required: bool, name: str = "u")
             idx = np.argwhere(~np.isfinite(arr))[0]
             raise DataError(f"{name}: non-finite input {arr[tuple(idx)]} at sample "
                             f"{int(idx[-2])} (component {int(idx[-1])}); inputs cannot be "
-                            "missing")
+                            "missing (inputs='hold' keeps the last value given)")
         refuse_huge(arr, name, "sample")
     return arr
 

@@ -26,6 +26,7 @@ from ._validate import (
     as_batch_state,
     as_covariance,
     as_state,
+    held_inputs,
     model_and_data,
 )
 from .constraints import Constraints
@@ -276,6 +277,7 @@ def batch_estimate(
     x0: Any,
     P0: Any,
     constraints: Constraints | None = None,
+    inputs: str = "complete",
 ) -> BatchResult:
     """Estimate the whole state trajectory by minimizing the lab's cost J (section 3).
 
@@ -303,6 +305,9 @@ def batch_estimate(
     constraints : Constraints, optional
         Bounds on states and noises, ``G x <= h``; the sparse QP is solved exactly (active
         bounds met bitwise), with Clarabel and OSQP to find the active set when needed.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means: an error ("complete"), or the last value given before
+        it, held as a zero-order hold would ("hold").
 
     Returns
     -------
@@ -318,6 +323,7 @@ def batch_estimate(
     >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
     True
     """
+    u = held_inputs(u, inputs, model.m)
     y3, u3, batch = as_batch(model, y, u)
     x03 = as_batch_state(x0, "x0", model.n, batch)
     P0inv = _prior_information(as_covariance(P0, "P0", model.n))
@@ -516,7 +522,8 @@ def _reshape(r: BatchResult, batch: tuple[int, ...]) -> BatchResult:
                        float(r.cost[0]) if not batch else r.cost.reshape(batch), cov, r.status)
 
 
-def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any):
+def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any,
+                  inputs: str = "complete"):
     """The full-information problem as a cvxpy ``Problem``, to extend with any convex term.
 
     The noise weights enter as ``sum_squares(F @ r)`` with ``F' F`` the inverse covariance,
@@ -529,6 +536,9 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     u : (N, m) array_like, optional
     x0 : (n,) array_like
     P0 : (n, n) array_like
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means: an error ("complete"), or the last value given before
+        it, held as a zero-order hold would ("hold").
 
     Returns
     -------
@@ -550,7 +560,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     """
     import cvxpy as cp
 
-    y, u = model_and_data(model, y, u)
+    y, u = model_and_data(model, y, held_inputs(u, inputs, model.m))
     x0 = as_state(x0, "x0", model.n)
     P0inv = _prior_information(as_covariance(P0, "P0", model.n))
     n = model.n

@@ -17,6 +17,7 @@ from ._validate import (
     as_covariance,
     as_estimate_kind,
     as_probability,
+    held_inputs,
 )
 from .exceptions import NumericalError, ShapeError
 from .model import LinearModel
@@ -158,7 +159,7 @@ def psd_factor(M: np.ndarray) -> np.ndarray:
 
 def kalman_filter(
     model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard",
-    store: str = "all",
+    store: str = "all", inputs: str = "complete",
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
 
@@ -198,6 +199,9 @@ def kalman_filter(
     store : {"all", "means"}
         "means" keeps only ``predicted_means``, ``filtered_means`` and ``log_likelihood`` (the
         other fields are None), so a record of 10^8 samples fits in memory.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means: an error ("complete"), or the last value given before
+        it, held as a zero-order hold would ("hold").
 
     Returns
     -------
@@ -213,7 +217,7 @@ def kalman_filter(
     >>> round(float(r.gains[0, 0, 0]), 4), round(float(r.predicted_covariances[1, 0, 0]), 4)
     (0.1774, 0.2605)
     """
-    y3, u3, batch = as_batch(model, y, u)
+    y3, u3, batch = as_batch(model, y, held_inputs(u, inputs, model.m))
     n = model.n
     x03 = as_batch_state(x0, "x0", n, batch)
     P0 = as_covariance(P0, "P0", n)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from . import _kernels, _memory
-from ._validate import as_batch
+from ._validate import as_batch, held_inputs
 from .exceptions import NumericalError
 from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
 from .model import LinearModel
@@ -69,7 +69,7 @@ class SmootherResult:
 
 
 def rts_smoother(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, inputs: str = "complete"
 ) -> SmootherResult:
     """Smooth a record with the Rauch-Tung-Striebel recursion.
 
@@ -86,6 +86,9 @@ def rts_smoother(
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means: an error ("complete"), or the last value given before
+        it, held as a zero-order hold would ("hold").
 
     Returns
     -------
@@ -100,6 +103,7 @@ def rts_smoother(
     >>> s.means.shape, bool(s.covariances[10, 0, 0] < 0.4602)
     ((51, 1), True)
     """
+    u = held_inputs(u, inputs, model.m)
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")

@@ -20,6 +20,7 @@ from ._validate import (
     as_positive_int,
     as_square,
     check_model,
+    held_inputs,
 )
 from .exceptions import DataError, NotDetectableError, ShapeError
 from .kalman import KalmanResult, _assemble, _Covariances, _means, check_finite
@@ -319,7 +320,7 @@ def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
 
 
 def steady_state_filter(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, inputs: str = "complete"
 ) -> KalmanResult:
     """The Kalman filter with the constant steady-state gain (lab section 5).
 
@@ -335,6 +336,9 @@ def steady_state_filter(
     u : (N, m) array_like, optional
     x0 : (n,) array_like
         Initial estimate.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means: an error ("complete"), or the last value given before
+        it, held as a zero-order hold would ("hold").
 
     Returns
     -------
@@ -348,7 +352,7 @@ def steady_state_filter(
     0.3981
     """
     ss = steady_state(model)
-    y3, u3, batch = as_batch(model, y, u)
+    y3, u3, batch = as_batch(model, y, held_inputs(u, inputs, model.m))
     _refuse_missing(y3)
     x03 = as_batch_state(x0, "x0", model.n, batch)
     Re = model.C @ ss.P @ model.C.T + model.Ry

@@ -10,6 +10,7 @@ import numpy as np
 from ._validate import (
     all_finite,
     as_covariance,
+    as_input_policy,
     as_real_array,
     as_state,
     check_model,
@@ -61,6 +62,9 @@ class KalmanFilter:
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``, positive semi-definite.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) component of ``u_k`` means: an error ("complete"), or the last
+        value given for it, held as a zero-order hold would ("hold").
 
     Attributes
     ----------
@@ -97,9 +101,12 @@ class KalmanFilter:
     True
     """
 
-    def __init__(self, model: LinearModel, *, x0: Any, P0: Any) -> None:
+    def __init__(self, model: LinearModel, *, x0: Any, P0: Any,
+                 inputs: str = "complete") -> None:
         check_model(model)
         self._model = model
+        self._hold = as_input_policy(inputs) == "hold"
+        self._u: np.ndarray | None = None  # the last input given, for inputs="hold"
         self._x = _frozen(as_state(x0, "x0", model.n))
         self._P = _frozen(as_covariance(P0, "P0", model.n))
         self._step: _Step | None = None
@@ -194,10 +201,13 @@ class KalmanFilter:
         """
         model = self._model
         y = _measurement(y_k, model.p)
-        u = _input(u_k, model.m, model.inputs_required)
+        held = (self._u if self._u is not None else np.full(model.m, np.nan)) if self._hold \
+            else None
+        u = _input(u_k, model.m, model.inputs_required, held)
         step, x_next, P_next = _step(model, self._x, self._P, y, u, self._count)
         # everything computed and checked: only now does the filter change
         self._step, self._x, self._P = step, x_next, P_next
+        self._u = u
         self._count += 1
         return x_next.copy()
 
@@ -217,13 +227,23 @@ def _measurement(value: Any, p: int) -> np.ndarray:
     return arr
 
 
-def _input(value: Any, m: int, required: bool) -> np.ndarray:
+def _input(value: Any, m: int, required: bool, held: np.ndarray | None = None
+           ) -> np.ndarray:
+    """``u_k`` checked; with ``held`` (the last input, inputs="hold") a NaN takes its value."""
     if value is None:
         if required:
             raise ShapeError(f"u_k: expected an input of shape ({m},) since the model's B or D "
                              "is nonzero, got None")
         return np.zeros(m)
-    arr = _vector(as_real_array(value, "u_k"), "u_k", m)
+    if held is None:
+        arr = _vector(as_real_array(value, "u_k"), "u_k", m)
+    else:
+        arr = _vector(as_real_array(value, "u_k", allow_nan=True), "u_k", m)
+        arr = np.where(np.isnan(arr), held, arr)
+        if np.isnan(arr).any():
+            j = int(np.flatnonzero(np.isnan(arr))[0])
+            raise DataError(f"u_k: missing input (component {j}) at the first update with "
+                            "inputs='hold': there is no earlier value to hold")
     refuse_huge(arr, "u_k")
     return arr
 
