@@ -25,6 +25,7 @@ BIG = 1e30  # DAQP's stand-in for an absent bound
 PRIMAL_TOL = 1e-9  # DAQP's feasibility tolerance, in the scaled variables (standard deviations)
 QP_TOL = 1e-10  # Clarabel's and OSQP's tolerances, also in the scaled variables
 ACTIVE = np.ones(1)  # multipliers that say "a constraint is active"
+EQUALITY = 5  # DAQP's sense of an equality row: active (1) and immutable (4)
 _daqp = None  # imported on the first constrained solve
 
 
@@ -36,21 +37,24 @@ class ScaledQP:
     scaled to about unit norm (the state box to the identity, which DAQP takes as simple
     bounds), so DAQP's absolute tolerances mean the same whatever the units of the states. The
     scales are powers of two: scaling is exact, and a bound met in ``z`` is met in ``X``.
+    The last ``eq`` rows are equalities (``lo == hi``: a singular noise covariance confines
+    each step's noise to its range); they are not part of the feasibility test ``rows``.
     """
 
     H: np.ndarray        # (Kn, Kn), diagonal in [1/4, 1)
     D: np.ndarray        # (Kn,)
-    scale: np.ndarray    # (r,) row scales: scaled bounds are scale * bounds
-    rows: np.ndarray     # (r, Kn) scale * A, in the unscaled X (the feasibility test)
-    rest: np.ndarray     # the rows past the state box, in z (DAQP's A)
-    sense: np.ndarray    # (r,) int32 zeros
+    scale: np.ndarray    # (r + eq,) row scales: scaled bounds are scale * bounds
+    rows: np.ndarray     # (r, Kn) scale * A of the inequalities, in the unscaled X
+    rest: np.ndarray     # the rows past the state box, equalities last, in z (DAQP's A)
+    sense: np.ndarray    # (r + eq,) int32: zeros, then EQUALITY
     box: bool            # the first Kn rows are the state box
     inv_last: np.ndarray  # (n,) 1 / D of the last state
+    eq: int = 0          # equality rows at the end
 
     def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Original bounds (absent: +-inf or +-BIG) in the scaled rows."""
-        return (np.where(lo > -BIG, lo * self.scale, -BIG),
-                np.where(hi < BIG, hi * self.scale, BIG))
+        """Original bounds (absent: +-inf or +-BIG) of the first ``len(lo)`` rows, scaled."""
+        scale = self.scale[:len(lo)]
+        return (np.where(lo > -BIG, lo * scale, -BIG), np.where(hi < BIG, hi * scale, BIG))
 
     def sparse_rows(self) -> sp.csr_matrix:
         """All rows in the scaled variables, for the sparse fallback solvers."""
@@ -69,8 +73,10 @@ def scaling(H_diag: np.ndarray, sample: int) -> np.ndarray:
     return power_of_two(np.sqrt(H_diag))
 
 
-def scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int) -> ScaledQP:
-    """Scale a dense window QP ``H``, rows ``A`` (see :class:`ScaledQP`)."""
+def scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int,
+              eq: int = 0) -> ScaledQP:
+    """Scale a dense window QP ``H``, rows ``A`` whose last ``eq`` are equalities (see
+    :class:`ScaledQP`)."""
     D = scaling(np.diag(H), sample)
     Hs = H / D[:, None] / D[None, :]
     AD = A / D[None, :]
@@ -78,10 +84,13 @@ def scaled_qp(H: np.ndarray, A: np.ndarray, n: int, box: bool, sample: int) -> S
     Kn = len(D)
     if box:
         scale[:Kn] = D  # z = D x: the box rows stay the identity
-    rows = np.ascontiguousarray(A * scale[:, None])
+    r = len(A) - eq
+    rows = np.ascontiguousarray(A[:r] * scale[:r, None])
     rest = np.ascontiguousarray((AD * scale[:, None])[Kn:] if box else AD * scale[:, None])
-    return ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest,
-                     np.zeros(len(A), dtype=np.int32), box, 1.0 / D[Kn - n:])
+    sense = np.zeros(len(A), dtype=np.int32)
+    sense[r:] = EQUALITY
+    return ScaledQP(np.ascontiguousarray(Hs), D, scale, rows, rest, sense, box,
+                    1.0 / D[Kn - n:], eq)
 
 def daqp_solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, hi: np.ndarray, lo: np.ndarray,
                 sense: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
@@ -106,13 +115,17 @@ def clarabel_solve(H: sp.spmatrix, f: np.ndarray, A: sp.csr_matrix, lo: np.ndarr
     try:
         import clarabel
 
-        up, dn = hi < BIG, lo > -BIG
-        Ac = sp.vstack([A[up], -A[dn]], format="csc")
-        b = np.concatenate([hi[up], -lo[dn]])
+        # equalities (lo == hi) as a zero cone: as two inequalities they leave no interior
+        same = lo == hi
+        up, dn = (hi < BIG) & ~same, (lo > -BIG) & ~same
+        Ac = sp.vstack([A[same], A[up], -A[dn]], format="csc")
+        b = np.concatenate([hi[same], hi[up], -lo[dn]])
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = QP_TOL
-        cones = [clarabel.NonnegativeConeT(Ac.shape[0])] if Ac.shape[0] else []
+        cones = [clarabel.ZeroConeT(int(same.sum()))] if same.any() else []
+        if Ac.shape[0] > same.sum():
+            cones.append(clarabel.NonnegativeConeT(Ac.shape[0] - int(same.sum())))
         sol = clarabel.DefaultSolver(sp.triu(H, format="csc"), np.asarray(f, dtype=float), Ac,
                                      b, cones, settings).solve()
         status = str(sol.status)
@@ -159,12 +172,14 @@ def dense_hessian(Hd: np.ndarray, Hs: np.ndarray) -> np.ndarray:
 def solve_dense(qp: ScaledQP, f: np.ndarray, lo: np.ndarray, hi: np.ndarray, t: int,
                 n: int) -> tuple[np.ndarray, bool]:
     """A scaled dense window QP by DAQP, by the sparse solvers if DAQP fails: the window's
-    last state and whether a constraint is active."""
+    last state and whether a constraint (not an equality) is active."""
     z, flag, lam = daqp_solve(qp.H, f, qp.rest, hi, lo, qp.sense)
     if flag < 1:
         reason = DAQP_FLAGS.get(flag, f"exit flag {flag}")
         z = solve_sparse(sp.csc_matrix(qp.H), f, qp.sparse_rows(), lo, hi, t, reason)
         lam = ACTIVE
+    elif qp.eq:
+        lam = lam[:len(lam) - qp.eq]  # an equality's multiplier says nothing about bounds
     within_stand_ins(z, t)
     # the solvers meet bounds to their tolerance; on the state box, projecting is exact
     last = np.empty(n)
@@ -216,3 +231,41 @@ def dense_solve(H: np.ndarray, rhs: np.ndarray, sample: int) -> np.ndarray:
         raise NumericalError(f"the MHE window Hessian at sample {sample} is singular; the "
                              "model's Q (or the arrival covariance) is too ill-conditioned")
     return out
+
+
+def equality_solve(H: sp.spmatrix, Ae: sp.spmatrix, b: np.ndarray, sample: int) -> np.ndarray:
+    """The solution of the KKT system ``[[H, Ae'], [Ae, 0]] [X; lam] = b`` (b (Kn + e,) or
+    (Kn + e, k)): the minimizer of ``X'HX - 2 b_X'X`` subject to ``Ae X = b_e``, exactly.
+
+    Solved sparse (the window's KKT matrix is banded), in scaled variables (``H``'s diagonal
+    about one, every row of ``Ae`` about unit norm, powers of two: exact), with one step of
+    iterative refinement; a singular or non-finite system is a NumericalError naming the
+    sample.
+    """
+    from scipy.sparse.linalg import splu
+
+    Kn = H.shape[0]
+    D = scaling(H.diagonal(), sample)
+    Dinv = sp.diags(1.0 / D)
+    AD = (sp.csr_matrix(Ae) @ Dinv).tocsr()
+    norms = np.sqrt(np.asarray(AD.multiply(AD).sum(axis=1)).reshape(-1))
+    if not np.all(norms > 0.0):
+        raise NumericalError(f"the MHE window at sample {sample}: an equality on the noise "
+                             "has no coefficients; the model's noise covariance is degenerate")
+    S = 1.0 / power_of_two(norms)
+    T = np.concatenate([1.0 / D, S])  # KKT = T^-1 K_s T^-1 with K_s the scaled system
+    As = (sp.diags(S) @ AD).tocsr()
+    Ks = sp.bmat([[Dinv @ H @ Dinv, As.T], [As, None]], format="csc")
+    rhs = (b.T * T).T
+    try:
+        with np.errstate(all="ignore"):
+            lu = splu(Ks)
+            z = lu.solve(rhs)
+            z += lu.solve(rhs - Ks @ z)  # one refinement step: round-off of the pivoting
+    except RuntimeError:  # scipy's "Factor is exactly singular"
+        z = None
+    if z is None or not np.all(np.isfinite(z)):
+        raise NumericalError(f"the MHE window at sample {sample}: its equality-constrained "
+                             "normal equations are singular; the model's Q (or the arrival "
+                             f"covariance) is too ill-conditioned (window of {Kn} unknowns)")
+    return (z.T * T).T

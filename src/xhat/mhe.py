@@ -54,10 +54,13 @@ from ._validate import (
     describe,
 )
 from .batch import (
+    InformationForm,
     _prior_information,
     _weights,
     block_tridiagonal_matrix,
     information_form,
+    noise_equalities,
+    noise_weight,
 )
 from .constraints import Constraints
 from .exceptions import DataError, NumericalError, ShapeError
@@ -216,7 +219,7 @@ class MovingHorizonEstimator:
     # settings shared (read-only) by the fresh estimators of :meth:`run`
     _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_P0inv",
                "_blocks", "_stack", "_P_steady_inv", "_state_box", "_rows_per_sample",
-               "_dense_budget")
+               "_dense_budget", "_singular")
 
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
                  arrival: str = "kalman", constraints: Constraints | None = None) -> None:
@@ -234,11 +237,10 @@ class MovingHorizonEstimator:
         self._P0 = _no_overflow(as_covariance, P0, "P0", n)
         self._P0inv = _prior_information(self._P0)
         self._blocks = _weights(model, np.ones(p, bool))
-        if self._blocks["E"].shape[0]:
-            raise ShapeError(
-                "Q: moving-horizon estimation weighs the noise by [[Qx, Sxy], [Sxy', Ry]]^-1, so "
-                "it needs it positive definite; got a singular joint covariance (noise through "
-                "G with q < n; kalman_filter, rts_smoother and batch_estimate handle it)")
+        # a singular joint noise covariance (noise through G, q < n): every window carries the
+        # equalities E z_k = 0 that keep its noise in its own space; decided once, here, so
+        # that a definite model's hot paths do no new work
+        self._singular = bool(self._blocks["E"].shape[0])
         self._stack = {k: np.ascontiguousarray(v[None]) for k, v in self._blocks.items()
                        if k != "E"}
         c = self.constraints
@@ -260,7 +262,14 @@ class MovingHorizonEstimator:
         if self.arrival == "steady":
             from .steady import steady_state
 
-            self._P_steady_inv = _prior_information(steady_state(model).P)
+            P_ss = steady_state(model).P
+            if noise_weight(P_ss)[1].shape[0]:
+                raise ShapeError(
+                    "arrival: 'steady' weighs the window's first state by P_ss^-1, the inverse "
+                    "of the steady-state covariance, but this model's P_ss is singular (a part "
+                    "of the state that no noise reaches, whose uncertainty dies out); use "
+                    "arrival='kalman' or 'fixed'")
+            self._P_steady_inv = _prior_information(P_ss)
         self._start(horizon, _Cache())
 
     def _start(self, horizon: int, cache: _Cache) -> None:
@@ -643,17 +652,37 @@ class MovingHorizonEstimator:
             cache.key = key
         return cache.map
 
-    def _linear_map(self, Pinv: np.ndarray, t: int) -> _LinearMap:
-        """``Kx``, ``Kd`` from the last block column of ``H^-1`` (n block-tridiagonal solves):
-        O(L n^3) time and O(L n (n + p + m)) memory, no dense window matrix."""
+    def _full_hessian(self, Pinv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The full gap-free window's block normal equations: diagonal and sub-diagonal."""
         n, L = self._n, self.horizon
         b = self._blocks
-        K = L + 1
-        Hd = np.empty((K, n, n))
+        Hd = np.empty((L + 1, n, n))
         Hd[:] = b["Hkk"] + b["Hnn"]
         Hd[0] = b["Hkk"] + Pinv
         Hd[-1] = b["Hnn"]
-        Hs = np.ascontiguousarray(np.broadcast_to(b["Hoff"], (L, n, n)))
+        return Hd, np.ascontiguousarray(np.broadcast_to(b["Hoff"], (L, n, n)))
+
+    def _full_equalities(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """The full gap-free window's equalities ``E z_k = 0`` on its states, step by step:
+        ``Ae X = Be d`` with ``Ae`` (L s, (L + 1) n) and, per step, ``Be`` (s, p + m) on that
+        step's data ``[y_j, u_j]`` (see :func:`xhat.batch.noise_equalities`)."""
+        model = self.model
+        n, L = self._n, self.horizon
+        E = self._blocks["E"]
+        Ew, Ev = E[:, :n], E[:, n:]
+        left = -(Ew @ model.A + Ev @ model.C)
+        Ae = (sp.kron(sp.eye(L, L + 1), left) + sp.kron(sp.eye(L, L + 1, k=1), Ew)).tocsr()
+        return Ae, np.hstack([-Ev, Ew @ model.B + Ev @ model.D])
+
+    def _linear_map(self, Pinv: np.ndarray, t: int) -> _LinearMap:
+        """``Kx``, ``Kd`` from the last block column of ``H^-1`` (n block-tridiagonal solves):
+        O(L n^3) time and O(L n (n + p + m)) memory, no dense window matrix."""
+        if self._singular:
+            return self._linear_map_constrained(Pinv, t)
+        n, L = self._n, self.horizon
+        b = self._blocks
+        K = L + 1
+        Hd, Hs = self._full_hessian(Pinv)
         Z = np.empty((n, K, n))
         for c in range(n):
             rhs = np.zeros((K, n))
@@ -671,6 +700,30 @@ class MovingHorizonEstimator:
         return _LinearMap(np.ascontiguousarray(Z[:, 0] @ Pinv),
                           np.ascontiguousarray(Kd.reshape(n, -1)))
 
+    def _linear_map_constrained(self, Pinv: np.ndarray, t: int) -> _LinearMap:
+        """``_linear_map`` with the window's equalities: the last state of the exact
+        equality-constrained least-squares solution, ``[X; lam] = KKT^-1 [R v; Be d]``, is
+        read from the last block column of ``KKT^-1`` (n solves of the banded KKT system:
+        still O(L) time and memory)."""
+        n, L = self._n, self.horizon
+        b = self._blocks
+        K = L + 1
+        Hd, Hs = self._full_hessian(Pinv)
+        Ae, Be = self._full_equalities()
+        s = Be.shape[0]
+        e_last = np.zeros((K * n + L * s, n))
+        e_last[L * n:K * n] = np.eye(n)
+        Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), Ae, e_last, t)
+        ZX = Z[:K * n].reshape(K, n, n)  # ZX[k, i, c]: state k, component i; column c
+        Zl = Z[K * n:].reshape(L, s, n)
+        step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
+        step_next = np.hstack([b["Jy_next"], b["Ju_next"]])
+        Kd = (np.einsum("kic,ij->ckj", ZX[:-1], step_k)
+              + np.einsum("kic,ij->ckj", ZX[1:], step_next)
+              + np.einsum("kic,ij->ckj", Zl, Be))
+        return _LinearMap(np.ascontiguousarray(ZX[0].T @ Pinv),
+                          np.ascontiguousarray(Kd.reshape(n, -1)))
+
     def _qp_map(self, Pinv: np.ndarray, t: int) -> _QPMap | None:
         """The constrained full window's dense QP data as affine maps of ``[xbar; d]``."""
         n, p, m, L = self._n, self._p, self._m, self.horizon
@@ -682,11 +735,8 @@ class MovingHorizonEstimator:
             return None
         A, lo0, hi0, Lo, Hi = bounds
         b = self._blocks
-        Hd = np.empty((K, n, n))
-        Hd[:] = b["Hkk"] + b["Hnn"]
-        Hd[0] = b["Hkk"] + Pinv
-        Hd[-1] = b["Hnn"]
-        H = _window_qp.dense_hessian(Hd, np.broadcast_to(b["Hoff"], (L, n, n)))
+        Hd, Hs = self._full_hessian(Pinv)
+        H = _window_qp.dense_hessian(Hd, Hs)
         R = np.zeros((Kn, n + q))  # [Rx, Rd]: H X = R [xbar; d]
         R[:n, :n] = Pinv
         step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
@@ -695,13 +745,28 @@ class MovingHorizonEstimator:
             cols = slice(n + j * (p + m), n + (j + 1) * (p + m))
             R[j * n:(j + 1) * n, cols] = step_k
             R[(j + 1) * n:(j + 2) * n, cols] = step_next
-        X = _window_qp.dense_solve(H, R, t)
-        qp = _window_qp.scaled_qp(H, A, n, self._state_box, t)
+        if not self._singular:
+            X = _window_qp.dense_solve(H, R, t)
+            qp = _window_qp.scaled_qp(H, A, n, self._state_box, t)
+            eq_rows = np.zeros((0, n + q))
+        else:
+            # X: the equality-constrained minimizer; the equalities Ae X = Be d go to DAQP as
+            # equality rows, their right side appended to the map's bounds
+            Ae, Be1 = self._full_equalities()
+            Be = np.kron(np.eye(L), Be1)
+            e = Be.shape[0]
+            Z = _window_qp.equality_solve(sp.csc_matrix(H), Ae,
+                                          np.vstack([R, np.hstack([np.zeros((e, n)), Be])]), t)
+            X = Z[:Kn]
+            qp = _window_qp.scaled_qp(H, np.vstack([A, Ae.toarray()]), n, self._state_box, t,
+                                      eq=e)
+            eq_rows = np.hstack([np.zeros((e, n)), Be * qp.scale[len(lo0):, None]])
         slo, shi = qp.bounds(lo0, hi0)
         pad = np.zeros((len(lo0), n))
-        G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:, None]]),
-                       np.hstack([pad, Hi * qp.scale[:, None]])])
-        g0 = np.concatenate([np.zeros(2 * Kn), slo, shi])
+        r = len(lo0)
+        G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:r, None]]),
+                       np.hstack([pad, Hi * qp.scale[:r, None]]), eq_rows])
+        g0 = np.concatenate([np.zeros(2 * Kn), slo, shi, np.zeros(len(eq_rows))])
         return _QPMap(qp, np.ascontiguousarray(G), g0)
 
     def _full_bounds(self) -> tuple[np.ndarray, ...] | None:
@@ -714,7 +779,8 @@ class MovingHorizonEstimator:
         model = self.model
         n, p, m, L = self._n, self._p, self._m, self.horizon
         q = L * (p + m)
-        if not self._dense_ok((L + 1) * n, self._rows_per_sample * (L + 1), q):
+        eq = L * self._blocks["E"].shape[0]
+        if not self._dense_ok((L + 1) * n, self._rows_per_sample * (L + 1) + eq, q):
             cache.bounds = ()
             return None
 
@@ -748,9 +814,12 @@ class MovingHorizonEstimator:
         Kn = len(qp.D)
         if not solve:
             return buf[Kn - self._n:Kn].copy(), False
-        r = len(qp.scale)
-        return _window_qp.solve_dense(qp, buf[Kn:2 * Kn], buf[2 * Kn:2 * Kn + r],
-                                      buf[2 * Kn + r:], t, self._n)
+        r = len(qp.scale) - qp.eq
+        lo, hi = buf[2 * Kn:2 * Kn + r], buf[2 * Kn + r:2 * Kn + 2 * r]
+        if qp.eq:
+            lo = np.concatenate([lo, buf[2 * Kn + 2 * r:]])
+            hi = np.concatenate([hi, buf[2 * Kn + 2 * r:]])
+        return _window_qp.solve_dense(qp, buf[Kn:2 * Kn], lo, hi, t, self._n)
 
     # --------------------------------------------------------------------- one window
     def _solve_window(self, window: np.ndarray, xbar: np.ndarray, s: int, t: int,
@@ -763,7 +832,12 @@ class MovingHorizonEstimator:
         y_w = np.ascontiguousarray(window[:, :p])
         u_w = np.ascontiguousarray(window[:, p:])
         Pinv = self._arrival(s)
-        if missing:
+        eqs = None
+        if self._singular:
+            form = information_form(model, y_w, u_w, xbar, Pinv)
+            Hd, Hs, rhs = form.Hd, form.Hs, form.rhs
+            eqs = self._equalities(form, y_w, u_w)
+        elif missing:
             form = information_form(model, y_w, u_w, xbar, Pinv)
             Hd, Hs, rhs = form.Hd, form.Hs, form.rhs
         else:
@@ -772,12 +846,17 @@ class MovingHorizonEstimator:
             _kernels.information_assemble(np.zeros(L, dtype=np.int64), st["Hkk"], st["Hnn"],
                                           st["Hoff"], st["Ju_next"], st["Jy_next"], st["Ju_k"],
                                           st["Jy_k"], y_w, u_w, Pinv, Pinv @ xbar, Hd, Hs, rhs)
-        X = np.empty_like(rhs)
-        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
-        if failed >= 0:
-            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
-                                 "definite; the model's Q (or the arrival covariance) is too "
-                                 "ill-conditioned")
+        if eqs is None:
+            X = np.empty_like(rhs)
+            failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
+            if failed >= 0:
+                raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
+                                     "definite; the model's Q (or the arrival covariance) is "
+                                     "too ill-conditioned")
+        else:  # the exact minimizer on the equalities
+            Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), eqs[0],
+                                          np.concatenate([rhs.reshape(-1), eqs[1]]), t)
+            X = Z[:rhs.size].reshape(rhs.shape)
         if self.constraints is None:
             return X[-1].copy(), False
         bounds = None if missing or L < self.horizon else self._full_bounds()
@@ -794,9 +873,15 @@ class MovingHorizonEstimator:
         lo = np.where(lo > -_window_qp.BIG, lo, -_window_qp.BIG)
         hi = np.where(hi < _window_qp.BIG, hi, _window_qp.BIG)
         Kn = X.size
+        eq = 0
+        if eqs is not None:  # the equalities join the rows, last, with lo == hi
+            eq = len(eqs[1])
+            A = sp.vstack([sp.csr_matrix(A), eqs[0]], format="csr")
+            lo, hi = np.concatenate([lo, eqs[1]]), np.concatenate([hi, eqs[1]])
         if self._dense_ok(Kn, len(lo), 0):
-            A = A if bounds is not None else A.toarray()
-            qp = _window_qp.scaled_qp(_window_qp.dense_hessian(Hd, Hs), A, n, self._state_box, t)
+            A = A if isinstance(A, np.ndarray) else A.toarray()
+            qp = _window_qp.scaled_qp(_window_qp.dense_hessian(Hd, Hs), A, n, self._state_box, t,
+                                      eq=eq)
             slo, shi = qp.bounds(lo, hi)
             return _window_qp.solve_dense(qp, -rhs.reshape(-1) / qp.D, slo, shi, t, self._n)
         # too large for a dense active-set solver: the same scaled problem, sparse
@@ -815,6 +900,15 @@ class MovingHorizonEstimator:
         if self._state_box:  # the solver meets bounds to its tolerance; projecting is exact
             np.clip(last, lo[Kn - n:Kn], hi[Kn - n:Kn], out=last)
         return last, True
+
+    def _equalities(self, form: InformationForm, y_w: np.ndarray, u_w: np.ndarray
+                    ) -> tuple[sp.csr_matrix, np.ndarray] | None:
+        """A window's equalities ``Ae X = be`` (every step's noise in the range of its
+        covariance); None when none of its observation patterns has any."""
+        if not any(_weights(self.model, obs)["E"].shape[0] for obs in form.observed):
+            return None
+        return noise_equalities(self.model, form, y_w, u_w)
+
 
 def _no_overflow(check: Any, value: Any, name: str, n: int) -> np.ndarray:
     """``check(value, name, n)``, with a Python int beyond float range a DataError."""
