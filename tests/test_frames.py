@@ -99,7 +99,7 @@ def test_predicted_means_extend_a_datetime_index_by_one_period():
     assert (df.index[:-1] == t).all()
     np.testing.assert_array_equal(df.to_numpy(), r.predicted_means)
     filtered = xhat.to_pandas(r, which="filtered", index=pd.Series(y, index=t))
-    assert (filtered.index == t).all() and list(filtered.columns) == ["x1"]
+    assert (filtered.index == t).all() and list(filtered.columns) == ["V"]  # the model names its state
     np.testing.assert_array_equal(filtered.to_numpy(), r.filtered_means)
 
 
@@ -327,3 +327,101 @@ def test_hold_keeps_the_inputs_over_missing_time_stamps():
         xhat.on_grid(log, "2s", hold="v")
     with pytest.raises(xhat.ShapeError, match="hold: a Series has no columns"):
         xhat.on_grid(log["u"], "2s", hold="u")
+
+
+def test_results_come_back_indexed_like_the_data_and_named_like_the_model():
+    t = pd.date_range("2024-03-01", periods=6, freq="min", name="time")
+    y = pd.Series([2.0, 2.1, np.nan, 2.2, 2.0, 1.9], index=t)
+    model = xhat.tank()
+    for r in (xhat.kalman_filter(model, y, np.ones(6), x0=10.0, P0=0.2),
+              xhat.rts_smoother(model, y, np.ones(6), x0=10.0, P0=0.2),
+              xhat.batch_estimate(model, y, np.ones(6), x0=10.0, P0=0.2)):
+        df = r.to_pandas(level=0.9)
+        assert list(df.columns) == ["V", "V_lower", "V_upper"]
+        assert (df.index[:-1] == t).all() and df.index[-1] == t[-1] + pd.Timedelta("1min")
+        assert df.index.name == "time"
+    # arrays carry no time: rows are numbered, states named by the model
+    r = xhat.kalman_filter(model, y.to_numpy(), np.ones(6), x0=10.0, P0=0.2)
+    assert list(r.to_pandas().index) == list(range(7))
+
+
+def _wide(rng, units=("north", "south", "east"), N=30):
+    model = xhat.tank()
+    t = pd.date_range("2024-03-01", periods=N, freq="10s", name="time")
+    cols = {}
+    for i, name in enumerate(units):
+        cols[name] = xhat.simulate(model, np.ones(N), 10.0 + i, seed=i).y[:, 0]
+    y = pd.DataFrame(cols, index=t)
+    y.iloc[4, 1] = np.nan
+    return model, y
+
+
+def test_series_along_columns_equal_each_series_alone():
+    model, y = _wide(np.random.default_rng(0))
+    r = xhat.kalman_filter(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="columns")
+    assert r.predicted_means.shape == (3, len(y) + 1, 1)
+    for i, name in enumerate(y.columns):
+        one = xhat.kalman_filter(model, y[name], np.ones(len(y)), x0=10.0, P0=0.2)
+        np.testing.assert_array_equal(r.predicted_means[i], one.predicted_means)
+    df = r.to_pandas()
+    assert df.index.names == ["series", "time"]
+    assert list(df.index.get_level_values(0).unique()) == ["north", "south", "east"]
+    assert df.loc["south"].index[0] == y.index[0]
+    np.testing.assert_array_equal(df.loc["east"].to_numpy(), r.predicted_means[2])
+    s = xhat.rts_smoother(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="columns")
+    b = xhat.batch_estimate(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="columns")
+    np.testing.assert_allclose(b.means, s.means, rtol=1e-10)
+
+
+def test_per_series_inputs_and_outputs_in_two_column_levels():
+    rng = np.random.default_rng(1)
+    model = xhat.LinearModel(np.diag([0.9, 0.5]), np.eye(2), np.eye(2), Q=np.eye(2),
+                             R=np.eye(2))
+    N = 12
+    t = pd.RangeIndex(N, name="k")
+    ys = rng.standard_normal((2, N, 2))
+    us = rng.standard_normal((2, N, 2))
+    ycols = pd.MultiIndex.from_product([["a", "b"], ["y1", "y2"]])
+    ucols = pd.MultiIndex.from_product([["a", "b"], ["u1", "u2"]])
+    y = pd.DataFrame(np.hstack([ys[0], ys[1]]), index=t, columns=ycols)
+    u = pd.DataFrame(np.hstack([us[0], us[1]]), index=t, columns=ucols)
+    r = xhat.kalman_filter(model, y, u, x0=np.zeros(2), P0=np.eye(2), series="columns")
+    want = xhat.kalman_filter(model, ys, us, x0=np.zeros(2), P0=np.eye(2))
+    np.testing.assert_array_equal(r.filtered_means, want.filtered_means)
+    # inputs shared by every series: a plain (N, m) frame
+    shared = pd.DataFrame(us[0], index=t, columns=["u1", "u2"])
+    r2 = xhat.kalman_filter(model, y, shared, x0=np.zeros(2), P0=np.eye(2), series="columns")
+    want2 = xhat.kalman_filter(model, ys, us[0], x0=np.zeros(2), P0=np.eye(2))
+    np.testing.assert_array_equal(r2.filtered_means, want2.filtered_means)
+
+
+def test_the_orientation_is_never_guessed():
+    model, y = _wide(np.random.default_rng(2))
+    with pytest.raises(xhat.ShapeError, match="series='columns'"):
+        xhat.kalman_filter(model, y, np.ones(len(y)), x0=10.0, P0=0.2)
+    with pytest.raises(xhat.ShapeError, match="series: 'rows' needs y with a MultiIndex"):
+        xhat.kalman_filter(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="rows")
+    with pytest.raises(xhat.ShapeError, match="series: expected one of 'rows', 'columns'"):
+        xhat.kalman_filter(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="cols")
+    with pytest.raises(xhat.ShapeError, match="series: 'columns' names an axis of a pandas"):
+        xhat.kalman_filter(model, y.to_numpy(), np.ones(len(y)), x0=10.0, P0=0.2,
+                           series="columns")
+    two = xhat.LinearModel(np.eye(2) * 0.5, None, np.eye(2), Q=np.eye(2), R=np.eye(2))
+    with pytest.raises(xhat.ShapeError, match="y: with series='columns' a flat DataFrame"):
+        xhat.kalman_filter(two, y, x0=np.zeros(2), P0=np.eye(2), series="columns")
+    bad = pd.DataFrame(np.zeros((3, 3)),
+                       columns=pd.MultiIndex.from_tuples([("a", "y1"), ("a", "y2"), ("b", "y1")]))
+    with pytest.raises(xhat.ShapeError, match="y: series 'b' has 1 columns, expected 2"):
+        xhat.kalman_filter(two, bad, x0=np.zeros(2), P0=np.eye(2), series="columns")
+
+
+def test_a_multiindex_on_the_rows_keeps_its_series_labels():
+    model, y = _wide(np.random.default_rng(3))
+    long = y.stack(future_stack=True).swaplevel().sort_index(level=0, sort_remaining=False)
+    long = long.loc[["north", "south", "east"]]
+    r = xhat.kalman_filter(model, long, np.ones(len(y)), x0=10.0, P0=0.2, series="rows")
+    wide = xhat.kalman_filter(model, y, np.ones(len(y)), x0=10.0, P0=0.2, series="columns")
+    np.testing.assert_array_equal(r.predicted_means, wide.predicted_means)
+    df = r.to_pandas()
+    assert list(df.index.get_level_values(0).unique()) == ["north", "south", "east"]
+    assert df.loc["north"].index[0] == y.index[0]

@@ -12,7 +12,7 @@ convex terms (the YALMIP route of the lab).
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,11 +26,13 @@ from ._validate import (
     as_batch_state,
     as_covariance,
     as_state,
+    check_model,
     held_inputs,
     model_and_data,
 )
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError
+from .frames import take_data, with_labels
 from .kalman import check_estimates
 from .model import LinearModel
 
@@ -67,6 +69,7 @@ class BatchResult:
     cost: float
     covariances: np.ndarray | None
     status: str
+    labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
 
     def to_pandas(self, *, which: str | None = None, index: Any = None,
                   names: list[str] | tuple[str, ...] | None = None,
@@ -278,6 +281,7 @@ def batch_estimate(
     P0: Any,
     constraints: Constraints | None = None,
     inputs: str = "complete",
+    series: str | None = None,
 ) -> BatchResult:
     """Estimate the whole state trajectory by minimizing the lab's cost J (section 3).
 
@@ -308,6 +312,11 @@ def batch_estimate(
     inputs : {"complete", "hold"}
         What a missing (NaN) input means: an error ("complete"), or the last value given before
         it, held as a zero-order hold would ("hold").
+    series : {"rows", "columns"}, optional
+        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
+        whose columns are the series (two column levels: series, output), "rows" for a
+        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
+        guessed from the shape; the result's ``to_pandas`` labels the series as given.
 
     Returns
     -------
@@ -323,7 +332,13 @@ def batch_estimate(
     >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
     True
     """
+    y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    return with_labels(_batch_estimate(model, y, u, x0, P0, constraints), labels)
+
+
+def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
+                    constraints: Constraints | None) -> BatchResult:
     y3, u3, batch = as_batch(model, y, u)
     x03 = as_batch_state(x0, "x0", model.n, batch)
     P0inv = _prior_information(as_covariance(P0, "P0", model.n))
@@ -560,6 +575,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     """
     import cvxpy as cp
 
+    check_model(model)
     y, u = model_and_data(model, y, held_inputs(u, inputs, model.m))
     x0 = as_state(x0, "x0", model.n)
     P0inv = _prior_information(as_covariance(P0, "P0", model.n))

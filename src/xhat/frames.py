@@ -11,6 +11,7 @@ pandas is imported here only, and only when these functions run.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import numbers
 from collections.abc import Sequence
@@ -18,13 +19,129 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._validate import as_choice, as_estimate_kind, describe
+from ._validate import as_choice, as_estimate_kind, check_model, describe
 from .exceptions import DataError, ShapeError
 
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["on_grid", "to_pandas"]
+__all__ = ["Labels", "on_grid", "take_data", "to_pandas"]
+
+SERIES_AXES = ("rows", "columns")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Labels:
+    """How the data of a result were labelled, for :func:`to_pandas` to give them back.
+
+    Attributes
+    ----------
+    names : tuple of str
+        The model's state names.
+    time : pandas Index or None
+        The time index of one series, when ``y`` was a pandas object.
+    series : pandas Index or None
+        The series' labels, for a batch read from pandas (a MultiIndex or ``series=``).
+    """
+
+    names: tuple[str, ...]
+    time: Any = None
+    series: Any = None
+
+
+def take_data(model: Any, y: Any, u: Any, series: Any = None) -> tuple[Any, Any, Labels]:
+    """``y`` and ``u`` as the estimators read them, and the labels their result keeps.
+
+    A record with time along its rows is taken as it is (a MultiIndex ``(series, time)`` on the
+    rows is a batch). ``series="columns"`` says that the columns of ``y`` are the series: each
+    column of a flat DataFrame is one series of a one-output model, and a two-level column
+    MultiIndex is ``(series, output)``; ``u`` is then per series when its columns carry the same
+    series labels, else shared. ``series="rows"`` insists on the MultiIndex on the rows. The
+    orientation is never guessed.
+
+    Examples
+    --------
+    >>> import numpy as np, pandas as pd, xhat
+    >>> y = pd.DataFrame({"a": [2.0, 2.1], "b": [1.9, 2.0]})
+    >>> arr, _, labels = take_data(xhat.tank(), y, None, "columns")
+    >>> arr.shape, list(labels.series)
+    ((2, 2, 1), ['a', 'b'])
+    """
+    check_model(model)
+    names = model.state_names
+    if series is not None:
+        as_choice(series, "series", SERIES_AXES)
+    if type(y).__module__.partition(".")[0] != "pandas":  # pandas stays optional
+        if series is not None:
+            raise ShapeError(f"series: {series!r} names an axis of a pandas DataFrame; y is "
+                             f"{describe(y)} (give an array of shape (S, N, p) for a batch)")
+        return y, u, Labels(names)
+    import pandas as pd
+
+    rows = y.index
+    if series == "columns":
+        if not isinstance(y, pd.DataFrame):
+            raise ShapeError(f"series: 'columns' needs y as a DataFrame, got {describe(y)}")
+        arr, labels = _column_series(y, model.p, "y")
+        if isinstance(u, pd.DataFrame) and _same_series(u, labels):
+            u = _column_series(u, model.m, "u")[0]
+        return arr, u, Labels(names, rows, labels)
+    if isinstance(rows, pd.MultiIndex):
+        outer = rows.droplevel(-1)
+        labels = outer.unique()
+        size = len(rows) // max(len(labels), 1)
+        return y, u, Labels(names, rows.get_level_values(-1)[:size], labels)
+    if series == "rows":
+        raise ShapeError("series: 'rows' needs y with a MultiIndex (series, time) on its rows, "
+                         f"got a {type(rows).__name__}")
+    if isinstance(y, pd.DataFrame) and y.shape[1] != model.p and model.p == 1 \
+            and not isinstance(y.columns, pd.MultiIndex):
+        raise ShapeError(f"Incompatible dimensions of y: expected (N, 1) but found {y.shape}; "
+                         "if each column is one series, say so with series='columns'")
+    return y, u, Labels(names, rows)
+
+
+def _column_series(frame: Any, width: int, name: str) -> tuple[np.ndarray, Any]:
+    """A frame whose columns are series, as (S, N, width), and the series labels."""
+    import pandas as pd
+
+    cols = frame.columns
+    if not isinstance(cols, pd.MultiIndex):
+        if width != 1:
+            raise ShapeError(f"{name}: with series='columns' a flat DataFrame has one column per "
+                             f"series, which needs a model with one {_signal(name)}; this one "
+                             f"has {width}: give the columns as a MultiIndex (series, "
+                             f"{_signal(name)})")
+        return frame.to_numpy(dtype=float, na_value=np.nan).T[:, :, None].copy(), cols
+    if cols.nlevels != 2:
+        raise ShapeError(f"{name}: with series='columns' the columns are (series, "
+                         f"{_signal(name)}), two levels; got {cols.nlevels}")
+    labels = cols.get_level_values(0).unique()
+    blocks = []
+    for label in labels:
+        block = frame[label]
+        if block.shape[1] != width:
+            raise ShapeError(f"{name}: series {label!r} has {block.shape[1]} columns, expected "
+                             f"{width} (one per {_signal(name)})")
+        blocks.append(block.to_numpy(dtype=float, na_value=np.nan))
+    return np.stack(blocks), labels
+
+
+def _same_series(frame: Any, labels: Any) -> bool:
+    import pandas as pd
+
+    cols = frame.columns
+    outer = cols.get_level_values(0).unique() if isinstance(cols, pd.MultiIndex) else cols
+    return len(outer) == len(labels) and bool((outer == labels).all())
+
+
+def _signal(name: str) -> str:
+    return "output" if name == "y" else "input"
+
+
+def with_labels(result: Any, labels: Labels) -> Any:
+    """``result`` keeping how its data were labelled (for :func:`to_pandas`)."""
+    return dataclasses.replace(result, labels=labels)
 
 
 def to_pandas(
@@ -45,9 +162,11 @@ def to_pandas(
         The time index of the data (of a Series or DataFrame, its index). Rows of the N+1
         estimates take it extended by one period when it is a RangeIndex, a DatetimeIndex or a
         numeric index with a constant step (or with a ``freq``); an index of N+1 labels is used
-        as it is. By default the rows are 0, 1, ...
+        as it is. By default the index of the data the result was estimated from, when that
+        was a pandas object (series labelled as there), else 0, 1, ...
     names : sequence of n str, optional
-        Column names of the states; ``x1 .. xn`` by default.
+        Column names of the states; by default the model's ``state_names`` (``x1 .. xn``
+        unless the model names them).
     level : float in (0, 1), optional
         Adds the columns ``<name>_lower`` and ``<name>_upper`` with the two-sided bounds
         ``mean -+ z sqrt(diag(P))`` of that coverage (results that carry covariances only).
@@ -72,8 +191,11 @@ def to_pandas(
 
     means, covariances, extended = _estimate(result, which, level is not None)
     n = means.shape[-1]
-    cols = _names(names, n)
+    kept = getattr(result, "labels", None)
+    cols = _names(kept.names if names is None and kept is not None else names, n)
     rows = means.shape[-2]
+    if index is None and kept is not None:
+        index = kept.time
     time = _time_index(index, rows, extended)
     blocks = [means]
     labels = list(cols)
@@ -88,6 +210,9 @@ def to_pandas(
     batch = means.shape[:-2]
     if batch:
         series = [pd.RangeIndex(s) for s in batch]
+        if kept is not None and kept.series is not None and len(batch) == 1 \
+                and len(kept.series) == batch[0]:
+            series = [kept.series]
         names_ = ["series"] if len(batch) == 1 else [f"series{i}" for i in range(len(batch))]
         time = pd.MultiIndex.from_product([*series, time], names=[*names_, time.name])
     return pd.DataFrame(data, index=time, columns=labels)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any
 
@@ -20,6 +20,7 @@ from ._validate import (
     held_inputs,
 )
 from .exceptions import NumericalError, ShapeError
+from .frames import take_data, with_labels
 from .model import LinearModel
 
 __all__ = ["KalmanResult", "kalman_filter"]
@@ -68,6 +69,7 @@ class KalmanResult:
     innovations: np.ndarray | None
     innovation_covariances: np.ndarray | None
     log_likelihood: float | np.ndarray
+    labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
 
     def interval(
         self, level: float = 0.95, which: str = "predicted"
@@ -159,7 +161,7 @@ def psd_factor(M: np.ndarray) -> np.ndarray:
 
 def kalman_filter(
     model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard",
-    store: str = "all", inputs: str = "complete",
+    store: str = "all", inputs: str = "complete", series: str | None = None,
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
 
@@ -202,6 +204,11 @@ def kalman_filter(
     inputs : {"complete", "hold"}
         What a missing (NaN) input means: an error ("complete"), or the last value given before
         it, held as a zero-order hold would ("hold").
+    series : {"rows", "columns"}, optional
+        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
+        whose columns are the series (two column levels: series, output), "rows" for a
+        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
+        guessed from the shape; the result's ``to_pandas`` labels the series as given.
 
     Returns
     -------
@@ -217,7 +224,14 @@ def kalman_filter(
     >>> round(float(r.gains[0, 0, 0]), 4), round(float(r.predicted_covariances[1, 0, 0]), 4)
     (0.1774, 0.2605)
     """
-    y3, u3, batch = as_batch(model, y, held_inputs(u, inputs, model.m))
+    y, u, labels = take_data(model, y, u, series)
+    u = held_inputs(u, inputs, model.m)
+    return with_labels(_kalman_filter(model, y, u, x0, P0, method, store), labels)
+
+
+def _kalman_filter(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, method: str,
+                   store: str) -> KalmanResult:
+    y3, u3, batch = as_batch(model, y, u)
     n = model.n
     x03 = as_batch_state(x0, "x0", n, batch)
     P0 = as_covariance(P0, "P0", n)
@@ -499,6 +513,7 @@ def _stack(runs: list[KalmanResult], batch: tuple[int, ...]) -> KalmanResult:
             return None
         return np.stack(parts).reshape(*batch, *parts[0].shape)
 
-    fields = [f for f in KalmanResult.__dataclass_fields__ if f != "log_likelihood"]
+    fields = [f for f in KalmanResult.__dataclass_fields__ if f not in ("log_likelihood",
+                                                                          "labels")]
     loglik = np.array([r.log_likelihood for r in runs]).reshape(batch)
     return KalmanResult(**{f: join(f) for f in fields}, log_likelihood=loglik)

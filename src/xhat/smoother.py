@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -10,6 +10,7 @@ import numpy as np
 from . import _kernels, _memory
 from ._validate import as_batch, held_inputs
 from .exceptions import NumericalError
+from .frames import take_data, with_labels
 from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
 from .model import LinearModel
 
@@ -37,6 +38,7 @@ class SmootherResult:
     means: np.ndarray
     covariances: np.ndarray
     filter: KalmanResult
+    labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
 
     def interval(self, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Two-sided bounds ``means -+ z sqrt(diag(covariances))``, each (N+1, n).
@@ -69,7 +71,8 @@ class SmootherResult:
 
 
 def rts_smoother(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, inputs: str = "complete"
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, inputs: str = "complete",
+    series: str | None = None,
 ) -> SmootherResult:
     """Smooth a record with the Rauch-Tung-Striebel recursion.
 
@@ -89,6 +92,11 @@ def rts_smoother(
     inputs : {"complete", "hold"}
         What a missing (NaN) input means: an error ("complete"), or the last value given before
         it, held as a zero-order hold would ("hold").
+    series : {"rows", "columns"}, optional
+        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
+        whose columns are the series (two column levels: series, output), "rows" for a
+        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
+        guessed from the shape; the result's ``to_pandas`` labels the series as given.
 
     Returns
     -------
@@ -103,7 +111,12 @@ def rts_smoother(
     >>> s.means.shape, bool(s.covariances[10, 0, 0] < 0.4602)
     ((51, 1), True)
     """
+    y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    return with_labels(_smoothed(model, y, u, x0, P0), labels)
+
+
+def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherResult:
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")

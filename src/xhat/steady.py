@@ -23,6 +23,7 @@ from ._validate import (
     held_inputs,
 )
 from .exceptions import DataError, NotDetectableError, ShapeError
+from .frames import take_data, with_labels
 from .kalman import KalmanResult, _assemble, _Covariances, _means, check_finite
 from .model import LinearModel
 from .riccati import UNIT_CIRCLE_TOL, check_detectable, solve_filter_riccati
@@ -320,7 +321,8 @@ def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
 
 
 def steady_state_filter(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, inputs: str = "complete"
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any, inputs: str = "complete",
+    series: str | None = None,
 ) -> KalmanResult:
     """The Kalman filter with the constant steady-state gain (lab section 5).
 
@@ -339,6 +341,11 @@ def steady_state_filter(
     inputs : {"complete", "hold"}
         What a missing (NaN) input means: an error ("complete"), or the last value given before
         it, held as a zero-order hold would ("hold").
+    series : {"rows", "columns"}, optional
+        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
+        whose columns are the series (two column levels: series, output), "rows" for a
+        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
+        guessed from the shape; the result's ``to_pandas`` labels the series as given.
 
     Returns
     -------
@@ -351,8 +358,14 @@ def steady_state_filter(
     >>> round(float(r.gains[0, 0, 0]), 4)
     0.3981
     """
+    y, u, labels = take_data(model, y, u, series)
+    u = held_inputs(u, inputs, model.m)
+    return with_labels(_steady_filter(model, y, u, x0), labels)
+
+
+def _steady_filter(model: LinearModel, y: Any, u: Any, x0: Any) -> KalmanResult:
     ss = steady_state(model)
-    y3, u3, batch = as_batch(model, y, held_inputs(u, inputs, model.m))
+    y3, u3, batch = as_batch(model, y, u)
     _refuse_missing(y3)
     x03 = as_batch_state(x0, "x0", model.n, batch)
     Re = model.C @ ss.P @ model.C.T + model.Ry
