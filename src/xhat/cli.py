@@ -51,7 +51,9 @@ METHODS = ("kalman", "steady", "smoother", "batch", "mhe")
 ARRIVALS = ("kalman", "steady", "fixed")
 _CONSTRAINED = ("batch", "mhe")
 # The names error messages start with, by the file they concern.
-_MODEL_NAMES = {"A", "B", "C", "D", "Q", "R", "S", "T", "x0", "P0", "model", "[[Q, S], [S', R]]"}
+_MODEL_NAMES = {"A", "B", "C", "D", "Q", "R", "S", "G", "H", "T", "x0", "P0", "model",
+                "[[Q, S], [S', R]]",
+                "R + H Q H' + H S + S' H' (the covariance of the output noise H w + v)"}
 _DATA_NAMES = {"y", "u", "y_k", "u_k"}
 
 
