@@ -225,3 +225,15 @@ def test_noise_free_tank():
     # the steady-state covariance is zero: an arrival weight by its inverse is refused by name
     with pytest.raises(xhat.ShapeError, match="arrival"):
         xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2, arrival="steady")
+
+
+def test_a_singular_kalman_arrival_covariance_is_refused_by_name():
+    # state 1 is reset to zero at every step and no noise reaches it: P(k|k-1) is singular
+    model = xhat.LinearModel(np.diag([0.0, 0.5]), None, [[1.0, 1.0]], Q=np.diag([0.0, 1.0]),
+                             R=1.0)
+    y = np.random.default_rng(0).standard_normal((10, 1))
+    mhe = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=np.eye(2))
+    with pytest.raises(xhat.ShapeError, match="arrival: 'kalman'"):
+        mhe.run(y)
+    fixed = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=np.eye(2), arrival="fixed")
+    assert np.all(fixed.run(y).means[1:, 0] == 0.0)  # the noise-free state, exactly

@@ -10,13 +10,22 @@ prediction of the window's first state. The arrival weight ``P_arr`` is
 * ``"steady"``: the Riccati solution ``P_ss``, a fixed weight;
 * ``"fixed"``: ``P0`` throughout, as the lab does.
 
+The window cost weighs each step's joint noise ``z_k = [w_k; v_k]`` by the inverse of its
+covariance ``[[Qx, Sxy], [Sxy', Ry]]``. When that covariance is singular (noise entering through
+G with q < n, the usual case, python-control's ``dlqe`` default) the window optimizes over its
+first state and the noise in its own space: the equalities ``E z_k = 0`` of
+:func:`xhat.batch.noise_weight` join every window (equality rows of the QP; without
+constraints the exact equality-constrained least-squares solution, still a fixed linear map of
+the window's data), with the generalized inverse as the weight. Everything below holds for it.
+
 Built once, solved many times: once the window is full, gap-free and its arrival weight has
 stopped changing, the unconstrained estimate is a precomputed linear map of ``(xbar, y_w, u_w)``
 (one compiled call a step), and with constraints the QP's matrices are fixed and only its linear
 term and bounds change, which the dual active-set solver DAQP (made for exactly these small dense
 MPC problems) handles in microseconds. Every other window (while the window grows from the first
 sample, holds a missing measurement, or the arrival weight still moves) is assembled and solved
-afresh in its block-tridiagonal form, in O(L n^3) for L samples.
+afresh in its block-tridiagonal form, in O(L n^3) for L samples (with singular noise, its banded
+KKT system by a sparse LU, also linear in L).
 
 Memory is linear in the horizon: the buffers grow with the samples actually received, the
 unconstrained map comes from block-tridiagonal solves (one ``n x L (p + m)`` matrix is kept), and
@@ -172,7 +181,9 @@ class MovingHorizonEstimator:
     Parameters
     ----------
     model : LinearModel
-        Q positive definite (the window cost weighs ``[[Q, S], [S', R]]^-1``).
+        The window cost weighs the joint noise by ``[[Qx, Sxy], [Sxy', Ry]]^-1``; a singular
+        one (noise through G, q < n) confines each step's noise to its own space, as
+        :func:`~xhat.batch_estimate` does (see the module documentation).
     horizon : int
         Window length ``Nw >= 1``; before ``Nw`` samples have arrived the window grows from
         the first sample. Memory grows with the samples received, up to a size linear in
@@ -191,7 +202,9 @@ class MovingHorizonEstimator:
     ShapeError
         A wrong argument: ``horizon`` not an integer >= 1, or so long that the estimator's
         buffers (linear in it) would not fit in this machine's memory (the message gives the
-        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type; a singular Q.
+        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type;
+        ``arrival="steady"`` with a singular steady-state covariance (a part of the state
+        that no noise reaches).
     DataError
         ``x0`` or ``P0`` with non-finite values or numbers too large for a float.
     NotDetectableError
@@ -199,8 +212,8 @@ class MovingHorizonEstimator:
 
     :meth:`update` and :meth:`run` raise ``ShapeError`` and ``DataError`` for wrong or unusable
     samples, :class:`~xhat.InfeasibleError` when no window trajectory meets the constraints,
-    :class:`~xhat.NumericalError` when a window's normal equations lose definiteness (a
-    numerically singular Q or arrival covariance), and :class:`~xhat.SolverError` only when
+    :class:`~xhat.NumericalError` when a window's normal equations lose definiteness (an
+    ill-conditioned noise or arrival covariance), and :class:`~xhat.SolverError` only when
     every QP solver fails on a feasible window. All are ``XhatError``; after any of them the
     estimator is exactly as before the call.
 
@@ -634,7 +647,14 @@ class MovingHorizonEstimator:
             return self._P0inv
         if self.arrival == "steady":
             return self._P_steady_inv
-        return _prior_information(self._P[s % (self.horizon + 1)])
+        try:
+            return _prior_information(self._P[s % (self.horizon + 1)])
+        except ShapeError:  # _prior_information names P0, which is not the culprit here
+            raise ShapeError(
+                f"arrival: 'kalman' weighs the window's first state x[{s}] by the inverse of "
+                "its Kalman covariance P(s|s-1), which this model makes singular (a part of the "
+                "state known exactly, as a singular A with noise through G can); use "
+                "arrival='fixed'") from None
 
     # ------------------------------------------------------------- the full window's map
     def _full_map(self, s: int, t: int) -> _LinearMap | _QPMap | None:
