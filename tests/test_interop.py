@@ -1,5 +1,6 @@
 """python-control and scipy.signal as peers: models in, models and estimators out."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -204,3 +205,18 @@ _SYS = control.ss(0.9, [[1.9, 1.0]], 0.1, [[0.0, 0.0]], True)
 def test_bad_input_is_named(call, match):
     with pytest.raises(xhat.ShapeError, match=match):
         call()
+
+
+def test_the_estimator_keeps_the_models_sample_time():
+    est = xhat.kalman(xhat.tank(T=0.25))
+    assert est.T == 0.25
+    assert est.to_control().dt == 0.25 and est.to_scipy().dt == 0.25
+    assert est.to_control(T=2.0).dt == 2.0
+    bare = xhat.kalman(xhat.LinearModel(0.5, 1.0, 1.0, Q=1.0, R=1.0))
+    assert bare.T is None and bare.to_control().dt is True
+    # a python-control plant's sample time reaches KEST
+    plant = control.ss(0.9, [[1.0, 1.0]], 1.0, [[0.0, 0.0]], 0.1)
+    kest = xhat.kalman(xhat.LinearModel.from_control(plant, Q=1.0, R=1.0, noise_inputs=[1]))
+    assert kest.to_control().dt == 0.1
+    with pytest.raises(xhat.ShapeError, match="T: expected a positive sample time"):
+        dataclasses.replace(est, T=-1.0)

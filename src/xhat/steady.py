@@ -18,6 +18,7 @@ from ._validate import (
     as_estimate_kind,
     as_matrix,
     as_positive_int,
+    as_real_array,
     as_square,
     check_model,
     held_inputs,
@@ -142,6 +143,8 @@ class Estimator:
         m, the number of model inputs at the front of ``[u; y]``.
     inputs_required : bool
         Whether ``simulate`` needs ``u`` (the model's B or D is nonzero).
+    T : float or None
+        The model's sample time, which ``to_control`` and ``to_scipy`` use by default.
     """
 
     A: np.ndarray
@@ -155,6 +158,7 @@ class Estimator:
     form: str
     n_inputs: int
     inputs_required: bool
+    T: float | None = None
 
     def __post_init__(self) -> None:
         A = as_square(self.A, "A")
@@ -180,6 +184,11 @@ class Estimator:
         object.__setattr__(self, "form", form)
         object.__setattr__(self, "n_inputs", m)
         object.__setattr__(self, "inputs_required", bool(self.inputs_required))
+        if self.T is not None:
+            T = as_real_array(self.T, "T")
+            if T.ndim != 0 or not np.isfinite(T) or not T > 0:
+                raise ShapeError(f"T: expected a positive sample time or None, got {self.T!r}")
+            object.__setattr__(self, "T", float(T))
 
     def simulate(self, u: Any, y: Any, x0: Any) -> np.ndarray:
         """Run the estimator on a record, like MATLAB's ``lsim(KEST, [u y], x1)``.
@@ -222,7 +231,8 @@ class Estimator:
         return out.reshape(*batch, *out.shape[1:])
 
     def to_control(self, T: Any = None) -> Any:
-        """The estimator as a python-control ``StateSpace`` (``dt=T``, or True when omitted).
+        """The estimator as a python-control ``StateSpace`` (``dt=T``; the model's sample time
+        when omitted, or True when it has none).
 
         Inputs ``u[i]``, ``y[j]``; outputs ``y_est[j]``, ``x_est[i]``; see
         :func:`xhat.interop.estimator_to_control`.
@@ -230,25 +240,26 @@ class Estimator:
         Examples
         --------
         >>> import xhat
-        >>> xhat.kalman(xhat.tank()).to_control(T=1.0).dt
-        1.0
+        >>> xhat.kalman(xhat.tank(T=0.5)).to_control().dt
+        0.5
         """
         from .interop import estimator_to_control
 
-        return estimator_to_control(self, T)
+        return estimator_to_control(self, self.T if T is None else T)
 
     def to_scipy(self, T: Any = None) -> Any:
-        """The estimator as a discrete ``scipy.signal.StateSpace`` (``dt=T``, or True).
+        """The estimator as a discrete ``scipy.signal.StateSpace`` (``dt=T``; the model's
+        sample time when omitted, or True when it has none).
 
         Examples
         --------
         >>> import xhat
         >>> xhat.kalman(xhat.tank()).to_scipy().dt
-        True
+        1.0
         """
         from .interop import estimator_to_scipy
 
-        return estimator_to_scipy(self, T)
+        return estimator_to_scipy(self, self.T if T is None else T)
 
 
 def _refuse_missing(y: np.ndarray) -> None:
@@ -317,7 +328,7 @@ def estimator_from_gain(model: LinearModel, L: np.ndarray, P: np.ndarray,
         ])
     for arr in (Ae, Be, Ce, De, M, Z):
         arr.setflags(write=False)
-    return Estimator(Ae, Be, Ce, De, L, P, M, Z, form, m, model.inputs_required)
+    return Estimator(Ae, Be, Ce, De, L, P, M, Z, form, m, model.inputs_required, model.T)
 
 
 def steady_state_filter(
