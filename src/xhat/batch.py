@@ -310,13 +310,9 @@ def batch_estimate(
         Bounds on states and noises, ``G x <= h``; the sparse QP is solved exactly (active
         bounds met bitwise), with Clarabel and OSQP to find the active set when needed.
     inputs : {"complete", "hold"}
-        What a missing (NaN) input means: an error ("complete"), or the last value given before
-        it, held as a zero-order hold would ("hold").
+        Missing inputs: an error, or the last value held; as in :func:`xhat.kalman_filter`.
     series : {"rows", "columns"}, optional
-        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
-        whose columns are the series (two column levels: series, output), "rows" for a
-        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
-        guessed from the shape; the result's ``to_pandas`` labels the series as given.
+        The axis of a pandas ``y`` that holds the series; as in :func:`xhat.kalman_filter`.
 
     Returns
     -------

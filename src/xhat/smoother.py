@@ -90,13 +90,9 @@ def rts_smoother(
     P0 : (n, n) array_like
         Prior covariance of ``x[0]``.
     inputs : {"complete", "hold"}
-        What a missing (NaN) input means: an error ("complete"), or the last value given before
-        it, held as a zero-order hold would ("hold").
+        Missing inputs: an error, or the last value held; as in :func:`xhat.kalman_filter`.
     series : {"rows", "columns"}, optional
-        Which axis of a pandas ``y`` holds the series of a batch: "columns" for a DataFrame
-        whose columns are the series (two column levels: series, output), "rows" for a
-        MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
-        guessed from the shape; the result's ``to_pandas`` labels the series as given.
+        The axis of a pandas ``y`` that holds the series; as in :func:`xhat.kalman_filter`.
 
     Returns
     -------
