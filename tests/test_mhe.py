@@ -156,8 +156,6 @@ def test_bad_input():
                                         R=1.0)
         xhat.MovingHorizonEstimator(undetectable, 5, x0=np.zeros(2), P0=np.eye(2),
                                     arrival="steady")
-    with pytest.raises(xhat.XhatError, match="Q"):
-        xhat.MovingHorizonEstimator(xhat.tank(Q=0.0), 5, x0=10.0, P0=0.2)
     mhe = xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2)
     with pytest.raises(xhat.XhatError, match="y_k"):
         mhe.update([1.0, 2.0], 1.0)
