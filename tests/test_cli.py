@@ -371,8 +371,11 @@ def test_singular_q_for_full_information(files, capsys):
     assert run(_estimate_args(model, data, folder / "c.csv", "--method", "batch",
                               "--x-min", "-1e9")) == 0
     np.testing.assert_allclose(_table(folder / "c.csv")[1][:, :2], s[:, :2], rtol=1e-10)
-    fails(capsys, folder, _estimate_args(model, data, folder / "e.csv", "--method", "mhe"),
-          f"{model}: Q: moving-horizon estimation weighs", "positive definite")
+    # the MHE optimizes over the noise in its own space too: unconstrained, it is the filter
+    assert run(_estimate_args(model, data, folder / "e.csv", "--method", "mhe")) == 0
+    assert run(_estimate_args(model, data, folder / "k.csv", "--method", "kalman")) == 0
+    np.testing.assert_allclose(_table(folder / "e.csv")[1][:, :2],
+                               _table(folder / "k.csv")[1][:, :2], rtol=1e-10)
 
 
 def test_prior_missing_from_the_model_file(files, capsys):
@@ -835,5 +838,7 @@ def test_hold_inputs_keeps_the_last_inputs_over_a_missing_time_stamp(tmp_path, c
     times, rest = _split_time(b)
     assert rest == a.read_text()
     assert times == ["t", "0.0", "1.0", "2.0", "3.0", "4.0", "5.0", "6.0"]
-    fails(capsys, tmp_path, _estimate_args(model, full, tmp_path / "o.csv", "--hold-inputs"),
-          "--hold-inputs", "only with --time-column", code=2)
+    # without a time column it holds missing input cells only: a complete record is as it is
+    c = tmp_path / "c.csv"
+    assert run(_estimate_args(model, full, c, "--method", "smoother", "--hold-inputs")) == 0
+    assert c.read_text() == a.read_text()

@@ -6,7 +6,7 @@
     xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv
                    [--method kalman|steady|smoother|batch|mhe] [--horizon N]
                    [--arrival kalman|steady|fixed] [--x-min V] [--x-max V] [--level L]
-                   [--time-column NAME [--period SECONDS] [--hold-inputs]]
+                   [--time-column NAME [--period SECONDS]] [--hold-inputs]
 
 Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
 for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
@@ -194,8 +194,10 @@ def _parser() -> _Parser:
                      help="sample time of the grid (default: the model file's T; with "
                           "--time-column only)")
     est.add_argument("--hold-inputs", action="store_true",
-                     help="keep the inputs of the line before a missing time stamp (a "
-                          "zero-order hold; with --time-column only)")
+                     help="a missing input (an empty or nan cell, NaN in a .mat file) keeps "
+                          "the last value given for that input, and with --time-column a "
+                          "missing time stamp the inputs of the line before it (a zero-order "
+                          "hold); a missing input in the first sample is an error")
     return parser
 
 
@@ -370,11 +372,8 @@ def _estimate_options(args: argparse.Namespace) -> None:
         if value is not None and method not in methods:
             raise _UsageError(f"xhat estimate: argument {option}: applies only to --method "
                               f"{' or '.join(methods)}, not {method}")
-    for option, given in (("--period", args.period is not None),
-                          ("--hold-inputs", args.hold_inputs)):
-        if given and args.time_column is None:
-            raise _UsageError(f"xhat estimate: argument {option}: applies only with "
-                              "--time-column")
+    if args.period is not None and args.time_column is None:
+        raise _UsageError("xhat estimate: argument --period: applies only with --time-column")
     constrained = args.x_min is not None or args.x_max is not None
     if args.level is not None and (method == "mhe" or (method == "batch" and constrained)):
         raise _UsageError(f"xhat estimate: argument --level: --method {method}"

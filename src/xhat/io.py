@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from ._matfile import _brief, _mat_matrix, _mat_variables, _quote
+from ._validate import hold_missing
 from .exceptions import DataError, ShapeError
 
 __all__ = [
@@ -522,6 +523,7 @@ class _Table:
     lines: np.ndarray
     header_line: int
     times: list[str] | None = None  # the time column's cells, when asked for
+    u_names: tuple[str, ...] = ()  # the input columns' names as the header writes them
 
 
 def _csv_rows(src: Path, text: str) -> list[tuple[int, list[str]]]:
@@ -567,9 +569,11 @@ def _csv_header(src: Path, line: int, cells: list[str], time: str | None = None)
     return names
 
 
-def _csv_table(src: Path, raw: bytes, *, need: str, time: str | None = None) -> _Table:
+def _csv_table(src: Path, raw: bytes, *, need: str, time: str | None = None,
+               missing_inputs: bool = False, hint: str = "") -> _Table:
     """Parse and check a CSV record; ``need`` is the column kind that must be present, ``time``
-    the name of a time column, kept as text."""
+    the name of a time column, kept as text. With ``missing_inputs`` a missing input is NaN,
+    else an error, whose message ends with ``hint``."""
     rows = _csv_rows(src, _decode(src, raw))
     while rows and not any(c.strip() for c in rows[0][1]):
         rows.pop(0)  # leading lines of blanks
@@ -612,37 +616,46 @@ def _csv_table(src: Path, raw: bytes, *, need: str, time: str | None = None) -> 
                 except ValueError as exc:
                     raise DataError(f"{where}: not a number: {_quote(text)}"
                                     f"{_hint(exc)}") from None
-            if kinds[j] == "y":
+            if kinds[j] == "y" or (kinds[j] == "u" and missing_inputs):
                 if math.isinf(value):
-                    raise DataError(f"{where}: infinite value {_quote(text)}; leave the cell "
-                                    "empty (or write nan) for a missing measurement")
+                    fix = ("leave the cell empty (or write nan) for a missing measurement"
+                           if kinds[j] == "y" else "input values must be finite")
+                    raise DataError(f"{where}: infinite {'' if kinds[j] == 'y' else 'input '}"
+                                    f"value {_quote(text)}; {fix}")
             elif not math.isfinite(value):
                 what = "missing" if not text or math.isnan(value) else "infinite"
                 rule = "cannot be missing" if what == "missing" else "must be finite"
+                tail = hint if what == "missing" and kinds[j] == "u" else ""
                 raise DataError(f"{where}: {what} {_KIND[kinds[j]]} value {_quote(text)}; "
-                                f"{_KIND[kinds[j]]} values {rule}")
+                                f"{_KIND[kinds[j]]} values {rule}{tail}")
             table[i, j] = value
     columns = {k: (table[:, [j for j, c in enumerate(kinds) if c == k]] if k in kinds else None)
                for k in "uxy"}
     return _Table(columns, np.array([ln for ln, _ in body]), header_line,
-                  times if time is not None else None)
+                  times if time is not None else None,
+                  tuple(name for name, kind in zip(names, kinds, strict=True) if kind == "u"))
 
 
 # ------------------------------------------------------------------- reading: .mat records
-def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str]) -> None:
-    """Inputs and true states finite, measurements never infinite; labels name each column."""
+def _mat_check(src: Path, name: str, arr: np.ndarray, labels: list[str], *,
+               missing_inputs: bool = False, hint: str = "") -> None:
+    """Inputs and true states finite, measurements never infinite; labels name each column.
+    With ``missing_inputs`` an input may be NaN (missing); else that is an error, whose message
+    ends with ``hint``."""
     for j, label in enumerate(labels):
         col = arr[:, j]
-        bad = np.isinf(col) if label[0] == "y" else ~np.isfinite(col)
+        nan_ok = label[0] == "y" or (label[0] == "u" and missing_inputs)
+        bad = np.isinf(col) if nan_ok else ~np.isfinite(col)
         if bad.any():
             i = int(np.argmax(bad))
             kind = _KIND[label[0]]
             rule = "must be finite" if np.isinf(col[i]) else "cannot be missing"
-            hint = ("; use NaN for a missing measurement" if label[0] == "y" else
-                    f"; {kind} values {rule}")
+            tail = hint if label[0] == "u" and np.isnan(col[i]) else ""
+            fix = ("; use NaN for a missing measurement" if label[0] == "y" else
+                   f"; {kind} values {rule}{tail}")
             raise DataError(f"{src}: variable {name!r}, row {i + 1}, column {j + 1} ({label}): "
                             f"{'infinite' if np.isinf(col[i]) else 'missing'} {kind} value "
-                            f"{col[i]}{hint}")
+                            f"{col[i]}{fix}")
 
 
 # The variables a record, or an input sequence, is read from (the only ones decoded).
@@ -654,8 +667,25 @@ def _input_variables(names: Collection[str]) -> tuple[str, ...]:
     return ("u",) if "u" in names else ("data",)
 
 
+def _held(u: np.ndarray, first: Callable[[int], str]) -> np.ndarray:
+    """``u`` with each missing (NaN) input replaced by the last value given before it in its
+    column, as a zero-order hold; a missing input at the first sample is an error at
+    ``first(j)`` (the file, line or row, and column ``j``)."""
+    gaps = np.isnan(u[:1]).any(axis=0)
+    if gaps.any():
+        j = int(np.argmax(gaps))
+        raise DataError(f"{first(j)}: missing input value in the first sample: nothing to hold "
+                        "(--hold-inputs keeps the last value given before a missing input, and "
+                        "there is none); give the first sample's inputs")
+    return hold_missing(u, "u")
+
+
+# The end of the message for a missing input when a record is read: how to read it anyway.
+_HOLD_HINT = " (--hold-inputs holds the last value given)"
+
+
 def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
-              p: int | None) -> Record:
+              p: int | None, hold: bool = False) -> Record:
     variables = _mat_variables(src, raw, _record_variables)
     if "y" in variables:
         y = _mat_matrix(src, variables, "y", p)
@@ -674,8 +704,12 @@ def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
                 parts[name] = arr
         for name, arr in (("u", parts["u"]), ("x", parts["x"]), ("y", y)):
             if arr is not None:
-                _mat_check(src, name, arr, _columns(name, arr))
-        return Record(u=parts["u"], y=y, x=parts["x"])
+                _mat_check(src, name, arr, _columns(name, arr), missing_inputs=hold,
+                           hint=_HOLD_HINT)
+        u = parts["u"]
+        if hold:
+            u = _held(u, lambda j: f"{src}: variable 'u', row 1, column {j + 1} (u{j + 1})")
+        return Record(u=u, y=y, x=parts["x"])
     if "data" not in variables:
         found = ", ".join(repr(k) for k in sorted(variables)) or "none"
         raise DataError(f"{src}: expected a variable 'data' = [u x y] or variables 'u', 'y' "
@@ -693,7 +727,10 @@ def _read_mat(src: Path, raw: bytes, *, n: int | None, m: int | None,
         raise DataError(f"{src}: variable 'data' has {cols} columns; expected [u x y] "
                         f"({m + n + p}) or [u y] ({m + p}) for m={m}, n={n}, p={p}")
     labels = _columns("u", rec.u) + _columns("x", rec.x) + _columns("y", rec.y)
-    _mat_check(src, "data", data, labels)
+    _mat_check(src, "data", data, labels, missing_inputs=hold, hint=_HOLD_HINT)
+    if hold:  # the inputs are the first columns of data
+        rec = replace(rec, u=_held(rec.u, lambda j: f"{src}: variable 'data', row 1, column "
+                                                    f"{j + 1} (u{j + 1})"))
     return rec
 
 
@@ -706,7 +743,8 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     CSV: one header line naming the columns ``u1..um`` (inputs, optional), ``x1..xn`` (true
     states, optional) and ``y1..yp`` (measurements), each group numbered from 1 in order
     (groups may come in any order), then one line per sample. An empty cell or ``nan`` is a
-    missing measurement; inputs and true states must be finite. Blank lines are skipped.
+    missing measurement; inputs (unless held, see ``hold_inputs``) and true states must
+    be finite. Blank lines are skipped.
 
     MATLAB (v4, v6, v7; not v7.3): either variables ``u``, ``y`` (and ``x``), one row per sample
     (a row vector is read as a series), or the lab's single matrix ``data = [u x y]`` (or
@@ -738,8 +776,10 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
         with hours, minutes, seconds and an offset ``Z``, ``+hh:mm``, ``+hhmm`` or ``+hh``,
         extended or basic, such as a week date, gets the extended form).
     hold_inputs : bool
-        With ``time``: a missing time stamp keeps the inputs of the line before it, as a
-        zero-order hold does (otherwise a gap in a record with inputs is an error).
+        A missing input (an empty or ``nan`` CSV cell, a NaN in a MATLAB file) keeps the last
+        value given before it for that input, as a zero-order hold does, and with ``time`` a
+        missing time stamp keeps the inputs of the line before it (otherwise either is an
+        error). A missing input in the first sample is an error: there is nothing to hold.
 
     Returns
     -------
@@ -762,6 +802,10 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
     >>> rec.u.shape, rec.y[:, 0].tolist(), rec.locate(1)
     ((2, 1), [1.5, nan], 'line 3')
     >>> with open(path, "w") as fh:
+    ...     _ = fh.write("u1,y1\\n1,1.5\\n,1.6\\n")
+    >>> xio.read_record(path, hold_inputs=True).u[:, 0].tolist()
+    [1.0, 1.0]
+    >>> with open(path, "w") as fh:
     ...     _ = fh.write("t,y1\\n0.0,1.5\\n0.5,1.6\\n1.5,1.8\\n")
     >>> rec = xio.read_record(path, time="t", period=0.5)
     >>> rec.y[:, 0].tolist(), rec.times
@@ -772,19 +816,27 @@ def read_record(path: str | os.PathLike[str], *, n: int | None = None,
         raise DataError(f"{src}: a time column applies to a CSV record, not a MATLAB file")
     raw = _read_bytes(src, "data", MAX_RECORD_BYTES)
     if src.suffix.lower() == ".mat":
-        return _read_mat(src, raw, n=n, m=m, p=p)
-    table = _csv_table(src, raw, need="y", time=time)
+        return _read_mat(src, raw, n=n, m=m, p=p, hold=hold_inputs)
+    table = _csv_table(src, raw, need="y", time=time, missing_inputs=hold_inputs,
+                       hint=_HOLD_HINT)
     u, x, y = (table.columns[k] for k in "uxy")
     assert y is not None  # _csv_table checked
     record = Record(u=u if u is not None else np.zeros((y.shape[0], 0)), y=y, x=x,
                     lines=table.lines)
-    if time is None:
+    if time is not None:
+        if period is None or not (math.isfinite(period) and period > 0):
+            raise DataError(f"{src}: the time column {_quote(time)} needs a positive sample "
+                            f"time, got {period!r}")
+        assert table.times is not None
+        record = _on_grid(src, record, time, table.times, period, hold_inputs)
+    if not hold_inputs:
         return record
-    if period is None or not (math.isfinite(period) and period > 0):
-        raise DataError(f"{src}: the time column {_quote(time)} needs a positive sample time, "
-                        f"got {period!r}")
-    assert table.times is not None
-    return _on_grid(src, record, time, table.times, period, hold_inputs)
+    # Held on the grid, after its checks: its first sample is the earliest line, and a gap's
+    # inputs are those of the line before it, missing cells and all, then filled alike.
+    lines = record.lines
+    assert lines is not None
+    return replace(record, u=_held(record.u, lambda j: f"{src}: line {int(lines[0])}, column "
+                                                       f"{table.u_names[j]!r}"))
 
 
 def _stamps(src: Path, column: str, cells: list[str],
