@@ -98,6 +98,22 @@ def test_an_mhe_result_forecasts_means_only():
     assert xhat.forecast(model, means_only, 3, np.ones(3)).covariances is None
 
 
+def test_full_information_forecasts_like_the_smoother_or_means_only_when_constrained():
+    model = xhat.tank()
+    data = xhat.simulate(model, np.ones(30), 10.0, seed=3)
+    b = xhat.batch_estimate(model, data.y, data.u, x0=10.0, P0=0.2)
+    s = xhat.rts_smoother(model, data.y, data.u, x0=10.0, P0=0.2)
+    fb, fs = xhat.forecast(model, b, 4, np.ones(4)), xhat.forecast(model, s, 4, np.ones(4))
+    np.testing.assert_allclose(fb.means, fs.means, rtol=1e-12)
+    np.testing.assert_allclose(fb.covariances, fs.covariances, rtol=1e-12)
+    c = xhat.batch_estimate(model, data.y, data.u, x0=10.0, P0=0.2,
+                            constraints=xhat.Constraints(x_min=0.0))
+    fc = xhat.forecast(model, c, 4, np.ones(4))
+    assert fc.covariances is None
+    xs, _, _, _ = _hand(model, c.means[-1], np.eye(1), np.ones((4, 1)), 4)
+    np.testing.assert_allclose(fc.means, xs, rtol=1e-13)
+
+
 def test_a_batch_forecasts_every_series():
     rng = np.random.default_rng(3)
     model = random_model(rng, 2, 1, 1, cross=False)

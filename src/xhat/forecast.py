@@ -16,6 +16,7 @@ from ._validate import (
     as_probability,
     check_model,
 )
+from .batch import BatchResult
 from .exceptions import NumericalError, ShapeError
 from .kalman import KalmanResult, confidence_bounds
 from .mhe import MHEResult
@@ -102,14 +103,15 @@ def forecast(
 
     This is exactly what :func:`xhat.kalman_filter` does with missing measurements appended to
     the record (what statsmodels calls forecasting). A smoother's last estimate is the filter's
-    last prediction, so :func:`xhat.rts_smoother` gives the same forecast; an MHE result has
-    means only, and so does its forecast (covariances None).
+    last prediction, so :func:`xhat.rts_smoother` and the unconstrained
+    :func:`xhat.batch_estimate` give the same forecast; an MHE result and a constrained full
+    information estimate have means only, and so does their forecast (covariances None).
 
     Parameters
     ----------
     model : LinearModel
         The model the result was computed with.
-    result : KalmanResult, SmootherResult or MHEResult
+    result : KalmanResult, SmootherResult, BatchResult or MHEResult
         A run over a record of N samples, possibly a batch of series.
     steps : int
         Number of samples to forecast, at least 1.
@@ -191,12 +193,14 @@ def _start(result: Any, n: int) -> tuple[np.ndarray, np.ndarray | None]:
         means, cov = result.predicted_means, result.predicted_covariances
     elif isinstance(result, SmootherResult):
         means, cov = result.means, result.covariances
+    elif isinstance(result, BatchResult):  # covariances None when constrained
+        means, cov = result.means, result.covariances
     elif isinstance(result, MHEResult):
         means, cov = result.means, None
     else:
         raise ShapeError("result: expected a KalmanResult (kalman_filter), a SmootherResult "
-                         "(rts_smoother) or an MHEResult (MovingHorizonEstimator.run), got "
-                         f"{type(result).__name__}")
+                         "(rts_smoother), a BatchResult (batch_estimate) or an MHEResult "
+                         f"(MovingHorizonEstimator.run), got {type(result).__name__}")
     means = np.asarray(means)
     if means.ndim < 2 or means.shape[-1] != n:
         raise ShapeError(f"result: its means have shape {means.shape}, not (..., N+1, {n}) for "
