@@ -99,7 +99,8 @@ def test_predicted_means_extend_a_datetime_index_by_one_period():
     assert (df.index[:-1] == t).all()
     np.testing.assert_array_equal(df.to_numpy(), r.predicted_means)
     filtered = xhat.to_pandas(r, which="filtered", index=pd.Series(y, index=t))
-    assert (filtered.index == t).all() and list(filtered.columns) == ["V"]  # the model names its state
+    # the model names its state
+    assert (filtered.index == t).all() and list(filtered.columns) == ["V"]
     np.testing.assert_array_equal(filtered.to_numpy(), r.filtered_means)
 
 
