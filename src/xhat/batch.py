@@ -215,16 +215,59 @@ def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
     return InformationForm(Hd, Hs, rhs, pattern, observed, [b["W"] for b in blocks])
 
 
-def _prior_information(P0: np.ndarray) -> np.ndarray:
-    if P0.shape == (1, 1) and P0[0, 0] > 0:
-        return 1.0 / P0
+def prior_weight(P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The weight W of the prior term ``|x[0] - x0|^2`` and the equalities
+    ``E (x[0] - x0) = 0`` that confine it to the range of ``P0``.
+
+    A definite P0 gives its inverse and no equalities. A singular one (P0 = 0 for a known
+    initial state, or a prior that pins some directions) gives those of :func:`noise_weight`:
+    ``x[0] - x0`` stays in the range of P0, where W weighs it by a generalized inverse, and W
+    is definite. The verdict is that of :func:`noise_weight`, on the correlation matrix ``C``
+    (free of units), made cheap for a definite P0: the inverse that the Cholesky factor gives
+    bounds C's smallest eigenvalue from below by ``1 / trace(C^-1)``, and only when that bound
+    does not settle it is ``C`` decomposed.
+
+    Parameters
+    ----------
+    P0 : (n, n) array
+        A symmetric positive semi-definite covariance.
+
+    Returns
+    -------
+    W : (n, n) array
+        Positive definite.
+    E : (r, n) array
+        ``r`` is the dimension of P0's null space (zero for a definite P0).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> W, E = prior_weight(np.diag([2.0, 0.0]))
+    >>> float(W[0, 0]), E.shape
+    (0.5, (1, 2))
+    """
+    n = len(P0)
+    none = np.empty((0, n))
+    if n == 1 and P0[0, 0] > 0:
+        return 1.0 / P0, none
     try:
         chol = np.linalg.cholesky(P0)
     except np.linalg.LinAlgError:
-        raise ShapeError("P0: full-information estimation weighs the prior by P0^-1, so it "
-                         "needs P0 positive definite; got a singular P0") from None
-    inv = np.linalg.solve(chol.T, np.linalg.solve(chol, np.eye(len(P0))))
-    return 0.5 * (inv + inv.T)
+        return noise_weight(P0)
+    inv = np.linalg.solve(chol.T, np.linalg.solve(chol, np.eye(n)))
+    # trace(C^-1) = sum_i P_ii (P^-1)_ii >= 1 / lambda_min(C), and lambda_max(C) <= n
+    if float(np.diag(P0) @ np.diag(inv)) * n * DEFINITE_RTOL < 1.0:
+        return 0.5 * (inv + inv.T), none
+    return noise_weight(P0)
+
+
+def prior_equalities(E0: np.ndarray, x0: np.ndarray, K: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The rows ``E0 x[0] = E0 x0`` of a singular prior (see :func:`prior_weight`) on ``K``
+    stacked states."""
+    r, n = E0.shape
+    A = sp.csr_matrix((E0.ravel(), (np.repeat(np.arange(r), n), np.tile(np.arange(n), r))),
+                      shape=(r, K * n))
+    return A, E0 @ x0
 
 
 def residuals(model: LinearModel, X: np.ndarray, y: np.ndarray, u: np.ndarray
@@ -293,7 +336,7 @@ def batch_estimate(
     Parameters
     ----------
     model : LinearModel
-        P0 must be positive definite (the cost weighs its inverse). A singular joint noise
+        A singular joint noise
         covariance (noise entering through G with q < n, the usual case) confines the noise to
         its own space, ``x[k+1] = A x[k] + B u[k] + G w[k]``: J weighs it by a generalized
         inverse and the estimate optimizes over that space only (equalities on each step's
@@ -305,7 +348,10 @@ def batch_estimate(
     x0 : (n,) or (..., n) array_like
         Prior mean of ``x[0]`` (the lab's x1), shared or per series.
     P0 : (n, n) array_like
-        Prior covariance of ``x[0]`` (the lab's P1).
+        Prior covariance of ``x[0]`` (the lab's P1), positive semi-definite. A singular P0
+        (P0 = 0 for a known initial state, or a prior that pins some directions) confines
+        ``xhat[0] - x0`` to its range, weighed there by a generalized inverse (equalities, as
+        for singular noise); unconstrained, the RTS recursion solves that problem exactly.
     constraints : Constraints, optional
         Bounds on states and noises, ``G x <= h``; the sparse QP is solved exactly (active
         bounds met bitwise), with Clarabel and OSQP to find the active set when needed.
@@ -337,13 +383,16 @@ def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
                     constraints: Constraints | None) -> BatchResult:
     y3, u3, batch = as_batch(model, y, u)
     x03 = as_batch_state(x0, "x0", model.n, batch)
-    P0inv = _prior_information(as_covariance(P0, "P0", model.n))
+    P0 = as_covariance(P0, "P0", model.n)
+    P0inv, E0 = prior_weight(P0)
     if constraints is not None and not isinstance(constraints, Constraints):
         raise ShapeError(f"constraints: expected xhat.Constraints, got "
                          f"{type(constraints).__name__}")
     constrained = constraints is not None and not constraints.is_empty
     missing = not all_finite(y3)
-    if not constrained and not _noise_definite(model):
+    if not constrained and (not _noise_definite(model) or E0.shape[0]):
+        # the normal equations of the states are singular (or, with the prior's equalities,
+        # not those of the kernel): the smoother's recursion is the exact minimizer
         return _reshape(_smoothed(model, y, u, x0, P0, y3, u3, x03, batch), batch)
     if not constrained and not (missing and len(y3) > 1):
         return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
@@ -351,7 +400,8 @@ def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     for i in range(len(y3)):
         yi, ui = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3
         xi = x03[i:i + 1] if len(x03) > 1 else x03
-        runs.append(_constrained(model, yi[0], ui[0], xi[0], P0inv, constraints) if constrained
+        runs.append(_constrained(model, yi[0], ui[0], xi[0], P0inv, E0, constraints)
+                    if constrained
                     else _unconstrained(model, yi, ui, xi, P0inv))
     return _reshape(_stack(runs), batch)
 
@@ -422,11 +472,12 @@ def _generalized_inverse(joint: np.ndarray) -> np.ndarray:
 
 def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarray,
               u3: np.ndarray, x03: np.ndarray, batch: tuple[int, ...]) -> BatchResult:
-    """The unconstrained estimate for a singular noise covariance, stacked (S, ...).
+    """The unconstrained estimate for a singular noise or prior covariance, stacked (S, ...).
 
-    With w confined to the range of Q the normal equations of the states are singular, but the
-    minimizer is still the mean of the states given the record: the RTS smoother's estimate
-    and covariances, which need no inverse of Q. J weighs the noise by a generalized inverse.
+    With w confined to the range of Q (or x[0] - x0 to the range of P0) the normal equations
+    of the states are singular, but the minimizer is still the mean of the states given the
+    record: the RTS smoother's estimate and covariances, which need no inverse of Q or P0. J
+    weighs the noise and the prior by generalized inverses.
     """
     from .smoother import rts_smoother
 
@@ -441,7 +492,9 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     w = X[:, 1:] - X[:, :-1] @ model.A.T - u3 @ model.B.T
     v = y3 - X[:, :-1] @ model.C.T - u3 @ model.D.T
     d0 = X[:, 0] - x03
-    P0inv = _prior_information(as_covariance(P0, "P0", n))
+    P0inv, E0 = prior_weight(P0)
+    if E0.shape[0]:
+        P0inv = _generalized_inverse(P0)
     cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
     joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     for i in range(len(X)):
@@ -457,12 +510,17 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
 
 
 def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
-                 P0inv: np.ndarray, constraints: Constraints) -> BatchResult:
-    """One series with constraints: the sparse QP, solved exactly (``_solve_qp``)."""
+                 P0inv: np.ndarray, E0: np.ndarray, constraints: Constraints) -> BatchResult:
+    """One series with constraints: the sparse QP, solved exactly (``_solve_qp``); a
+    singular noise or prior covariance adds its equalities as rows with lower == upper."""
     form = information_form(model, y, u, x0, P0inv)
     A, lower, upper = constraints.rows(model, y, u)
+    equalities = []
     if not _noise_definite(model):
-        Ae, be = noise_equalities(model, form, y, u)
+        equalities.append(noise_equalities(model, form, y, u))
+    if E0.shape[0]:
+        equalities.append(prior_equalities(E0, x0, y.shape[0] + 1))
+    for Ae, be in equalities:
         A, lower, upper = sp.vstack([A, Ae], format="csr"), np.concatenate([lower, be]), \
             np.concatenate([upper, be])
     H = block_tridiagonal_matrix(form.Hd, form.Hs)
@@ -538,7 +596,9 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     """The full-information problem as a cvxpy ``Problem``, to extend with any convex term.
 
     The noise weights enter as ``sum_squares(F @ r)`` with ``F' F`` the inverse covariance,
-    which keeps the problem a plain QP for every solver cvxpy knows.
+    which keeps the problem a plain QP for every solver cvxpy knows. A singular covariance (of
+    the noise, or P0) comes with equality constraints that keep its residual in its range,
+    where ``F' F`` weighs it by a generalized inverse (see :func:`noise_weight`).
 
     Parameters
     ----------
@@ -547,6 +607,8 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     u : (N, m) array_like, optional
     x0 : (n,) array_like
     P0 : (n, n) array_like
+        Positive semi-definite; a singular P0 adds ``E (X[0] - x0) == 0`` (see
+        :func:`prior_weight`).
     inputs : {"complete", "hold"}
         What a missing (NaN) input means: an error ("complete"), or the last value given before
         it, held as a zero-order hold would ("hold").
@@ -574,7 +636,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     check_model(model)
     y, u = model_and_data(model, y, held_inputs(u, inputs, model.m))
     x0 = as_state(x0, "x0", model.n)
-    P0inv = _prior_information(as_covariance(P0, "P0", model.n))
+    P0inv, E0 = prior_weight(as_covariance(P0, "P0", model.n))
     n = model.n
     N = y.shape[0]
     X = cp.Variable((N + 1, n), name="x")
@@ -582,7 +644,8 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     mask = ~np.isnan(y)
     terms = [cp.sum_squares(np.linalg.cholesky(P0inv).T @ (X[0] - x0))]
     observed, pattern = observation_patterns(mask)
-    equalities: list[Any] = []
+    # a singular P0: x[0] - x0 stays in its range
+    equalities: list[Any] = [E0 @ (X[0] - x0) == 0] if E0.shape[0] else []
     for c, obs in enumerate(observed):
         rows = np.flatnonzero(pattern == c)
         o = np.flatnonzero(obs)

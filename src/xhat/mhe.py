@@ -64,12 +64,12 @@ from ._validate import (
 )
 from .batch import (
     InformationForm,
-    _prior_information,
     _weights,
     block_tridiagonal_matrix,
     information_form,
     noise_equalities,
-    noise_weight,
+    prior_equalities,
+    prior_weight,
 )
 from .constraints import Constraints
 from .exceptions import DataError, NumericalError, ShapeError
@@ -230,8 +230,8 @@ class MovingHorizonEstimator:
     """
 
     # settings shared (read-only) by the fresh estimators of :meth:`run`
-    _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_P0inv",
-               "_blocks", "_stack", "_P_steady_inv", "_state_box", "_rows_per_sample",
+    _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_P0w",
+               "_blocks", "_stack", "_P_steady_w", "_state_box", "_rows_per_sample",
                "_dense_budget", "_singular")
 
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
@@ -248,7 +248,8 @@ class MovingHorizonEstimator:
         self._n, self._p, self._m = n, p, m
         self._x0 = _no_overflow(as_state, x0, "x0", n)
         self._P0 = _no_overflow(as_covariance, P0, "P0", n)
-        self._P0inv = _prior_information(self._P0)
+        # (weight, equalities): a singular P0 keeps x[0] - x0 in its range (prior_weight)
+        self._P0w = prior_weight(self._P0)
         self._blocks = _weights(model, np.ones(p, bool))
         # a singular joint noise covariance (noise through G, q < n): every window carries the
         # equalities E z_k = 0 that keep its noise in its own space; decided once, here, so
@@ -271,18 +272,11 @@ class MovingHorizonEstimator:
                         f"a window of {_memory.format_count(horizon)} samples (the estimator's "
                         "buffers and window solves)", "use a shorter horizon")
         self._dense_budget = min(_DENSE_CAP, _memory.available_bytes() // 16)
-        self._P_steady_inv = None
+        self._P_steady_w = None
         if self.arrival == "steady":
             from .steady import steady_state
 
-            P_ss = steady_state(model).P
-            if noise_weight(P_ss)[1].shape[0]:
-                raise ShapeError(
-                    "arrival: 'steady' weighs the window's first state by P_ss^-1, the inverse "
-                    "of the steady-state covariance, but this model's P_ss is singular (a part "
-                    "of the state that no noise reaches, whose uncertainty dies out); use "
-                    "arrival='kalman' or 'fixed'")
-            self._P_steady_inv = _prior_information(P_ss)
+            self._P_steady_w = prior_weight(steady_state(model).P)
         self._start(horizon, _Cache())
 
     def _start(self, horizon: int, cache: _Cache) -> None:
@@ -641,20 +635,16 @@ class MovingHorizonEstimator:
             return s > 0 or self.arrival == "fixed"  # the prior weight: used once, unless fixed
         return cov[2] and int(self._P_id[s % (self.horizon + 1)]) == cov[1]
 
-    def _arrival(self, s: int) -> np.ndarray:
-        """Arrival information ``P_arr^-1`` for a window starting at state ``s``."""
+    def _arrival(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """The arrival weight of a window starting at state ``s`` and its equalities
+        ``E (x_s - xbar) = 0`` (none unless the arrival covariance is singular: a part of the
+        state known exactly, as P0 = 0, Q = 0 or a singular A with noise through G make it);
+        see :func:`xhat.batch.prior_weight`, cheap for a definite covariance."""
         if s == 0 or self.arrival == "fixed":
-            return self._P0inv
+            return self._P0w
         if self.arrival == "steady":
-            return self._P_steady_inv
-        try:
-            return _prior_information(self._P[s % (self.horizon + 1)])
-        except ShapeError:  # _prior_information names P0, which is not the culprit here
-            raise ShapeError(
-                f"arrival: 'kalman' weighs the window's first state x[{s}] by the inverse of "
-                "its Kalman covariance P(s|s-1), which this model makes singular (a part of the "
-                "state known exactly, as a singular A with noise through G can); use "
-                "arrival='fixed'") from None
+            return self._P_steady_w
+        return prior_weight(self._P[s % (self.horizon + 1)])
 
     # ------------------------------------------------------------- the full window's map
     def _full_map(self, s: int, t: int) -> _LinearMap | _QPMap | None:
@@ -666,9 +656,9 @@ class MovingHorizonEstimator:
             key = self.arrival
         cache = self._cache
         if cache.key != key:
-            Pinv = self._arrival(s)
-            cache.map = self._linear_map(Pinv, t) if self.constraints is None \
-                else self._qp_map(Pinv, t)
+            Pinv, Ea = self._arrival(s)
+            cache.map = self._linear_map(Pinv, Ea, t) if self.constraints is None \
+                else self._qp_map(Pinv, Ea, t)
             cache.key = key
         return cache.map
 
@@ -694,11 +684,25 @@ class MovingHorizonEstimator:
         Ae = (sp.kron(sp.eye(L, L + 1), left) + sp.kron(sp.eye(L, L + 1, k=1), Ew)).tocsr()
         return Ae, np.hstack([-Ev, Ew @ model.B + Ev @ model.D])
 
-    def _linear_map(self, Pinv: np.ndarray, t: int) -> _LinearMap:
-        """``Kx``, ``Kd`` from the last block column of ``H^-1`` (n block-tridiagonal solves):
-        O(L n^3) time and O(L n (n + p + m)) memory, no dense window matrix."""
+    def _window_equalities(self, Ea: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+        """The full window's equalities: those of the noise (:meth:`_full_equalities`, if
+        any), then the arrival's ``Ea x_s = Ea xbar`` (if any); and, per step, the noise
+        rows' ``Be`` (s, p + m)."""
+        n, L = self._n, self.horizon
         if self._singular:
-            return self._linear_map_constrained(Pinv, t)
+            Ae, Be = self._full_equalities()
+        else:
+            Ae, Be = sp.csr_matrix((0, (L + 1) * n)), np.zeros((0, self._p + self._m))
+        if Ea.shape[0]:
+            Ae = sp.vstack([Ae, prior_equalities(Ea, np.zeros(n), L + 1)[0]], format="csr")
+        return Ae, Be
+
+    def _linear_map(self, Pinv: np.ndarray, Ea: np.ndarray, t: int) -> _LinearMap:
+        """``Kx``, ``Kd`` from the last block column of ``H^-1`` (n block-tridiagonal solves):
+        O(L n^3) time and O(L n (n + p + m)) memory, no dense window matrix; ``Ea``: the
+        arrival's equalities (a singular arrival covariance)."""
+        if self._singular or Ea.shape[0]:
+            return self._linear_map_constrained(Pinv, Ea, t)
         n, L = self._n, self.horizon
         b = self._blocks
         K = L + 1
@@ -720,31 +724,33 @@ class MovingHorizonEstimator:
         return _LinearMap(np.ascontiguousarray(Z[:, 0] @ Pinv),
                           np.ascontiguousarray(Kd.reshape(n, -1)))
 
-    def _linear_map_constrained(self, Pinv: np.ndarray, t: int) -> _LinearMap:
+    def _linear_map_constrained(self, Pinv: np.ndarray, Ea: np.ndarray, t: int
+                                ) -> _LinearMap:
         """``_linear_map`` with the window's equalities: the last state of the exact
-        equality-constrained least-squares solution, ``[X; lam] = KKT^-1 [R v; Be d]``, is
-        read from the last block column of ``KKT^-1`` (n solves of the banded KKT system:
-        still O(L) time and memory)."""
+        equality-constrained least-squares solution, ``[X; lam] = KKT^-1 [R v; Be d; Ea
+        xbar]``, is read from the last block column of ``KKT^-1`` (n solves of the banded KKT
+        system: still O(L) time and memory)."""
         n, L = self._n, self.horizon
         b = self._blocks
         K = L + 1
         Hd, Hs = self._full_hessian(Pinv)
-        Ae, Be = self._full_equalities()
+        Ae, Be = self._window_equalities(Ea)
         s = Be.shape[0]
-        e_last = np.zeros((K * n + L * s, n))
+        e_last = np.zeros((Ae.shape[1] + Ae.shape[0], n))
         e_last[L * n:K * n] = np.eye(n)
         Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), Ae, e_last, t)
         ZX = Z[:K * n].reshape(K, n, n)  # ZX[k, i, c]: state k, component i; column c
-        Zl = Z[K * n:].reshape(L, s, n)
+        Zl = Z[K * n:K * n + L * s].reshape(L, s, n)
+        Za = Z[K * n + L * s:]  # the arrival's rows, whose right side is Ea xbar
         step_k = np.hstack([b["Jy_k"], b["Ju_k"]])
         step_next = np.hstack([b["Jy_next"], b["Ju_next"]])
         Kd = (np.einsum("kic,ij->ckj", ZX[:-1], step_k)
               + np.einsum("kic,ij->ckj", ZX[1:], step_next)
               + np.einsum("kic,ij->ckj", Zl, Be))
-        return _LinearMap(np.ascontiguousarray(ZX[0].T @ Pinv),
+        return _LinearMap(np.ascontiguousarray(ZX[0].T @ Pinv + Za.T @ Ea),
                           np.ascontiguousarray(Kd.reshape(n, -1)))
 
-    def _qp_map(self, Pinv: np.ndarray, t: int) -> _QPMap | None:
+    def _qp_map(self, Pinv: np.ndarray, Ea: np.ndarray, t: int) -> _QPMap | None:
         """The constrained full window's dense QP data as affine maps of ``[xbar; d]``."""
         n, p, m, L = self._n, self._p, self._m, self.horizon
         q = L * (p + m)
@@ -765,22 +771,23 @@ class MovingHorizonEstimator:
             cols = slice(n + j * (p + m), n + (j + 1) * (p + m))
             R[j * n:(j + 1) * n, cols] = step_k
             R[(j + 1) * n:(j + 2) * n, cols] = step_next
-        if not self._singular:
+        if not self._singular and not Ea.shape[0]:
             X = _window_qp.dense_solve(H, R, t)
             qp = _window_qp.scaled_qp(H, A, n, self._state_box, t)
             eq_rows = np.zeros((0, n + q))
         else:
-            # X: the equality-constrained minimizer; the equalities Ae X = Be d go to DAQP as
-            # equality rows, their right side appended to the map's bounds
-            Ae, Be1 = self._full_equalities()
-            Be = np.kron(np.eye(L), Be1)
+            # X: the equality-constrained minimizer; the equalities Ae X = Be [xbar; d] (the
+            # noise's on d, the arrival's on xbar) go to DAQP as equality rows, their right
+            # side appended to the map's bounds
+            Ae, Be1 = self._window_equalities(Ea)
+            Be = np.vstack([np.hstack([np.zeros((L * len(Be1), n)), np.kron(np.eye(L), Be1)]),
+                            np.hstack([Ea, np.zeros((len(Ea), q))])])
             e = Be.shape[0]
-            Z = _window_qp.equality_solve(sp.csc_matrix(H), Ae,
-                                          np.vstack([R, np.hstack([np.zeros((e, n)), Be])]), t)
+            Z = _window_qp.equality_solve(sp.csc_matrix(H), Ae, np.vstack([R, Be]), t)
             X = Z[:Kn]
             qp = _window_qp.scaled_qp(H, np.vstack([A, Ae.toarray()]), n, self._state_box, t,
                                       eq=e)
-            eq_rows = np.hstack([np.zeros((e, n)), Be * qp.scale[len(lo0):, None]])
+            eq_rows = Be * qp.scale[len(lo0):, None]
         slo, shi = qp.bounds(lo0, hi0)
         pad = np.zeros((len(lo0), n))
         r = len(lo0)
@@ -851,7 +858,7 @@ class MovingHorizonEstimator:
         L = len(window)
         y_w = np.ascontiguousarray(window[:, :p])
         u_w = np.ascontiguousarray(window[:, p:])
-        Pinv = self._arrival(s)
+        Pinv, Ea = self._arrival(s)
         eqs = None
         if self._singular:
             form = information_form(model, y_w, u_w, xbar, Pinv)
@@ -866,6 +873,10 @@ class MovingHorizonEstimator:
             _kernels.information_assemble(np.zeros(L, dtype=np.int64), st["Hkk"], st["Hnn"],
                                           st["Hoff"], st["Ju_next"], st["Jy_next"], st["Ju_k"],
                                           st["Jy_k"], y_w, u_w, Pinv, Pinv @ xbar, Hd, Hs, rhs)
+        if Ea.shape[0]:  # a singular arrival covariance: x_s - xbar stays in its range
+            rows, right = prior_equalities(Ea, xbar, L + 1)
+            eqs = (rows, right) if eqs is None else (
+                sp.vstack([eqs[0], rows], format="csr"), np.concatenate([eqs[1], right]))
         if eqs is None:
             X = np.empty_like(rhs)
             failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
