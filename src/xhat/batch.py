@@ -463,10 +463,12 @@ def _joint_definite(model: LinearModel) -> bool:
 def _generalized_inverse(joint: np.ndarray) -> np.ndarray:
     """A generalized inverse ``X`` (``joint X joint = joint``) of a covariance, which weighs a
     noise in its range as the inverse would: ``D^-1 pinv(corr) D^-1`` with the correlation
-    matrix ``corr``, so that the rank decided by pinv's relative cut is free of units."""
+    matrix ``corr``, so that the rank decided by pinv's relative cut (the tolerance of
+    :func:`noise_weight`) is free of units."""
     sd = np.sqrt(np.diag(joint))
     sd = np.where(sd > 0, sd, 1.0)  # a zero variance has a zero row and column
-    X = np.linalg.pinv(joint / np.outer(sd, sd), hermitian=True) / np.outer(sd, sd)
+    X = np.linalg.pinv(joint / np.outer(sd, sd), rcond=DEFINITE_RTOL, hermitian=True) \
+        / np.outer(sd, sd)
     return 0.5 * (X + X.T)
 
 
@@ -479,12 +481,19 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     record: the RTS smoother's estimate and covariances, which need no inverse of Q or P0. J
     weighs the noise and the prior by generalized inverses.
     """
+    from .kalman import kalman_filter
     from .smoother import rts_smoother
 
-    s = rts_smoother(model, y, u, x0=x0, P0=P0)
-    K, n = s.means.shape[-2:]
-    X = s.means.reshape(-1, K, n)
-    cov = s.covariances
+    try:
+        s = rts_smoother(model, y, u, x0=x0, P0=P0)
+        filt, X, cov = s.filter, s.means, s.covariances
+        generalized = not _predictions_definite(filt.predicted_covariances[..., 1:, :, :])
+    except NumericalError:  # a predicted covariance P(k+1|k) is exactly singular
+        filt, generalized = kalman_filter(model, y, u, x0=x0, P0=P0), True
+    if generalized:
+        X, cov = _generalized_rts(model, filt, batch)
+    K, n = X.shape[-2:]
+    X = X.reshape(-1, K, n)
     if batch and all(stride == 0 for stride in cov.strides[:len(batch)]):
         cov = cov[(0,) * len(batch)]  # one sequence shared by every series
     elif batch:
@@ -507,6 +516,64 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
             cost[i] += float(np.einsum("ki,ij,kj->", z, Wg, z))
     check_estimates(X, cost, "full-information cost")
     return BatchResult(X, w, v, cost, cov, "solved")
+
+
+def _predictions_definite(Pp: np.ndarray) -> bool:
+    """Whether every covariance of the stack is definite, judged on its correlation matrix
+    (as :func:`noise_weight` judges), so that the verdict is free of units; vectorized."""
+    sd = np.sqrt(np.einsum("...ii->...i", Pp))
+    if not (sd > 0).all():
+        return False
+    lam = np.linalg.eigvalsh(Pp / (sd[..., :, None] * sd[..., None, :]))
+    return bool((lam[..., 0] > DEFINITE_RTOL * np.maximum(lam[..., -1], 1.0)).all())
+
+
+def _generalized_rts(model: LinearModel, filt: Any, batch: tuple[int, ...]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The RTS recursion with the gains ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^+``, a
+    generalized inverse, for predicted covariances that are singular (a singular P0 or Q, a
+    singular A): the cross-covariance lies in the range of P(k+1|k), so the gain gives the
+    exact conditional means and covariances where ``P(k+1|k)^-1`` does not exist (and its
+    numerical inverse is round-off). Means stacked (S, ...); covariances as the smoother's."""
+    N, n = filt.filtered_means.shape[-2:]
+    xp = filt.predicted_means.reshape(-1, N + 1, n)
+    xf = filt.filtered_means.reshape(-1, N, n)
+    Pp, Pf = filt.predicted_covariances, filt.filtered_covariances
+    shared = not batch or Pp.strides[0] == 0
+    mask = filt.innovations.reshape(-1, *filt.innovations.shape[-2:])
+    X = np.empty_like(xp)
+    seqs = 1 if shared else len(xp)
+    covs = np.empty((seqs, N + 1, n, n))
+    for i in range(seqs):
+        Ppi = Pp.reshape(-1, N + 1, n, n)[0 if shared else i]
+        Pfi = Pf.reshape(-1, N, n, n)[0 if shared else i]
+        J = _generalized_gains(model, np.isnan(mask[i]), Ppi, Pfi, covs[i])
+        rows = slice(None) if shared else slice(i, i + 1)
+        _kernels.rts_means(J, xp[rows], xf[rows], X[rows])
+    if not shared:
+        return X, covs
+    return X, (np.broadcast_to(covs[0], (*batch, N + 1, n, n)) if batch else covs[0])
+
+
+def _generalized_gains(model: LinearModel, missing: np.ndarray, Pp: np.ndarray,
+                       Pf: np.ndarray, Ps: np.ndarray) -> np.ndarray:
+    """Gains (N, n, n) of :func:`_generalized_rts` for one series; smoothed covariances into
+    ``Ps`` (N+1, n, n)."""
+    N = Pf.shape[0]
+    cross = Pf @ model.A.T
+    if np.any(model.Sxy != 0):  # w[k] correlated with v[k]: cross -= P C_o' Re^-1 S_o'
+        for k in range(N):
+            o = np.flatnonzero(~missing[k])
+            if o.size:
+                PC = Pp[k] @ model.C[o].T
+                Re = model.C[o] @ PC + model.Ry[np.ix_(o, o)]
+                cross[k] -= PC @ np.linalg.solve(Re, model.Sxy[:, o].T)
+    J = cross @ np.array([_generalized_inverse(P) for P in Pp[1:]])
+    Ps[N] = Pp[N]
+    for k in range(N - 1, -1, -1):
+        S = Pf[k] + J[k] @ (Ps[k + 1] - Pp[k + 1]) @ J[k].T
+        Ps[k] = 0.5 * (S + S.T)
+    return np.ascontiguousarray(J)
 
 
 def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,

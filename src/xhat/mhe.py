@@ -10,6 +10,14 @@ prediction of the window's first state. The arrival weight ``P_arr`` is
 * ``"steady"``: the Riccati solution ``P_ss``, a fixed weight;
 * ``"fixed"``: ``P0`` throughout, as the lab does.
 
+A singular arrival covariance (P0 = 0 for a known initial state, ``P_ss`` of a model with a
+part of the state that no noise reaches, a Kalman covariance made singular by a singular A with
+noise through G) is no error: the window's first state then stays in ``xbar`` plus the
+covariance's range (equalities on it, like the noise's below) and is weighed there by a
+generalized inverse (:func:`xhat.batch.prior_weight`). Whether it is singular is decided once
+for ``"fixed"`` and ``"steady"``, and for ``"kalman"`` per window by a test as cheap as the
+inverse it needs anyway, on the correlation matrix (free of units).
+
 The window cost weighs each step's joint noise ``z_k = [w_k; v_k]`` by the inverse of its
 covariance ``[[Qx, Sxy], [Sxy', Ry]]``. When that covariance is singular (noise entering through
 G with q < n, the usual case, python-control's ``dlqe`` default) the window optimizes over its
@@ -191,7 +199,8 @@ class MovingHorizonEstimator:
     x0 : (n,) array_like
         Prior mean of ``x[0]``.
     P0 : (n, n) array_like
-        Prior covariance of ``x[0]``, positive definite.
+        Prior covariance of ``x[0]``, positive semi-definite (a singular one: see the
+        module documentation).
     arrival : {"kalman", "steady", "fixed"}
         Arrival-cost weight, see the module documentation.
     constraints : Constraints, optional
@@ -202,9 +211,7 @@ class MovingHorizonEstimator:
     ShapeError
         A wrong argument: ``horizon`` not an integer >= 1, or so long that the estimator's
         buffers (linear in it) would not fit in this machine's memory (the message gives the
-        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type;
-        ``arrival="steady"`` with a singular steady-state covariance (a part of the state
-        that no noise reaches).
+        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type.
     DataError
         ``x0`` or ``P0`` with non-finite values or numbers too large for a float.
     NotDetectableError
