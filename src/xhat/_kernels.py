@@ -72,13 +72,16 @@ def relative_change(new, old):
     variance 1e-6 next to one of 1e4 is judged on its own scale. A change where the diagonal
     is zero counts as infinite; no change there counts as none."""
     n = new.shape[0]
+    root = np.empty(n)
+    for i in range(n):
+        root[i] = math.sqrt(abs(new[i, i]))
     worst = 0.0
     for i in range(n):
         for j in range(n):
             d = abs(new[i, j] - old[i, j])
             if d == 0.0:
                 continue
-            scale = math.sqrt(abs(new[i, i])) * math.sqrt(abs(new[j, j]))  # no overflow
+            scale = root[i] * root[j]  # a product of roots: no overflow
             if not d <= worst * scale:  # d / scale > worst, without dividing by zero
                 worst = d / scale if scale > 0.0 else math.inf
     return worst

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels, _memory
+from . import _filter_kernels, _kernels, _large_kernels, _memory
 from ._validate import (
     all_finite,
     as_batch,
@@ -350,9 +350,9 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
         Re = np.empty((cap, p, p))
         W = np.empty((cap, p, p))
         logdet = np.empty(cap)
-        K, failed = _filter_kernels.covariance_pass(
-            model.A, model.C, model.Qx, model.Ry, model.Sxy, P0, observed, last, N,
-            Pp, Pf, G, M, Re, W, logdet)
+        kernel = _large_kernels.covariance_pass if n >= LARGE else _filter_kernels.covariance_pass
+        K, failed = kernel(model.A, model.C, model.Qx, model.Ry, model.Sxy, P0, observed, last,
+                           N, Pp, Pf, G, M, Re, W, logdet)
         if failed >= 0:
             check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN, first=first)
             raise NumericalError(f"innovation covariance C P C' + R at sample {first + failed} "
@@ -368,6 +368,10 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
             return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
         cap = min(N, 8 * cap)
 
+
+# From this many states on, the covariance recursion runs through BLAS (``_large_kernels``):
+# below it, a matrix product's call costs more than the loops of the small kernel.
+LARGE = 8
 
 _UNSEEN = ("an unstable mode that the measurements do not see grows without bound; (A, C) "
            "must be detectable over the record")

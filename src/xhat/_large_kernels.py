@@ -1,0 +1,140 @@
+"""The covariance recursion of larger models, through BLAS.
+
+``_filter_kernels.covariance_pass`` writes small dense algebra out as loops: no call overhead,
+the fastest for a few states. Its cost grows as ``n^3 + n^2 p^2`` per step in scalar loops, and
+a record with gaps cannot stop at convergence, so a model of dozens of states with missing
+measurements spent milliseconds a step. This pass computes the same recursion with matrix
+products that numba hands to BLAS (tens of GFlop/s), in the standard form
+
+    Pf = P - M_o (P C_o')',     P+ = A Pf A' + Q - A M_o S_o' - S_o (A M_o)' - S_o Re_o^-1 S_o'
+
+which equals the Joseph forms of the small kernel in exact arithmetic, at ``2 n^3 + O(n^2 p)``
+per step. Its checks are the small kernel's: a variance that has lost all but six digits to
+cancellation, relative to the sizes of the terms it was summed from (here bounds of them, and
+with the gain's error to first order, as the standard form needs), stops the pass and asks for
+the square-root form.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from ._filter_kernels import LOST_RTOL
+from ._kernels import relative_change, settled, spd_inverse
+
+_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
+                    Pp, Pf, G, M, Re, W, logdet):
+    """``_filter_kernels.covariance_pass`` through BLAS: same arguments, outputs and returns."""
+    n = A.shape[0]
+    p = C.shape[0]
+    cap = logdet.shape[0]
+    all_observed = observed.shape[0] == 0
+    correlated = False
+    for i in range(n):
+        for r in range(p):
+            if S[i, r] != 0.0:
+                correlated = True
+    At = np.ascontiguousarray(A.T)
+    Ct = np.ascontiguousarray(C.T)
+    P = P0.copy()
+    obs = np.empty(p, np.int64)
+    Reo = np.empty((p, p))
+    Lw = np.empty((p, p))
+    Rinv = np.empty((p, p))
+    absA = np.abs(A)
+    root = np.empty(n)
+    change = math.inf
+    for k in range(cap):
+        Pp[k] = P
+        no = 0
+        for r in range(p):
+            if all_observed or observed[k, r]:
+                obs[no] = r
+                no += 1
+        PCt = P @ Ct
+        Re[k] = C @ PCt + R
+        for a in range(no):
+            for b in range(no):
+                Reo[a, b] = Re[k, obs[a], obs[b]]
+        ld = spd_inverse(Reo, no, Lw, Rinv)
+        if math.isnan(ld):
+            return k, k
+        logdet[k] = ld
+        W[k] = 0.0
+        for a in range(no):
+            for b in range(no):
+                W[k, obs[a], obs[b]] = Rinv[a, b]
+        PCo = np.empty((n, no))
+        So = np.empty((n, no))
+        for i in range(n):
+            for a in range(no):
+                PCo[i, a] = PCt[i, obs[a]]
+                So[i, a] = S[i, obs[a]]
+        Ri = np.ascontiguousarray(Rinv[:no, :no])
+        Mo = PCo @ Ri
+        AM = A @ Mo
+        SR = So @ Ri
+        G[k] = 0.0
+        M[k] = 0.0
+        for i in range(n):
+            for b in range(no):
+                G[k, i, obs[b]] = AM[i, b] + SR[i, b]
+                M[k, i, obs[b]] = Mo[i, b]
+        # Pf = P - M_o PC_o'; its entries' rounding is relative to |P| + |M_o| |PC_o'|, and an
+        # error dM ~ eps cond(Re_o) |M| of the gain enters to first order in this form: it must
+        # leave six digits too
+        T = P - Mo @ PCo.T
+        cond = 0.0
+        for a in range(no):
+            cond = max(cond, Reo[a, a] * Rinv[a, a])
+        for i in range(n):
+            for j in range(n):
+                Pf[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+        for i in range(n):
+            terms = 0.0
+            for a in range(no):
+                terms += abs(Mo[i, a] * PCo[i, a])
+            size = abs(P[i, i]) + (1.0 + cond) * terms
+            if not Pf[k, i, i] >= LOST_RTOL * size:
+                return k, -2 - k
+        T = (A @ Pf[k]) @ At + Q
+        if correlated and no:
+            T -= AM @ So.T
+            T -= So @ AM.T
+            T -= SR @ So.T
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = 0.5 * (T[i, j] + T[j, i])
+        # (A Pf A')_ii is summed from terms bounded by (sum_a |A_ia| sqrt(Pf_aa))^2 (Pf is
+        # positive semi-definite: |Pf_ab| <= sqrt(Pf_aa Pf_bb))
+        for a in range(n):
+            root[a] = math.sqrt(max(Pf[k, a, a], 0.0))
+        for i in range(n):
+            s = 0.0
+            for a in range(n):
+                s += absA[i, a] * root[a]
+            size = s * s + abs(Q[i, i])
+            if correlated:
+                for b in range(no):
+                    size += 2.0 * abs(AM[i, b] * So[i, b]) + abs(SR[i, b] * So[i, b])
+            if not P[i, i] >= LOST_RTOL * size:
+                return k, -2 - k
+        previous = change
+        # no stop before the last gap: its changes are not needed until the step before
+        if k >= last_missing:
+            change = relative_change(P, Pp[k])
+        cycle = relative_change(P, Pp[k - 1]) if k > last_missing else math.inf
+        if k > last_missing and settled(change, previous, cycle):
+            Pp[k + 1] = Pp[k]
+            return k + 1, -1
+        if k + 1 == N:
+            Pp[k + 1] = P
+            return k + 1, -1
+    return -1, -1

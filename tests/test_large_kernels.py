@@ -1,0 +1,65 @@
+"""The covariance recursion of larger models through BLAS equals the small kernel's loops."""
+
+import numpy as np
+import pytest
+from systems import random_model, record
+
+import xhat
+from xhat import _filter_kernels, _large_kernels
+from xhat.kalman import LARGE
+
+
+def _pass(kernel, model, P0, observed, N):
+    n, p = model.n, model.p
+    last = int(np.flatnonzero(~observed.all(axis=1))[-1]) if observed.size and \
+        not observed.all() else -1
+    out = dict(Pp=np.empty((N + 1, n, n)), Pf=np.empty((N, n, n)), G=np.empty((N, n, p)),
+               M=np.empty((N, n, p)), Re=np.empty((N, p, p)), W=np.empty((N, p, p)),
+               logdet=np.empty(N))
+    K, failed = kernel(model.A, model.C, model.Qx, model.Ry, model.Sxy, P0, observed, last, N,
+                       *out.values())
+    return K, failed, {k: v[:K + (k == "Pp")] for k, v in out.items()}
+
+
+@pytest.mark.parametrize("n, p, missing, cross", [(8, 3, 0.0, True), (9, 4, 0.3, True),
+                                                  (12, 6, 0.2, False), (16, 1, 0.5, True)])
+def test_the_blas_pass_is_the_loop_pass(n, p, missing, cross):
+    rng = np.random.default_rng(n + p)
+    model = random_model(rng, n, p, 0, cross=cross)
+    N = 300
+    observed = rng.random((N, p)) >= missing if missing else np.ones((0, p), dtype=bool)
+    P0 = np.eye(n) * 3.0
+    K1, f1, small = _pass(_filter_kernels.covariance_pass, model, P0, observed, N)
+    K2, f2, large = _pass(_large_kernels.covariance_pass, model, P0, observed, N)
+    assert f1 == f2 == -1
+    K = min(K1, K2)  # convergence may be declared a step apart on round-off
+    for key in small:
+        a, b = small[key][:K], large[key][:K]
+        scale = np.max(np.abs(a))
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * scale, err_msg=key)
+
+
+def test_the_filter_of_a_large_model_with_gaps_is_the_square_root_filter():
+    rng = np.random.default_rng(3)
+    model = random_model(rng, 2 * LARGE, LARGE, 2)
+    _, y, u = record(model, 200, 4, missing=0.25)
+    x0, P0 = np.zeros(model.n), np.eye(model.n)
+    std = xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+    sqrt = xhat.kalman_filter(model, y, u, x0=x0, P0=P0, method="square_root")
+    for key in ("predicted_means", "filtered_means", "predicted_covariances",
+                "filtered_covariances"):
+        a, b = getattr(std, key), getattr(sqrt, key)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.max(np.abs(b)), err_msg=key)
+    assert std.log_likelihood == pytest.approx(sqrt.log_likelihood, rel=1e-11)
+
+
+def test_a_variance_lost_to_cancellation_stops_the_blas_pass_too():
+    # a prior far larger than the noise, with an almost exact sensor of every state
+    n = LARGE
+    model = xhat.LinearModel(np.eye(n) * 0.5, None, np.eye(n), Q=np.eye(n) * 1e-30,
+                             R=np.eye(n) * 1e-30)
+    y = np.ones((5, n))
+    with pytest.raises(xhat.NumericalError, match="square_root"):
+        xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n) * 1e30)
+    r = xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n) * 1e30, method="square_root")
+    assert np.all(np.isfinite(r.filtered_means))
