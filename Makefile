@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= xhat-lab
 
-.PHONY: lab test bench lint clean
+.PHONY: lab test bench lint clean dynamax-venv
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,8 +29,22 @@ test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# dynamax pins its own jax and numpy, so the bench runs it from a venv of its own; pip's output
+# stays in install.log, where the bench reads why its rows are missing when the install failed
+DYNAMAX := .venv-dynamax
+
+$(DYNAMAX)/.installed:
+	$(PYTHON) -m venv $(DYNAMAX)
+	$(DYNAMAX)/bin/python -m pip install --quiet dynamax > $(DYNAMAX)/install.log 2>&1 \
+		|| { tail -n 3 $(DYNAMAX)/install.log >&2; exit 1; }
+	touch $@
+
+dynamax-venv $(DYNAMAX): $(DYNAMAX)/.installed
+
 bench: $(VENV)/.installed-bench
+	@$(MAKE) --no-print-directory $(DYNAMAX)/.installed \
+		|| echo "bench: dynamax not installed; its rows say why" >&2
 	$(BIN)/python benchmarks/run.py $(if $(QUICK),--quick,)
 
 clean:
-	rm -rf $(VENV) $(OUT) build src/*.egg-info
+	rm -rf $(VENV) $(DYNAMAX) $(OUT) build src/*.egg-info

@@ -1,4 +1,5 @@
-"""The xhat benchmark suite: xhat against C, filterpy, pykalman, cvxpy, OSQP, python-control.
+"""The xhat benchmark suite: xhat against C, filterpy, pykalman, cvxpy, OSQP, python-control,
+statsmodels and dynamax.
 
     python benchmarks/run.py            # full run (under 10 minutes on 2 cores)
     python benchmarks/run.py --quick    # smaller N, fewer repeats, slow peers on tiny N
@@ -33,6 +34,10 @@ FULL = dict(
     mhe_reps=7, mhe_updates=2000, mhe_cvxpy=500, mhe_osqp=2000, mhe_control=20,
     S_many=10**4, N_many=10**3, S_loop=1000,
     memory_runs=[(10**8, "means"), (10**7, "all")],
+    scale_reps=5, scale_kf_n=(16, 32, 64), scale_kf_N=2000,
+    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=5, single_N=10**6,
+    mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=1000, mhe_scale_peer_horizon=30,
+    mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=5,
 )
 QUICK = dict(
     reps=3, reps_slow=1, reps_fast=7,
@@ -42,8 +47,13 @@ QUICK = dict(
     mhe_reps=3, mhe_updates=2000, mhe_cvxpy=100, mhe_osqp=500, mhe_control=3,
     S_many=2000, N_many=10**3, S_loop=200,
     memory_runs=[(10**7, "means")],
+    scale_reps=1, scale_kf_n=(16, 32, 64), scale_kf_N=2000,
+    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=2, single_N=10**6,
+    mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=200, mhe_scale_peer_horizon=30,
+    mhe_scale_cvxpy=30, mhe_scale_osqp=150, cores_S=2000, cores_N=1000, cores_reps=2,
 )
-CASES = ("scalar", "multi", "batch", "mhe", "mhe_constrained", "many", "memory", "compile")
+CASES = ("scalar", "multi", "batch", "mhe", "mhe_constrained", "many", "memory", "compile",
+         "scale_kf", "scale_dynamax", "scale_single", "scale_mhe", "scale_cold", "scale_cores")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     import bench_mhe
     import bench_process
     import bench_report
+    import bench_scale
     from bench_common import Row
     from bench_cref import CReference, compiler_version
 
@@ -87,6 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         "many": lambda: bench_kalman.many_series_case(cfg),
         "memory": lambda: bench_process.memory_case(cfg),
         "compile": lambda: bench_process.compile_case(cfg),
+        "scale_kf": lambda: bench_scale.kf_case(cfg),
+        "scale_dynamax": lambda: bench_scale.dynamax_case(cfg),
+        "scale_single": lambda: bench_scale.single_case(cfg),
+        "scale_mhe": lambda: bench_scale.mhe_case(cfg),
+        "scale_cold": lambda: bench_scale.cold_case(cfg),
+        "scale_cores": lambda: bench_scale.cores_case(cfg),
     }
     for name in cases:
         t0 = time.perf_counter()
