@@ -4,6 +4,7 @@ lab's problem over its first state and the noise in its own space."""
 import numpy as np
 import pytest
 from test_batch_singular import _constrained_in_noise_space, _dense_in_noise_space, _model
+from test_prior_singular import _noise_model, cvxpy_optimum, dense_optimum
 
 import xhat
 from xhat import _window_qp
@@ -222,18 +223,101 @@ def test_noise_free_tank():
     kf = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
     r = xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2).run(data.y, data.u)
     np.testing.assert_allclose(r.means, kf.predicted_means, atol=1e-12 * 10.0)
-    # the steady-state covariance is zero: an arrival weight by its inverse is refused by name
-    with pytest.raises(xhat.ShapeError, match="arrival"):
-        xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2, arrival="steady")
+    # the steady-state covariance is zero: the window's first state is its prior, exactly
+    # (tests below: the singular arrival covariances)
 
 
-def test_a_singular_kalman_arrival_covariance_is_refused_by_name():
-    # state 1 is reset to zero at every step and no noise reaches it: P(k|k-1) is singular
-    model = xhat.LinearModel(np.diag([0.0, 0.5]), None, [[1.0, 1.0]], Q=np.diag([0.0, 1.0]),
-                             R=1.0)
-    y = np.random.default_rng(0).standard_normal((10, 1))
-    mhe = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=np.eye(2))
-    with pytest.raises(xhat.ShapeError, match="arrival: 'kalman'"):
-        mhe.run(y)
-    fixed = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=np.eye(2), arrival="fixed")
-    assert np.all(fixed.run(y).means[1:, 0] == 0.0)  # the noise-free state, exactly
+def _singular_A(seed=31, N=40):
+    """A singular A with noise through G (q < n): P(k|k-1) and P_ss are singular."""
+    rng = np.random.default_rng(seed)
+    model = _noise_model(rng, singular_A=True)
+    u = rng.standard_normal((N, 1))
+    y = xhat.simulate(model, u, np.zeros(3), seed=rng).y
+    return model, y, u
+
+
+def _arrivals(model, y, u, x0, P0):
+    P_kf = xhat.kalman_filter(model, y, u, x0=x0, P0=P0).predicted_covariances
+    P_ss = xhat.steady_state(model).P
+    return lambda arrival, s: P0 if s == 0 else {"steady": P_ss, "fixed": P0,
+                                                 "kalman": P_kf[s]}[arrival]
+
+
+def test_a_zero_steady_state_covariance_keeps_the_window_on_its_prior():
+    model = xhat.tank(Q=0.0)
+    data = xhat.simulate(xhat.tank(), np.ones(30), 10.0, seed=1)
+    assert xhat.steady_state(model).P[0, 0] == 0.0
+    mhe = xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2, arrival="steady")
+    r = mhe.run(data.y, data.u)
+    arrival = _arrivals(model, data.y, data.u, np.array([10.0]), np.array([[0.2]]))
+    for t in range(30):
+        s = t + 1 - min(t + 1, 5)
+        X, _, _ = dense_optimum(model, data.y[s:t + 1], data.u[s:t + 1], r.means[s],
+                                arrival("steady", s))
+        np.testing.assert_allclose(r.means[t + 1], X[-1], rtol=1e-12)
+    streamed = np.array([mhe.update(data.y[k], data.u[k]) for k in range(30)])
+    np.testing.assert_allclose(streamed, r.means[1:], rtol=1e-12)
+    assert mhe._fast is not None  # the full windows' map carries the arrival's equality
+
+
+@pytest.mark.parametrize("case", ["reset", "random", "gaps", "P0=0"])
+@pytest.mark.parametrize("horizon", [1, 4, 10])
+def test_a_singular_kalman_arrival_is_still_the_kalman_filter(case, horizon):
+    if case == "reset":  # state 1 is reset to zero at every step and no noise reaches it
+        model = xhat.LinearModel(np.diag([0.0, 0.5]), None, [[1.0, 1.0]],
+                                 Q=np.diag([0.0, 1.0]), R=1.0)
+        y, u = np.random.default_rng(0).standard_normal((30, 1)), np.zeros((30, 0))
+        x0, P0 = np.zeros(2), np.eye(2)
+    else:
+        model, y, u = _singular_A()
+        x0, P0 = np.ones(3), (np.zeros((3, 3)) if case == "P0=0" else np.eye(3))
+        if case == "gaps":
+            y[5, 0] = y[17] = y[18, 1] = np.nan
+    kf = xhat.kalman_filter(model, y, u if u.size else None, x0=x0, P0=P0)
+    assert np.linalg.matrix_rank(kf.predicted_covariances[-1]) < model.n
+    scale = np.abs(kf.predicted_means).max()
+    mhe = xhat.MovingHorizonEstimator(model, horizon, x0=x0, P0=P0)
+    r = mhe.run(y, u if u.size else None)
+    np.testing.assert_allclose(r.means, kf.predicted_means, atol=1e-10 * scale)
+    est = np.array([mhe.update(y[k], u[k] if u.size else None) for k in range(len(y))])
+    np.testing.assert_allclose(est, kf.predicted_means[1:], atol=1e-10 * scale)
+    if case == "reset":
+        assert np.all(r.means[1:, 0] == 0.0)  # the noise-free state, exactly
+
+
+@pytest.mark.parametrize("arrival", ["steady", "fixed", "kalman"])
+def test_each_window_with_a_singular_arrival_is_the_problem_over_its_range(arrival):
+    model, y, u = _singular_A(N=30)
+    x0, P0 = np.zeros(3), np.diag([1.0, 0.0, 2.0])  # P0 pins one direction
+    Nw = 6
+    r = xhat.MovingHorizonEstimator(model, Nw, x0=x0, P0=P0, arrival=arrival).run(y, u)
+    P_arr = _arrivals(model, y, u, x0, P0)
+    for t in range(len(y)):
+        s = t + 1 - min(t + 1, Nw)
+        X, _, _ = dense_optimum(model, y[s:t + 1], u[s:t + 1], r.means[s], P_arr(arrival, s))
+        np.testing.assert_allclose(r.means[t + 1], X[-1], atol=1e-9 * np.abs(X).max())
+
+
+@pytest.mark.parametrize("arrival", ["steady", "fixed", "kalman"])
+def test_a_binding_bound_with_a_singular_arrival_is_the_window_problem(arrival):
+    model, y, u = _singular_A(N=24)
+    x0, P0 = np.zeros(3), np.diag([1.0, 0.0, 2.0])
+    Nw = 5
+    free = xhat.MovingHorizonEstimator(model, Nw, x0=x0, P0=P0, arrival=arrival).run(y, u)
+    far = xhat.Constraints(x_min=-1e3 * np.abs(free.means).max())
+    loose = xhat.MovingHorizonEstimator(model, Nw, x0=x0, P0=P0, arrival=arrival,
+                                        constraints=far).run(y, u)
+    np.testing.assert_allclose(loose.means, free.means, atol=1e-11 * np.abs(free.means).max())
+    x_min = np.minimum(np.quantile(free.means, 0.2, axis=0), -0.1)  # x0 = 0 meets it
+    mhe = xhat.MovingHorizonEstimator(model, Nw, x0=x0, P0=P0, arrival=arrival,
+                                      constraints=xhat.Constraints(x_min=x_min))
+    r = mhe.run(y, u)
+    assert r.active.any() and np.all(r.means >= x_min)
+    P_arr = _arrivals(model, y, u, x0, P0)
+    for t in range(len(y)):  # growing, then full windows (the precomputed QP map)
+        s = t + 1 - min(t + 1, Nw)
+        want, _ = cvxpy_optimum(model, y[s:t + 1], u[s:t + 1], r.means[s], P_arr(arrival, s),
+                                x_min)
+        np.testing.assert_allclose(r.means[t + 1], want[-1], atol=1e-6 * np.abs(want).max())
+    streamed = np.array([mhe.update(y[k], u[k]) for k in range(len(y))])
+    np.testing.assert_allclose(streamed, r.means[1:], atol=1e-12 * np.abs(r.means).max())
