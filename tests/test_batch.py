@@ -130,8 +130,6 @@ def test_bad_input():
         Constraints(x_min=2.0, x_max=1.0)
     with pytest.raises(xhat.XhatError, match="constraints"):
         batch_estimate(model, y, u, x0=10.0, P0=0.2, constraints={"x_min": 0})
-    with pytest.raises(xhat.XhatError, match="P0"):
-        batch_estimate(model, y, u, x0=10.0, P0=0.0)
     # a singular Q is no error (tests/test_batch_singular.py): no noise, the smoother's estimate
     np.testing.assert_allclose(batch_estimate(xhat.tank(Q=0.0), y, u, x0=10.0, P0=0.2).means,
                                rts_smoother(xhat.tank(Q=0.0), y, u, x0=10.0, P0=0.2).means,

@@ -145,8 +145,6 @@ def test_bad_input():
             xhat.MovingHorizonEstimator(model, bad, x0=10.0, P0=0.2)
     with pytest.raises(xhat.XhatError, match="arrival"):
         xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2, arrival="smoothed")
-    with pytest.raises(xhat.XhatError, match="P0"):
-        xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.0)
     with pytest.raises(xhat.XhatError, match="x0"):
         xhat.MovingHorizonEstimator(model, 5, x0=[1.0, 2.0], P0=0.2)
     with pytest.raises(xhat.XhatError, match="constraints"):

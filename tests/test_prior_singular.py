@@ -263,11 +263,13 @@ def test_singular_predicted_covariances_take_the_generalized_gain(case):
     assert np.linalg.matrix_rank(P1) < 3
     for ys in (y, y[:1].repeat(2, axis=0)):  # per-series covariances, then shared ones
         b = xhat.batch_estimate(model, ys, u, x0=x0, P0=P0)
+        s = xhat.rts_smoother(model, ys, u, x0=x0, P0=P0)  # the smoother itself, too
         for i in range(2):
             X, J, cov = dense_optimum(model, ys[i], u, x0, P0)
             scale = np.abs(X).max()
-            np.testing.assert_allclose(b.means[i], X, atol=1e-9 * scale)
-            np.testing.assert_allclose(b.covariances[i], cov, atol=1e-9 * np.abs(cov).max())
+            for means, covs in ((b.means[i], b.covariances[i]), (s.means[i], s.covariances[i])):
+                np.testing.assert_allclose(means, X, atol=1e-9 * scale)
+                np.testing.assert_allclose(covs, cov, atol=1e-9 * np.abs(cov).max())
             assert float(b.cost[i]) == pytest.approx(J, rel=1e-9)
 
 

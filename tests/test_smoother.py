@@ -77,5 +77,11 @@ def test_bad_input():
         rts_smoother(model, np.ones(5), None, x0=10.0, P0=0.2)
     with pytest.raises(xhat.XhatError, match="P0"):
         rts_smoother(model, np.ones(5), np.ones(5), x0=10.0, P0=[[1.0, 0.0]])
-    with pytest.raises(xhat.NumericalError, match="singular"):
-        rts_smoother(xhat.tank(Q=0.0), np.ones(5), np.ones(5), x0=10.0, P0=0.0)
+    # no noise and a known start: P(k+1|k) = 0 is singular, and the state is known exactly
+    known = xhat.tank(Q=0.0)
+    s = rts_smoother(known, np.ones(5), np.ones(5), x0=10.0, P0=0.0)
+    x = [10.0]
+    for _ in range(5):
+        x.append(float(known.A[0, 0]) * x[-1] + float(known.B[0, 0]))
+    np.testing.assert_allclose(s.means[:, 0], x, rtol=1e-15)
+    assert not s.covariances.any()

@@ -291,14 +291,15 @@ def information_assemble(pattern, Hkk, Hnn, Hoff, Ju_next, Jy_next, Ju_k, Jy_k,
 
 
 @_jit
-def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps):
+def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     """The Rauch-Tung-Striebel gains and smoothed covariances, which need no data.
 
     ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^-1``, that covariance being
     ``P(k|k) A' - M[k] S_o'`` (the cross term is there because w[k] is correlated with v[k]),
     and ``Ps[k] = P(k|k) + J[k] (Ps[k+1] - P(k+1|k)) J[k]'``. ``y`` is used only for its
     missing (NaN) pattern. Returns the first sample whose predicted covariance is singular,
-    or -1.
+    or -1: singular also to round-off, when the trace of the inverse of its correlation matrix
+    (at least the inverse of its smallest eigenvalue) exceeds ``1 / rtol``.
     """
     N = Pf.shape[0]
     n = A.shape[0]
@@ -356,6 +357,11 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps):
             for j in range(n):
                 Pinv[i, j] = Pp[k + 1, i, j]
         if not _inverse_in_place(Pinv, work):
+            return k + 1
+        trace = 0.0
+        for i in range(n):
+            trace += Pp[k + 1, i, i] * Pinv[i, i]
+        if not trace * rtol <= 1.0:
             return k + 1
         J = Jk[k]
         for i in range(n):

@@ -35,6 +35,7 @@ from .exceptions import NumericalError, ShapeError
 from .frames import take_data, with_labels
 from .kalman import check_estimates
 from .model import LinearModel
+from .smoother import generalized_inverse, rts_smoother
 
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
 
@@ -460,18 +461,6 @@ def _joint_definite(model: LinearModel) -> bool:
     return bool(np.linalg.eigvalsh(joint / np.outer(sd, sd))[0] > DEFINITE_RTOL)
 
 
-def _generalized_inverse(joint: np.ndarray) -> np.ndarray:
-    """A generalized inverse ``X`` (``joint X joint = joint``) of a covariance, which weighs a
-    noise in its range as the inverse would: ``D^-1 pinv(corr) D^-1`` with the correlation
-    matrix ``corr``, so that the rank decided by pinv's relative cut (the tolerance of
-    :func:`noise_weight`) is free of units."""
-    sd = np.sqrt(np.diag(joint))
-    sd = np.where(sd > 0, sd, 1.0)  # a zero variance has a zero row and column
-    X = np.linalg.pinv(joint / np.outer(sd, sd), rcond=DEFINITE_RTOL, hermitian=True) \
-        / np.outer(sd, sd)
-    return 0.5 * (X + X.T)
-
-
 def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarray,
               u3: np.ndarray, x03: np.ndarray, batch: tuple[int, ...]) -> BatchResult:
     """The unconstrained estimate for a singular noise or prior covariance, stacked (S, ...).
@@ -481,17 +470,8 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     record: the RTS smoother's estimate and covariances, which need no inverse of Q or P0. J
     weighs the noise and the prior by generalized inverses.
     """
-    from .kalman import kalman_filter
-    from .smoother import rts_smoother
-
-    try:
-        s = rts_smoother(model, y, u, x0=x0, P0=P0)
-        filt, X, cov = s.filter, s.means, s.covariances
-        generalized = not _predictions_definite(filt.predicted_covariances[..., 1:, :, :])
-    except NumericalError:  # a predicted covariance P(k+1|k) is exactly singular
-        filt, generalized = kalman_filter(model, y, u, x0=x0, P0=P0), True
-    if generalized:
-        X, cov = _generalized_rts(model, filt, batch)
+    s = rts_smoother(model, y, u, x0=x0, P0=P0)
+    X, cov = s.means, s.covariances
     K, n = X.shape[-2:]
     X = X.reshape(-1, K, n)
     if batch and all(stride == 0 for stride in cov.strides[:len(batch)]):
@@ -503,77 +483,19 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     d0 = X[:, 0] - x03
     P0inv, E0 = prior_weight(P0)
     if E0.shape[0]:
-        P0inv = _generalized_inverse(P0)
+        P0inv = generalized_inverse(P0)
     cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
     joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
     for i in range(len(X)):
         observed, pattern = observation_patterns(~np.isnan(y3[i]))
         for c, obs in enumerate(observed):
             idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
-            Wg = _generalized_inverse(joint[np.ix_(idx, idx)])
+            Wg = generalized_inverse(joint[np.ix_(idx, idx)])
             rows = pattern == c
             z = np.hstack([w[i, rows], v[i, rows][:, obs]])
             cost[i] += float(np.einsum("ki,ij,kj->", z, Wg, z))
     check_estimates(X, cost, "full-information cost")
     return BatchResult(X, w, v, cost, cov, "solved")
-
-
-def _predictions_definite(Pp: np.ndarray) -> bool:
-    """Whether every covariance of the stack is definite, judged on its correlation matrix
-    (as :func:`noise_weight` judges), so that the verdict is free of units; vectorized."""
-    sd = np.sqrt(np.einsum("...ii->...i", Pp))
-    if not (sd > 0).all():
-        return False
-    lam = np.linalg.eigvalsh(Pp / (sd[..., :, None] * sd[..., None, :]))
-    return bool((lam[..., 0] > DEFINITE_RTOL * np.maximum(lam[..., -1], 1.0)).all())
-
-
-def _generalized_rts(model: LinearModel, filt: Any, batch: tuple[int, ...]
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """The RTS recursion with the gains ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^+``, a
-    generalized inverse, for predicted covariances that are singular (a singular P0 or Q, a
-    singular A): the cross-covariance lies in the range of P(k+1|k), so the gain gives the
-    exact conditional means and covariances where ``P(k+1|k)^-1`` does not exist (and its
-    numerical inverse is round-off). Means stacked (S, ...); covariances as the smoother's."""
-    N, n = filt.filtered_means.shape[-2:]
-    xp = filt.predicted_means.reshape(-1, N + 1, n)
-    xf = filt.filtered_means.reshape(-1, N, n)
-    Pp, Pf = filt.predicted_covariances, filt.filtered_covariances
-    shared = not batch or Pp.strides[0] == 0
-    mask = filt.innovations.reshape(-1, *filt.innovations.shape[-2:])
-    X = np.empty_like(xp)
-    seqs = 1 if shared else len(xp)
-    covs = np.empty((seqs, N + 1, n, n))
-    for i in range(seqs):
-        Ppi = Pp.reshape(-1, N + 1, n, n)[0 if shared else i]
-        Pfi = Pf.reshape(-1, N, n, n)[0 if shared else i]
-        J = _generalized_gains(model, np.isnan(mask[i]), Ppi, Pfi, covs[i])
-        rows = slice(None) if shared else slice(i, i + 1)
-        _kernels.rts_means(J, xp[rows], xf[rows], X[rows])
-    if not shared:
-        return X, covs
-    return X, (np.broadcast_to(covs[0], (*batch, N + 1, n, n)) if batch else covs[0])
-
-
-def _generalized_gains(model: LinearModel, missing: np.ndarray, Pp: np.ndarray,
-                       Pf: np.ndarray, Ps: np.ndarray) -> np.ndarray:
-    """Gains (N, n, n) of :func:`_generalized_rts` for one series; smoothed covariances into
-    ``Ps`` (N+1, n, n)."""
-    N = Pf.shape[0]
-    cross = Pf @ model.A.T
-    if np.any(model.Sxy != 0):  # w[k] correlated with v[k]: cross -= P C_o' Re^-1 S_o'
-        for k in range(N):
-            o = np.flatnonzero(~missing[k])
-            if o.size:
-                PC = Pp[k] @ model.C[o].T
-                Re = model.C[o] @ PC + model.Ry[np.ix_(o, o)]
-                cross[k] -= PC @ np.linalg.solve(Re, model.Sxy[:, o].T)
-    J = cross @ np.array([_generalized_inverse(P) for P in Pp[1:]])
-    Ps[N] = Pp[N]
-    for k in range(N - 1, -1, -1):
-        S = Pf[k] + J[k] @ (Ps[k + 1] - Pp[k + 1]) @ J[k].T
-        Ps[k] = 0.5 * (S + S.T)
-    return np.ascontiguousarray(J)
 
 
 def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
