@@ -426,3 +426,14 @@ def test_a_multiindex_on_the_rows_keeps_its_series_labels():
     df = r.to_pandas()
     assert list(df.index.get_level_values(0).unique()) == ["north", "south", "east"]
     assert df.loc["north"].index[0] == y.index[0]
+
+
+def test_the_mhe_result_comes_back_labelled_too():
+    model, y = _wide(np.random.default_rng(4))
+    mhe = xhat.MovingHorizonEstimator(model, 5, x0=10.0, P0=0.2)
+    r = mhe.run(y, np.ones(len(y)), series="columns")
+    for i, name in enumerate(y.columns):
+        np.testing.assert_array_equal(r.means[i], mhe.run(y[name], np.ones(len(y))).means)
+    df = r.to_pandas()
+    assert list(df.index.get_level_values(0).unique()) == list(y.columns)
+    assert df.loc["north"].index[0] == y.index[0] and list(df.columns) == ["V"]

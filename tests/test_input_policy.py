@@ -93,3 +93,24 @@ def test_a_bad_policy_is_named(bad):
                            inputs=bad)
     with pytest.raises(xhat.ShapeError, match="inputs: expected one of"):
         xhat.KalmanFilter(xhat.tank(), x0=10.0, P0=0.2, inputs=bad)
+
+
+def test_the_mhe_holds_inputs_in_run_and_in_the_stream(record):
+    model, y, gappy, held = record
+    box = xhat.Constraints(x_min=0.0)
+    for constraints in (None, box):
+        kw = dict(x0=10.0, P0=0.2, constraints=constraints)
+        want = xhat.MovingHorizonEstimator(model, 6, **kw).run(y, held).means
+        got = xhat.MovingHorizonEstimator(model, 6, inputs="hold", **kw).run(y, gappy).means
+        np.testing.assert_array_equal(got, want)
+        stream = xhat.MovingHorizonEstimator(model, 6, inputs="hold", **kw)
+        out = [stream.update(a, b) for a, b in zip(y, gappy, strict=True)]
+        np.testing.assert_array_equal(out, want[1:])
+    with pytest.raises(xhat.DataError, match="u_k"):
+        xhat.MovingHorizonEstimator(model, 6, x0=10.0, P0=0.2).update(y[0], np.nan)
+    first = xhat.MovingHorizonEstimator(model, 6, x0=10.0, P0=0.2, inputs="hold")
+    with pytest.raises(xhat.DataError, match=r"u_k: missing input .component 0. at the first"):
+        first.update(y[0], np.nan)
+    assert first.update(y[0], 1.0).shape == (1,)  # a refused sample changed nothing
+    with pytest.raises(xhat.ShapeError, match="inputs: expected one of"):
+        xhat.MovingHorizonEstimator(model, 6, x0=10.0, P0=0.2, inputs="ffill")

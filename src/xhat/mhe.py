@@ -51,7 +51,7 @@ that every solver fails on a :class:`~xhat.SolverError`. A failed update changes
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -64,11 +64,13 @@ from ._validate import (
     as_batch,
     as_choice,
     as_covariance,
+    as_input_policy,
     as_positive_int,
     as_real_array,
     as_state,
     check_model,
     describe,
+    held_inputs,
 )
 from .batch import (
     InformationForm,
@@ -81,6 +83,7 @@ from .batch import (
 )
 from .constraints import Constraints
 from .exceptions import DataError, NumericalError, ShapeError
+from .frames import take_data
 from .model import LinearModel
 
 __all__ = ["MHEResult", "MovingHorizonEstimator"]
@@ -131,6 +134,7 @@ class MHEResult:
 
     means: np.ndarray
     active: np.ndarray
+    labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
 
     def to_pandas(self, *, which: str | None = None, index: Any = None,
                   names: list[str] | tuple[str, ...] | None = None,
@@ -205,6 +209,9 @@ class MovingHorizonEstimator:
         Arrival-cost weight, see the module documentation.
     constraints : Constraints, optional
         Bounds on states and noises and ``G x <= h``, enforced in every window.
+    inputs : {"complete", "hold"}
+        What a missing (NaN) input means, in :meth:`update` and :meth:`run`: an error
+        ("complete"), or the last value given for it, held as a zero-order hold would ("hold").
 
     Raises
     ------
@@ -239,12 +246,14 @@ class MovingHorizonEstimator:
     # settings shared (read-only) by the fresh estimators of :meth:`run`
     _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_P0w",
                "_blocks", "_stack", "_P_steady_w", "_state_box", "_rows_per_sample",
-               "_dense_budget", "_singular")
+               "_dense_budget", "_singular", "_hold")
 
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
-                 arrival: str = "kalman", constraints: Constraints | None = None) -> None:
+                 arrival: str = "kalman", constraints: Constraints | None = None,
+                 inputs: str = "complete") -> None:
         check_model(model)
         horizon = as_positive_int(horizon, "horizon")
+        self._hold = as_input_policy(inputs) == "hold"
         self.model = model
         self.arrival = as_choice(arrival, "arrival", ("kalman", "steady", "fixed"))
         if constraints is not None and not isinstance(constraints, Constraints):
@@ -291,6 +300,7 @@ class MovingHorizonEstimator:
         n, p, m = self._n, self._p, self._m
         self.horizon = horizon
         self._count = 0
+        self._u_last: np.ndarray | None = None  # the last input received, for inputs="hold"
         self._last_missing = -(horizon + 1)
         cap = min(horizon + 1, 16)
         self._data = np.zeros((min(horizon, 16), p + m))
@@ -367,6 +377,21 @@ class MovingHorizonEstimator:
         >>> mhe.update(2.0, 1.0).shape
         (1,)
         """
+        if not self._hold or u_k is None:
+            return self._receive(y_k, u_k)
+        u = as_real_array(u_k, "u_k", allow_nan=True).reshape(-1)
+        if u.shape == (self._m,) and np.isnan(u).any():
+            if self._u_last is None:
+                j = int(np.flatnonzero(np.isnan(u))[0])
+                raise DataError(f"u_k: missing input (component {j}) at the first update with "
+                                "inputs='hold': there is no earlier value to hold")
+            u = np.where(np.isnan(u), self._u_last, u)
+        est = self._receive(y_k, u)
+        self._u_last = u.copy()  # only once the sample was received
+        return est
+
+    def _receive(self, y_k: Any, u_k: Any) -> np.ndarray:
+        """:meth:`update` of a sample whose input is complete (or None)."""
         y = self._sample(y_k, self._p, "y_k", self._y_buf)
         if u_k is None:
             if self.model.inputs_required:
@@ -410,7 +435,7 @@ class MovingHorizonEstimator:
             raise self._overflow(t, y, u)
         return self._general(y, u, t, status)  # a missing measurement
 
-    def run(self, y: Any, u: Any = None) -> MHEResult:
+    def run(self, y: Any, u: Any = None, *, series: str | None = None) -> MHEResult:
         """Estimate a whole record with a fresh estimator of the same settings.
 
         The streaming state of this estimator is left untouched. A horizon longer than the
@@ -422,6 +447,8 @@ class MovingHorizonEstimator:
         y : (..., N, p) array_like
             Leading dimensions are independent series, each estimated as its own stream.
         u : (N, m) or (..., N, m) array_like, optional
+        series : {"rows", "columns"}, optional
+            The axis of a pandas ``y`` that holds the series; as in :func:`xhat.kalman_filter`.
 
         Returns
         -------
@@ -442,6 +469,9 @@ class MovingHorizonEstimator:
         >>> r.means.shape
         (21, 1)
         """
+        y, u, labels = take_data(self.model, y, u, series)
+        if self._hold:
+            u = held_inputs(u, "hold", self._m)
         try:
             y3, u3, batch = as_batch(self.model, y, u)
         except OverflowError:  # a Python int beyond float range, read by numpy
@@ -464,7 +494,7 @@ class MovingHorizonEstimator:
             for k in range(N):
                 means[i, k + 1] = fresh.update(y3[i, k], ui[k])
                 active[i, k] = fresh.last_active
-        return MHEResult(means.reshape(*batch, N + 1, n), active.reshape(*batch, N))
+        return MHEResult(means.reshape(*batch, N + 1, n), active.reshape(*batch, N), labels)
 
     # ------------------------------------------------------------------------ internals
     @staticmethod
