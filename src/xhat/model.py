@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._validate import as_covariance, as_matrix, as_real_array, as_square
+from ._validate import (
+    DEFINITE_RTOL,
+    SYMMETRY_RTOL,
+    as_covariance,
+    as_matrix,
+    as_real_array,
+    as_square,
+)
 from .exceptions import ShapeError
 
 __all__ = ["LinearModel", "tank"]
@@ -39,6 +46,14 @@ class LinearModel:
     * ``Sxy = G Q H' + G S`` (n x p), their cross-covariance.
 
     Without G and H these are Q, R and S themselves.
+
+    Any of A, B, C, D, Q, R, S, G and H may be given per step, as a 3-D array with a leading
+    axis of length N (A of shape (N, n, n), C (N, p, n), Q (N, q, q), ...): step k of a
+    record uses ``A[k]``, and ``Q[k]``, ``R[k]`` are the covariances of ``w[k]``, ``v[k]``.
+    Each step is validated as a constant matrix would be (errors name the argument and the
+    step), and Qx, Ry, Sxy are then per step too where their ingredients are. Such a model is
+    ``time_varying`` with ``steps`` N, runs on records of exactly N samples, and has no steady
+    state. The matrices given in 2-D stay 2-D: a time-invariant model is unchanged.
 
     Parameters
     ----------
@@ -73,6 +88,10 @@ class LinearModel:
     >>> two = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=0.5, R=1.0, G=[[0.5], [1]])
     >>> two.Qx.tolist()
     [[0.125, 0.25], [0.25, 0.5]]
+    >>> import numpy as np
+    >>> tv = xhat.LinearModel(0.9, 1.9, [[[0.1]], [[0.2]], [[0.3]]], Q=0.1, R=0.1)
+    >>> tv.time_varying, tv.steps, tv.C.shape
+    (True, 3, (3, 1, 1))
     """
 
     A: np.ndarray
@@ -92,6 +111,7 @@ class LinearModel:
     Ry: np.ndarray = field(repr=False)
     Sxy: np.ndarray = field(repr=False)
     _inputs_required: bool = field(repr=False)
+    _steps: int | None = field(repr=False)
 
     def __init__(
         self,
@@ -110,48 +130,48 @@ class LinearModel:
         input_names: Any = None,
         output_names: Any = None,
     ) -> None:
-        A, B = _state_matrices(A, B)
-        n, m = B.shape
-        C = as_matrix(C, "C", (None, n), vector_as="row")
-        p = C.shape[0]
-        if p == 0:
-            raise ShapeError("C: expected at least one output row, got shape "
-                             f"{C.shape}")
-        D = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
-        inputs = G is not None or H is not None
-        if G is None:
-            G = np.eye(n) if H is None else np.zeros((n, as_matrix(H, "H", (p, None)).shape[1]))
+        given = dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S, G=G, H=H)
+        steps = _per_step_length(given)
+        if steps is not None:
+            fields = _varying_fields(given, steps)
+            n, m = fields["B"].shape[-2:]
+            p = fields["C"].shape[-2]
         else:
-            G = as_matrix(G, "G", (n, None), vector_as="column")
-        q = G.shape[1]
-        if q == 0:
-            raise ShapeError(f"G: expected at least one noise input column, got shape {G.shape}")
-        H = np.zeros((p, q)) if H is None else as_matrix(H, "H", (p, q), vector_as="row")
-        Q = as_covariance(Q, "Q", q)
-        # with H the output noise is H w + v: only its covariance Ry must be definite
-        R = as_covariance(R, "R", p, positive=not inputs)
-        S = np.zeros((q, p)) if S is None else as_matrix(S, "S", (q, p), vector_as="column")
-        if S.any():
-            joint = np.block([[Q, S], [S.T, R]])
-            as_covariance(joint, "[[Q, S], [S', R]]", q + p)
-        if inputs:
-            Qx, Ry, Sxy = _noise_covariances(G, H, Q, R, S)
-        else:
-            Qx, Ry, Sxy = Q, R, S
-        fields = dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S, G=G, H=H, Qx=Qx, Ry=Ry, Sxy=Sxy)
+            fields = _constant_fields(A, B, C, D, Q, R, S, G, H)
+            n, m = fields["B"].shape
+            p = fields["C"].shape[0]
         for key, value in fields.items():
             object.__setattr__(self, key, _frozen(value))
+        object.__setattr__(self, "_steps", steps)
         object.__setattr__(self, "T", None if T is None else _positive_scalar(T, "T"))
         for key, names, size, stem in (("state_names", state_names, n, "x"),
                                        ("input_names", input_names, m, "u"),
                                        ("output_names", output_names, p, "y")):
             object.__setattr__(self, key, _names(names, size, key, stem))
+        B, D = fields["B"], fields["D"]
         object.__setattr__(self, "_inputs_required", bool(B.any() or D.any()))
 
     @property
     def q(self) -> int:
         """Number of process noise inputs (columns of G); n when the noise enters directly."""
-        return self.G.shape[1]
+        return self.G.shape[-1]
+
+    @property
+    def time_varying(self) -> bool:
+        """True when some matrix was given per step (a leading axis of length ``steps``)."""
+        return self._steps is not None
+
+    @property
+    def steps(self) -> int | None:
+        """The number of steps N of a time-varying model (its records have N samples), or None.
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.tank().steps is None
+        True
+        """
+        return self._steps
 
     @property
     def has_noise_inputs(self) -> bool:
@@ -179,17 +199,17 @@ class LinearModel:
     @property
     def n(self) -> int:
         """Number of states."""
-        return self.A.shape[0]
+        return self.A.shape[-1]
 
     @property
     def m(self) -> int:
         """Number of inputs."""
-        return self.B.shape[1]
+        return self.B.shape[-1]
 
     @property
     def p(self) -> int:
         """Number of outputs."""
-        return self.C.shape[0]
+        return self.C.shape[-2]
 
     @property
     def inputs_required(self) -> bool:
@@ -340,6 +360,9 @@ class LinearModel:
         """
         from .interop import model_to_control
 
+        if self.time_varying:
+            raise ShapeError(f"model: a time-varying model ({self.steps} steps) is not one "
+                             "state-space system; take one step's matrices instead")
         return model_to_control(self, T, noise_inputs=noise_inputs)
 
 
@@ -373,6 +396,166 @@ def tank(
     return LinearModel.from_continuous(-kv_f, float(kb_f), kv_f, T=T, Q=Q, R=R,
                                        state_names=("V",), input_names=("q_in",),
                                        output_names=("q_out",))
+
+
+def _constant_fields(A: Any, B: Any, C: Any, D: Any, Q: Any, R: Any, S: Any, G: Any,
+                     H: Any) -> dict[str, np.ndarray]:
+    """The validated matrices of a time-invariant model, with the derived Qx, Ry, Sxy."""
+    A, B = _state_matrices(A, B)
+    n, m = B.shape
+    C = as_matrix(C, "C", (None, n), vector_as="row")
+    p = C.shape[0]
+    if p == 0:
+        raise ShapeError("C: expected at least one output row, got shape "
+                         f"{C.shape}")
+    D = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
+    inputs = G is not None or H is not None
+    if G is None:
+        G = np.eye(n) if H is None else np.zeros((n, as_matrix(H, "H", (p, None)).shape[1]))
+    else:
+        G = as_matrix(G, "G", (n, None), vector_as="column")
+    q = G.shape[1]
+    if q == 0:
+        raise ShapeError(f"G: expected at least one noise input column, got shape {G.shape}")
+    H = np.zeros((p, q)) if H is None else as_matrix(H, "H", (p, q), vector_as="row")
+    Q = as_covariance(Q, "Q", q)
+    # with H the output noise is H w + v: only its covariance Ry must be definite
+    R = as_covariance(R, "R", p, positive=not inputs)
+    S = np.zeros((q, p)) if S is None else as_matrix(S, "S", (q, p), vector_as="column")
+    if S.any():
+        joint = np.block([[Q, S], [S.T, R]])
+        as_covariance(joint, "[[Q, S], [S', R]]", q + p)
+    if inputs:
+        Qx, Ry, Sxy = _noise_covariances(G, H, Q, R, S)
+    else:
+        Qx, Ry, Sxy = Q, R, S
+    return dict(A=A, B=B, C=C, D=D, Q=Q, R=R, S=S, G=G, H=H, Qx=Qx, Ry=Ry, Sxy=Sxy)
+
+
+def _per_step_length(given: dict[str, Any]) -> int | None:
+    """N when some matrix is given per step (3-D, a leading axis of N), all with the same N."""
+    lengths = {}
+    for key, value in given.items():
+        if value is not None and _ndim(value) == 3:
+            lengths[key] = np.shape(value)[0]
+    if not lengths:
+        return None
+    if len(set(lengths.values())) > 1:
+        listed = ", ".join(f"{key} has {N}" for key, N in lengths.items())
+        raise ShapeError(f"{', '.join(lengths)}: expected the same number of steps (leading "
+                         f"axis) for every per-step matrix, got {listed}")
+    steps = next(iter(lengths.values()))
+    if steps == 0:
+        raise ShapeError(f"{next(iter(lengths))}: expected at least one step, got a leading axis "
+                         "of length 0")
+    return steps
+
+
+def _varying_fields(given: dict[str, Any], steps: int) -> dict[str, np.ndarray]:
+    """The matrices of a time-varying model: per step (N, ., .) where given so, else 2-D.
+
+    Step 0 goes through the time-invariant validator (shapes, defaults); every step is then
+    checked as that one was, vectorized, with a failing step named by its index."""
+    varying = {}
+    for key, value in given.items():
+        if value is not None and _ndim(value) == 3:
+            arr = as_real_array(value, key, allow_nan=True, allow_inf=True)
+            bad = ~np.isfinite(arr).reshape(steps, -1).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                as_real_array(arr[k], f"{key}[{k}]")  # raises, naming the step
+            varying[key] = arr
+    first = {key: (varying[key][0] if key in varying else value) for key, value in given.items()}
+    try:
+        base = _constant_fields(**first)
+    except ShapeError as exc:  # a per-step argument: say that its steps have that shape
+        bad = [key for key in varying if str(exc).replace("Incompatible dimensions of ", "")
+               .startswith(key + ":")]
+        if not bad:
+            raise
+        raise ShapeError(f"{exc} (step 0 of the per-step {bad[0]}, shape "
+                         f"{varying[bad[0]].shape})") from None
+    inputs = given["G"] is not None or given["H"] is not None
+    out = dict(base)
+    for key, arr in varying.items():
+        out[key] = np.ascontiguousarray(arr)
+    q, p = out["G"].shape[-1], out["C"].shape[-2]
+    for key, size, positive in (("Q", q, False), ("R", p, not inputs)):
+        if key in varying:
+            out[key] = _covariance_steps(out[key], key, size, positive)
+    Q, R, S = out["Q"], out["R"], out["S"]
+    if any(key in varying for key in "QRS") and np.any(S):
+        Qs, Ss, Rs = (_at_steps(M, steps) for M in (Q, S, R))
+        joint = np.concatenate([np.concatenate([Qs, Ss], axis=-1),
+                                np.concatenate([np.swapaxes(Ss, 1, 2), Rs], axis=-1)], axis=-2)
+        _covariance_steps(joint, "[[Q, S], [S', R]]", q + p, False)
+    if inputs:
+        if any(key in varying for key in "GHQRS"):
+            out["Qx"], out["Ry"], out["Sxy"] = _noise_covariance_steps(
+                out["G"], out["H"], Q, R, S)
+    else:
+        out["Qx"], out["Ry"], out["Sxy"] = Q, R, S
+    return out
+
+
+def _ndim(value: Any) -> int:
+    """The number of dimensions, or -1 for what is no array (refused later, by name)."""
+    if isinstance(value, np.ndarray):
+        return value.ndim
+    try:
+        return int(np.ndim(value))
+    except Exception:  # ragged lists and the like: the validator names them
+        return -1
+
+
+def _at_steps(arr: np.ndarray, steps: int) -> np.ndarray:
+    return arr if arr.ndim == 3 else np.broadcast_to(arr, (steps, *arr.shape))
+
+
+def _covariance_steps(arr: np.ndarray, name: str, size: int, positive: bool) -> np.ndarray:
+    """Per-step covariances (N, size, size), each judged as ``as_covariance`` judges one.
+
+    A vectorized screen finds the steps that could fail; those go through ``as_covariance``
+    itself (in order), so that the verdicts and messages are the constant case's, naming
+    ``name[k]``."""
+    var = np.diagonal(arr, axis1=-2, axis2=-1)
+    sd = np.sqrt(np.abs(var))
+    unit = sd[:, :, None] * sd[:, None, :]
+    suspect = (var < 0).any(axis=1) | (var == 0).any(axis=1) & positive
+    suspect |= np.abs(arr).reshape(len(arr), -1).max(axis=1) > 1e150
+    suspect |= (np.abs(arr - np.swapaxes(arr, 1, 2)) > SYMMETRY_RTOL * unit).any(axis=(1, 2))
+    dead = var == 0
+    suspect |= (np.abs(arr) * dead[:, :, None]).reshape(len(arr), -1).max(axis=1) > 0
+    if size > 1:
+        scale = np.where(sd > 0, sd, 1.0)
+        with np.errstate(invalid="ignore", over="ignore"):
+            corr = arr / (scale[:, :, None] * scale[:, None, :])
+            corr = 0.5 * (corr + np.swapaxes(corr, 1, 2))
+        ok = np.isfinite(corr).reshape(len(arr), -1).all(axis=1)
+        low = np.full(len(arr), -np.inf)
+        low[ok] = np.linalg.eigvalsh(corr[ok])[:, 0]
+        suspect |= ~(low > DEFINITE_RTOL) if positive else ~(low >= -DEFINITE_RTOL)
+    for k in np.flatnonzero(suspect):
+        as_covariance(arr[k], f"{name}[{k}]", size, positive=positive)
+    return np.ascontiguousarray(0.5 * (arr + np.swapaxes(arr, 1, 2)))
+
+
+def _noise_covariance_steps(G: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                            S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_noise_covariances`` with any of its arguments per step (broadcast along the steps)."""
+    def t(M: np.ndarray) -> np.ndarray:
+        return np.swapaxes(M, -1, -2)
+
+    Qx = G @ Q @ t(G)
+    HS = H @ S
+    Ry = R + H @ Q @ t(H) + HS + t(HS)
+    Ry = 0.5 * (Ry + t(Ry))
+    name = "R + H Q H' + H S + S' H' (the covariance of the output noise H w + v)"
+    if Ry.ndim == 3:
+        Ry = _covariance_steps(Ry, name, Ry.shape[-1], True)
+    else:
+        Ry = as_covariance(Ry, name, len(Ry), positive=True)
+    return np.ascontiguousarray(0.5 * (Qx + t(Qx))), Ry, np.ascontiguousarray(G @ (Q @ t(H) + S))
 
 
 def _state_matrices(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
