@@ -36,6 +36,7 @@ from .frames import take_data, with_labels
 from .kalman import check_estimates
 from .model import LinearModel
 from .smoother import generalized_inverse, rts_smoother
+from .varying import refuse_time_varying
 
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
 
@@ -377,6 +378,10 @@ def batch_estimate(
     """
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
+        from . import varying
+
+        return with_labels(varying.batch_estimate(model, y, u, x0, P0, constraints), labels)
     return with_labels(_batch_estimate(model, y, u, x0, P0, constraints), labels)
 
 
@@ -623,6 +628,7 @@ def batch_problem(model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any
     import cvxpy as cp
 
     check_model(model)
+    refuse_time_varying(model, "batch_problem")
     y, u = model_and_data(model, y, held_inputs(u, inputs, model.m))
     x0 = as_state(x0, "x0", model.n)
     P0inv, E0 = prior_weight(as_covariance(P0, "P0", model.n))

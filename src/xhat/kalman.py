@@ -226,6 +226,10 @@ def kalman_filter(
     """
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
+        from . import varying
+
+        return with_labels(varying.kalman_filter(model, y, u, x0, P0, method, store), labels)
     return with_labels(_kalman_filter(model, y, u, x0, P0, method, store), labels)
 
 

@@ -35,6 +35,7 @@ from .riccati import (
     newton_polish,
     rescale,
 )
+from .varying import refuse_time_varying
 
 __all__ = ["LMIDesign", "lmi_gain", "robust_gain"]
 
@@ -279,6 +280,7 @@ def lmi_gain(model: LinearModel, *, solver: str = "CLARABEL") -> LMIDesign:
     import cvxpy as cp
 
     check_model(model)
+    refuse_time_varying(model, "lmi_gain (a steady-state gain)")
     solver = _as_solver(solver)
     check_detectable(model)
     # Solve in the model's own units (states balanced, outputs at unit noise, by powers of
@@ -369,6 +371,7 @@ def _as_vertices(models: Any) -> list[LinearModel]:
         if not isinstance(m, LinearModel):
             raise ShapeError(f"models[{i}]: expected an xhat.LinearModel, got "
                              f"{type(m).__name__}")
+        refuse_time_varying(m, "robust_gain (a steady-state gain)", f"models[{i}]")
     n, p = models[0].n, models[0].p
     for i, m in enumerate(models[1:], start=1):
         if (m.n, m.p) != (n, p):

@@ -85,6 +85,7 @@ from .constraints import Constraints
 from .exceptions import DataError, NumericalError, ShapeError
 from .frames import take_data
 from .model import LinearModel
+from .varying import refuse_time_varying
 
 __all__ = ["MHEResult", "MovingHorizonEstimator"]
 
@@ -252,6 +253,7 @@ class MovingHorizonEstimator:
                  arrival: str = "kalman", constraints: Constraints | None = None,
                  inputs: str = "complete") -> None:
         check_model(model)
+        refuse_time_varying(model, "the moving horizon estimator (for now)")
         horizon = as_positive_int(horizon, "horizon")
         self._hold = as_input_policy(inputs) == "hold"
         self.model = model

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _memory
+from . import _kernels, _memory, varying
 from ._validate import as_inputs, as_positive_int, as_state, check_model, contiguous
 from .exceptions import ShapeError
 from .kalman import check_finite, psd_factor
@@ -92,6 +92,8 @@ def simulate(
         raise ShapeError(f"seed: expected a non-negative integer, a numpy Generator or None, "
                          f"got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    if model.time_varying:  # step k's noise and matrices (xhat.varying)
+        return varying.simulate(model, u, x0, rng)
     # eigh rather than Cholesky: Q may be singular (noise-free states); in the joint
     # covariance's own units, so that rescaled models draw exactly rescaled noise.
     if model.has_noise_inputs:

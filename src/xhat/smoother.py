@@ -108,6 +108,10 @@ def rts_smoother(
     """
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
+        from . import varying
+
+        return with_labels(varying.rts_smoother(model, y, u, x0, P0), labels)
     return with_labels(_smoothed(model, y, u, x0, P0), labels)
 
 

@@ -28,6 +28,7 @@ from .frames import take_data, with_labels
 from .kalman import KalmanResult, _assemble, _Covariances, _means, check_finite
 from .model import LinearModel
 from .riccati import UNIT_CIRCLE_TOL, check_detectable, solve_filter_riccati
+from .varying import refuse_time_varying
 
 __all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
 
@@ -86,6 +87,7 @@ def steady_state(model: LinearModel) -> SteadyState:
     (0.3981, 0.4602)
     """
     check_model(model)
+    refuse_time_varying(model, "the steady state (the DARE)")
     cached = _SOLVED.get(model)
     if cached is not None:
         return cached
