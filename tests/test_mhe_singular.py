@@ -122,6 +122,7 @@ def _spy_on_windows(monkeypatch):
 
     monkeypatch.setattr(_window_qp, "equality_solve", equality_solve)
     monkeypatch.setattr(_window_qp, "solve_dense", dense)
+    monkeypatch.setattr(xhat.mhe, "_ACTIVE_SET", False)  # full windows by DAQP too
     return seen
 
 

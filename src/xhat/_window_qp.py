@@ -269,3 +269,51 @@ def equality_solve(H: sp.spmatrix, Ae: sp.spmatrix, b: np.ndarray, sample: int) 
                              "normal equations are singular; the model's Q (or the arrival "
                              f"covariance) is too ill-conditioned (window of {Kn} unknowns)")
     return (z.T * T).T
+
+
+@dataclass(frozen=True, eq=False)
+class ActiveSet:
+    """A full window's precomputed data for the compiled active-set solve
+    (:func:`xhat._mhe_kernels.active_window`): the unconstrained map, the scaled rows and
+    bounds, ``S = A M A'`` and ``T = A M`` on the last state, with ``M`` the inverse of the
+    window Hessian (on the equalities' null space), and the row shift from one window to the
+    next (``src``, -1 where a row has no predecessor)."""
+
+    Gx: np.ndarray     # (Kn, n + q)
+    rest: np.ndarray   # (r - Kn or r, Kn) the rows past the box, scaled, in X
+    box: bool
+    D: np.ndarray      # (Kn,)
+    slo0: np.ndarray   # (r,) scaled bounds without the data
+    shi0: np.ndarray
+    dep: np.ndarray    # (k,) int64: the rows whose bounds depend on the data
+    sLo: np.ndarray    # (k, q)
+    sHi: np.ndarray
+    S: np.ndarray      # (r, r)
+    T: np.ndarray      # (r, n)
+    src: np.ndarray    # (r,) int64
+
+    def args(self) -> tuple:
+        return (self.Gx, self.rest, self.box, self.D, self.slo0, self.shi0, self.dep, self.sLo,
+                self.sHi, self.S, self.T, self.src)
+
+
+def active_set(qp: ScaledQP, M: np.ndarray, G: np.ndarray, g0: np.ndarray, n: int,
+               src: np.ndarray) -> ActiveSet:
+    """The :class:`ActiveSet` of a full window from its scaled QP ``qp``, the inverse ``M``
+    (Kn, Kn) of its Hessian in the unscaled X and the affine map ``g0 + G [xbar; d]`` of
+    ``_QPMap`` (the unconstrained minimizer first, the scaled bounds after the linear term)."""
+    Kn = len(qp.D)
+    r = len(qp.scale) - qp.eq
+    rows = qp.rows
+    AM = rows @ M
+    S = AM @ rows.T
+    S = 0.5 * (S + S.T)  # symmetric to the last bit, as its Cholesky factor assumes
+    lo_rows, hi_rows = G[2 * Kn:2 * Kn + r, n:], G[2 * Kn + r:2 * Kn + 2 * r, n:]
+    dep = np.flatnonzero(np.any(lo_rows != 0.0, axis=1) | np.any(hi_rows != 0.0, axis=1))
+    return ActiveSet(np.ascontiguousarray(G[:Kn]),
+                     np.ascontiguousarray(rows[Kn:] if qp.box else rows), qp.box,
+                     np.ascontiguousarray(qp.D), g0[2 * Kn:2 * Kn + r].copy(),
+                     g0[2 * Kn + r:2 * Kn + 2 * r].copy(), dep.astype(np.int64),
+                     np.ascontiguousarray(lo_rows[dep]), np.ascontiguousarray(hi_rows[dep]),
+                     np.ascontiguousarray(S), np.ascontiguousarray(AM[:, Kn - n:]),
+                     np.ascontiguousarray(src, dtype=np.int64))

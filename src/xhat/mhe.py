@@ -29,17 +29,21 @@ the window's data), with the generalized inverse as the weight. Everything below
 Built once, solved many times: once the window is full, gap-free and its arrival weight has
 stopped changing, the unconstrained estimate is a precomputed linear map of ``(xbar, y_w, u_w)``
 (one compiled call a step), and with constraints the QP's matrices are fixed and only its linear
-term and bounds change, which the dual active-set solver DAQP (made for exactly these small dense
-MPC problems) handles in microseconds. Every other window (while the window grows from the first
-sample, holds a missing measurement, or the arrival weight still moves) is assembled and solved
-afresh in its block-tridiagonal form, in O(L n^3) for L samples (with singular noise, its banded
-KKT system by a sparse LU, also linear in L).
+term and bounds change. Its Hessian's inverse is then precomputed too, and a compiled
+primal-dual active-set iteration on the few rows that bind, warm-started from the previous
+window's active set, solves it in the same call (:mod:`xhat._mhe_kernels`: O(r a) a step for r
+rows, a of them active, the KKT conditions verified on the problem's own scale); a window it
+does not verify goes to the dual active-set solver DAQP. Every other window (while the window
+grows from the first sample, holds a missing measurement, or the arrival weight still moves) is
+assembled and solved afresh in its block-tridiagonal form, in O(L n^3) for L samples (with
+singular noise, its banded KKT system by a sparse LU, also linear in L).
 
 Memory is linear in the horizon: the buffers grow with the samples actually received, the
 unconstrained map comes from block-tridiagonal solves (one ``n x L (p + m)`` matrix is kept), and
 only the full window's map is kept. A horizon whose buffers could not fit in this machine's memory
 is refused when the estimator is built, with the size it would need. Constrained windows are
 solved densely by DAQP while small (up to ``_DENSE_VARS`` variables); larger ones as sparse QPs.
+The full window's constrained map is held densely up to ``_MAP_VARS`` variables.
 
 Every window QP is solved in scaled variables (the Hessian unit-diagonal, every constraint row of
 unit norm), so that the solvers' tolerances mean the same in any units. A QP that DAQP does not
@@ -57,7 +61,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _filter_kernels, _kernels, _memory, _window_qp
+from . import _filter_kernels, _kernels, _memory, _mhe_kernels, _window_qp
 from ._units import power_of_two
 from ._validate import (
     LARGEST,
@@ -92,6 +96,11 @@ __all__ = ["MHEResult", "MovingHorizonEstimator"]
 # Dense window QPs (DAQP, a precomputed map) up to this many variables and bytes; past that an
 # active-set step costs more than a sparse solve of the whole window (OSQP, polished)
 _DENSE_VARS = 200
+# The full window's precomputed map and active-set data, up to this many variables: its
+# update costs O(Kn (n + q) + r a) (a active rows), far below a sparse solve of the window
+_MAP_VARS = 640
+# Full windows by the compiled active-set solve (False: by DAQP, as every other window; tests)
+_ACTIVE_SET = True
 _DENSE_CAP = 64 * 2**20
 _EMPTY3 = np.empty((0, 0, 0))
 
@@ -112,8 +121,10 @@ def _stream_bytes(n: int, p: int, m: int, horizon: int, rows: int) -> int:
 
 def _dense_bytes(Kn: int, r: int, q: int, n: int) -> int:
     """Bytes of a dense window QP with ``Kn`` variables and ``r`` rows and its precomputed
-    map: the Hessian and its scaled copy, the rows three times, the map ``G``, ``[Rx, Rd]``."""
-    return 8 * (3 * Kn * Kn + 3 * r * Kn + (3 * Kn + 2 * r) * (n + q) + 2 * r * q)
+    map: the Hessian, its scaled copy and inverse, the rows three times, the map ``G``,
+    ``[Rx, Rd]``, the active-set solve's ``S = A M A'`` and ``T``."""
+    return 8 * (3 * Kn * Kn + 3 * r * Kn + (3 * Kn + 2 * r) * (n + q) + 2 * r * q
+                + r * r + r * n)
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,6 +185,7 @@ class _QPMap:
     qp: _window_qp.ScaledQP
     G: np.ndarray
     g0: np.ndarray
+    active: _window_qp.ActiveSet  # the compiled active-set solve's data
 
 
 class _Cache:
@@ -326,6 +338,8 @@ class MovingHorizonEstimator:
         self._cache = cache
         self._fast: _LinearMap | _QPMap | None = None
         self._qp_buf = None
+        # the last full window's active rows (+1 upper, -1 lower): the next one's first guess
+        self._side = self._side_next = self._v = None
         self._y_buf = np.empty(p)
         self._u_buf = np.empty(m)
         self._u_zero = np.zeros(m)
@@ -420,14 +434,16 @@ class MovingHorizonEstimator:
                 self._count = t + 1
                 return out.copy()
         else:
-            buf = self._qp_buf
-            status = _filter_kernels.mhe_fast_qp_step(self._data, t % Nw, Nw, y, u, fast.G,
-                                                      fast.g0, fast.qp.rows, xbar, buf)
-            if status == 0 or status == 4:
-                est, active = self._map_estimate(fast, buf, status == 4, t)
+            status = _mhe_kernels.active_fast_step(self._data, t % Nw, Nw, y, u, xbar, self._v,
+                                                   *fast.active.args(), self._side,
+                                                   self._side_next, out)
+            if status in (0, _mhe_kernels.SOLVED, _mhe_kernels.FALLBACK):
+                est, active = self._constrained_estimate(fast, t % Nw + 1, xbar, status, t,
+                                                         out)
                 if not all(map(math.isfinite, est.tolist())):
                     raise self._overflow(t, y, u)
                 out[:] = est
+                self._side, self._side_next = self._side_next, self._side
                 self.last_active = active
                 self._count = t + 1
                 return est
@@ -584,10 +600,13 @@ class MovingHorizonEstimator:
             _filter_kernels.mhe_mapped(wm.Kx, wm.Kd, self._data, start, L, xbar, est)
             active = False
         else:
-            buf = np.empty(wm.G.shape[0])
-            free = _filter_kernels.mhe_qp_data(wm.G, wm.g0, wm.qp.rows, self._data, start, L,
-                                               xbar, buf)
-            est, active = self._map_estimate(wm, buf, not free, t)
+            self._active_buffers(wm)
+            est = np.empty(n)
+            status = _mhe_kernels.active_data_window(self._data, start, L, xbar, self._v,
+                                                     *wm.active.args(), self._side,
+                                                     self._side_next, est)
+            est, active = self._constrained_estimate(wm, start, xbar, status, t, est)
+            self._side, self._side_next = self._side_next, self._side
         if not all(map(math.isfinite, est.tolist())):
             raise self._overflow(t, y, u)
         # ---- commit
@@ -610,8 +629,6 @@ class MovingHorizonEstimator:
         if wm is not None and s > 0 and (cov is None or (
                 cov[2] and bool(np.all(self._P_id == cov[1])))):
             self._fast = wm
-            if self.constraints is not None:
-                self._qp_buf = np.empty(wm.G.shape[0])
         return est
 
     def _reserve(self, t: int) -> None:
@@ -814,6 +831,8 @@ class MovingHorizonEstimator:
             X = _window_qp.dense_solve(H, R, t)
             qp = _window_qp.scaled_qp(H, A, n, self._state_box, t)
             eq_rows = np.zeros((0, n + q))
+            # H^-1 from the scaled Hessian (unit diagonal), scaled back by powers of two
+            M = _window_qp.dense_solve(qp.H, np.eye(Kn), t) / qp.D[:, None] / qp.D[None, :]
         else:
             # X: the equality-constrained minimizer; the equalities Ae X = Be [xbar; d] (the
             # noise's on d, the arrival's on xbar) go to DAQP as equality rows, their right
@@ -822,8 +841,12 @@ class MovingHorizonEstimator:
             Be = np.vstack([np.hstack([np.zeros((L * len(Be1), n)), np.kron(np.eye(L), Be1)]),
                             np.hstack([Ea, np.zeros((len(Ea), q))])])
             e = Be.shape[0]
-            Z = _window_qp.equality_solve(sp.csc_matrix(H), Ae, np.vstack([R, Be]), t)
-            X = Z[:Kn]
+            # with the identity beside the data: M, the inverse on the equalities' null space
+            Z = _window_qp.equality_solve(sp.csc_matrix(H), Ae,
+                                          np.vstack([np.hstack([R, np.eye(Kn)]),
+                                                     np.hstack([Be, np.zeros((e, Kn))])]), t)
+            X, M = Z[:Kn, :n + q], Z[:Kn, n + q:]
+            M = 0.5 * (M + M.T)
             qp = _window_qp.scaled_qp(H, np.vstack([A, Ae.toarray()]), n, self._state_box, t,
                                       eq=e)
             eq_rows = Be * qp.scale[len(lo0):, None]
@@ -833,7 +856,33 @@ class MovingHorizonEstimator:
         G = np.vstack([X, -R / qp.D[:, None], np.hstack([pad, Lo * qp.scale[:r, None]]),
                        np.hstack([pad, Hi * qp.scale[:r, None]]), eq_rows])
         g0 = np.concatenate([np.zeros(2 * Kn), slo, shi, np.zeros(len(eq_rows))])
-        return _QPMap(qp, np.ascontiguousarray(G), g0)
+        G = np.ascontiguousarray(G)
+        return _QPMap(qp, G, g0, _window_qp.active_set(qp, M, G, g0, n, self._row_shift(r)))
+
+    def _row_shift(self, r: int) -> np.ndarray:
+        """For each constraint row of the full window, the row of the window before that
+        constrains the same thing one sample later (-1: none): the blocks of
+        :meth:`Constraints.rows` (box, w, v, G) hold one group of rows per sample."""
+        c = self.constraints
+        n, p, K = self._n, self._p, self.horizon + 1
+        blocks = []  # (rows per sample, samples)
+        if self._state_box:
+            blocks.append((n, K))
+        if c.w_min is not None or c.w_max is not None:
+            blocks.append((n, K - 1))
+        if c.v_min is not None or c.v_max is not None:
+            blocks.append((p, K - 1))
+        if c.G is not None:
+            blocks.append((c.G.shape[0], K))
+        src = np.full(r, -1, dtype=np.int64)
+        first = 0
+        for per, count in blocks:
+            size = per * count
+            src[first:first + size - per] = np.arange(first + per, first + size)
+            first += size
+        if first != r:  # rows of another shape: no warm start
+            src[:] = -1
+        return src
 
     def _full_bounds(self) -> tuple[np.ndarray, ...] | None:
         """The full gap-free window's constraint rows, dense, with bounds affine in its data
@@ -846,7 +895,8 @@ class MovingHorizonEstimator:
         n, p, m, L = self._n, self._p, self._m, self.horizon
         q = L * (p + m)
         eq = L * self._blocks["E"].shape[0]
-        if not self._dense_ok((L + 1) * n, self._rows_per_sample * (L + 1) + eq, q):
+        if not self._dense_ok((L + 1) * n, self._rows_per_sample * (L + 1) + eq, q,
+                              _MAP_VARS):
             cache.bounds = ()
             return None
 
@@ -868,9 +918,31 @@ class MovingHorizonEstimator:
         cache.bounds = (np.ascontiguousarray(A.toarray()), lo0, hi0, Lo, Hi)
         return cache.bounds
 
-    def _dense_ok(self, Kn: int, r: int, q: int) -> bool:
-        """Whether a window QP of Kn variables, r rows and q data is solved densely."""
-        return Kn <= _DENSE_VARS and _dense_bytes(Kn, r, q, self._n) <= self._dense_budget
+    def _dense_ok(self, Kn: int, r: int, q: int, most: int | None = None) -> bool:
+        """Whether a window QP of Kn variables, r rows and q data is solved densely (the
+        full window's map: held densely, up to ``most`` variables)."""
+        most = _DENSE_VARS if most is None else most
+        return Kn <= most and _dense_bytes(Kn, r, q, self._n) <= self._dense_budget
+
+    def _active_buffers(self, wm: _QPMap) -> None:
+        """The active-set solve's per-stream buffers: its sides and the window vector."""
+        r = len(wm.active.slo0)
+        if self._side is None or len(self._side) != r:
+            self._side, self._side_next = np.zeros(r, np.int8), np.zeros(r, np.int8)
+            self._v = np.empty(wm.active.Gx.shape[1])
+            self._qp_buf = np.empty(wm.G.shape[0])
+
+    def _constrained_estimate(self, wm: _QPMap, start: int, xbar: np.ndarray, status: int,
+                              t: int, est: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The full window's estimate after the compiled active-set solve (its ``status``,
+        its estimate ``est``): that one when verified, else DAQP's (and the sparse solvers')
+        on the same window's QP data."""
+        if status == _mhe_kernels.FEASIBLE or (status == _mhe_kernels.SOLVED and _ACTIVE_SET):
+            return est.copy(), status == _mhe_kernels.SOLVED
+        buf = self._qp_buf
+        _filter_kernels.mhe_qp_data(wm.G, wm.g0, wm.qp.rows, self._data, start, self.horizon,
+                                    xbar, buf)
+        return self._map_estimate(wm, buf, True, t)
 
     def _map_estimate(self, wm: _QPMap, buf: np.ndarray, solve: bool, t: int
                       ) -> tuple[np.ndarray, bool]:
