@@ -30,6 +30,7 @@ _WHERE = {
     "KalmanFilter": "streaming",
     "Forecast": "forecast", "forecast": "forecast",
     "on_grid": "frames", "to_pandas": "frames",
+    "get_workers": "parallel", "set_workers": "parallel", "workers": "parallel",
     "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
     "steady_state": "steady", "steady_state_filter": "steady",
 }
@@ -60,17 +61,20 @@ __all__ = [
     "batch_problem",
     "diagnostics",
     "forecast",
+    "get_workers",
     "kalman",
     "kalman_filter",
     "lmi_gain",
     "on_grid",
     "robust_gain",
     "rts_smoother",
+    "set_workers",
     "simulate",
     "steady_state",
     "steady_state_filter",
     "tank",
     "to_pandas",
+    "workers",
 ]
 
 
@@ -122,6 +126,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .lmi import LMIDesign, lmi_gain, robust_gain
     from .mhe import MHEResult, MovingHorizonEstimator
     from .model import LinearModel, tank
+    from .parallel import get_workers, set_workers, workers
     from .simulate import Trajectory, simulate
     from .smoother import SmootherResult, rts_smoother
     from .steady import Estimator, SteadyState, kalman, steady_state, steady_state_filter

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _kernels, _memory, _qp
+from . import _batch_kernels, _kernels, _memory, _qp, parallel
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -439,9 +439,14 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     cost = np.empty(nser)
     scalar = n == 1 and p == 1 and model.m <= 1
     kernel = _batch_kernels.solve_scalar if scalar else _batch_kernels.solve
-    kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"],
-                         stack["Jy_k"], W, Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv,
-                         y3, u3, x03, X, w, v, cost)
+
+    def block(b: slice) -> None:  # series b (shared u, x0 stay whole)
+        kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"], stack["Jy_k"], W,
+               Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv, y3[b],
+               u3[b] if len(u3) > 1 else u3, x03[b] if len(x03) > 1 else x03, X[b], w[b], v[b],
+               cost[b])
+
+    parallel.run_blocks(block, parallel.blocks(nser, N))
     check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels, _large_kernels, _memory
+from . import _filter_kernels, _kernels, _large_kernels, _memory, parallel
 from ._validate import (
     all_finite,
     as_batch,
@@ -248,14 +248,17 @@ def _kalman_filter(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, method:
         observed = ~np.isnan(y3[0]) if missing else np.ones((0, p), dtype=bool)
         return _standard_run(model, P0, observed, y3, u3, x03, store, batch)
     # Series with different gaps have different covariances: one run each.
-    runs = []
-    for i in range(nser):
+    def one(i: int) -> KalmanResult:
         yi, ui, xi = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3, x03[min(i, len(x03) - 1)]
         if method == "standard":
-            runs.append(_standard_run(model, P0, ~np.isnan(yi[0]), yi, ui, xi[None], store, ()))
-        else:
-            runs.append(_square_root_run(model, yi[0], ui[0], xi, P0, store))
-    return _stack(runs, batch)
+            return _standard_run(model, P0, ~np.isnan(yi[0]), yi, ui, xi[None], store, ())
+        return _square_root_run(model, yi[0], ui[0], xi, P0, store)
+
+    def block(b: slice) -> list[KalmanResult]:
+        return [one(i) for i in range(b.start, b.stop)]
+
+    parts = parallel.run_blocks(block, parallel.blocks(nser, N * max(1, n * n // 4)))
+    return _stack([r for part in parts for r in part], batch)
 
 
 # Covariance buffers of a record whose covariance does not converge are filled this many bytes at
@@ -406,8 +409,13 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
     loglik = np.empty(nser)
     scalar = model.n == 1 and model.p == 1 and model.m <= 1
     kernel = _filter_kernels.means_pass_scalar if scalar else _filter_kernels.means_pass
-    kernel(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W, cov.logdet, cov.K,
-           y3, u3, x03, xp, xf, innov, loglik, True)
+
+    def block(b: slice) -> None:  # series b of every array (shared u, x0 stay whole)
+        kernel(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W, cov.logdet, cov.K,
+               y3[b], u3[b] if len(u3) > 1 else u3, x03[b] if len(x03) > 1 else x03, xp[b],
+               xf[b], innov[b], loglik[b], True)
+
+    parallel.run_blocks(block, parallel.blocks(nser, N))
     check_estimates(xp, loglik, first=first)
     return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
 

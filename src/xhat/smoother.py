@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _memory
+from . import _kernels, _memory, parallel
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
 from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
@@ -135,7 +135,8 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherR
         # the gains need no data: once for the batch, then every series in one pass
         first = (0,) * len(batch)
         J, Ps = _gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
-        _kernels.rts_means(J, xp, xf, xs)
+        parallel.run_blocks(lambda b: _kernels.rts_means(J, xp[b], xf[b], xs[b]),
+                            parallel.blocks(flat, N))
         Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
     else:  # series with different gaps have different covariances
         Ps_all = np.empty((flat, N + 1, n, n))
