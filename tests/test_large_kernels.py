@@ -63,3 +63,31 @@ def test_a_variance_lost_to_cancellation_stops_the_blas_pass_too():
         xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n) * 1e30)
     r = xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n) * 1e30, method="square_root")
     assert np.all(np.isfinite(r.filtered_means))
+
+
+@pytest.mark.parametrize("n, p, missing, cross", [(8, 3, 0.0, True), (10, 4, 0.3, True),
+                                                  (12, 2, 0.2, False)])
+def test_the_blas_smoother_pass_is_the_loop_pass(n, p, missing, cross):
+    from xhat import _kernels
+
+    rng = np.random.default_rng(100 + n)
+    model = random_model(rng, n, p, 0, cross=cross)
+    N = 120
+    _, y, _ = record(model, N, 5, missing=missing)
+    f = xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n))
+    Pp = np.ascontiguousarray(f.predicted_covariances)
+    Pf = np.ascontiguousarray(f.filtered_covariances)
+    mask = np.where(np.isnan(y), np.nan, 0.0)
+    out = []
+    for kernel in (_kernels.rts_covariances, _large_kernels.rts_covariances):
+        J, Ps = np.empty((N, n, n)), np.empty((N + 1, n, n))
+        assert kernel(model.A, model.C, model.Ry, model.Sxy, mask, Pp, Pf, J, Ps, 1e-10) == -1
+        out.append((J, Ps))
+    for a, b in zip(out[0], out[1], strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-11 * np.max(np.abs(a)))
+    # a singular predicted covariance is reported, as by the loop kernel
+    Pz = Pp.copy()
+    Pz[5] = 0.0
+    J, Ps = np.empty((N, n, n)), np.empty((N + 1, n, n))
+    assert _large_kernels.rts_covariances(model.A, model.C, model.Ry, model.Sxy, mask, Pz, Pf,
+                                          J, Ps, 1e-10) == 5

@@ -138,3 +138,78 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
             Pp[k + 1] = P
             return k + 1, -1
     return -1, -1
+
+
+@_jit
+def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
+    """``_kernels.rts_covariances`` through BLAS: same arguments, outputs and return.
+
+    ``J[k] = (P(k|k) A' - M_o S_o') P(k+1|k)^-1`` by a Cholesky solve, and
+    ``Ps[k] = P(k|k) + J[k] (Ps[k+1] - P(k+1|k)) J[k]'``: ``O(n^3)`` a step in matrix products,
+    where the loop kernel's last product alone is ``n^4``.
+    """
+    N = Pf.shape[0]
+    n = A.shape[0]
+    p = C.shape[0]
+    correlated = False
+    for i in range(n):
+        for r in range(p):
+            if S[i, r] != 0.0:
+                correlated = True
+    At = np.ascontiguousarray(A.T)
+    Ct = np.ascontiguousarray(C.T)
+    Ps[N] = Pp[N]
+    obs = np.empty(p, np.int64)
+    Reo = np.empty((p, p))
+    Lw = np.empty((p, p))
+    Rinv = np.empty((p, p))
+    for k in range(N - 1, -1, -1):
+        cross = Pf[k] @ At
+        if correlated:
+            no = 0
+            for r in range(p):
+                if not math.isnan(y[k, r]):
+                    obs[no] = r
+                    no += 1
+            if no > 0:
+                PCt = Pp[k] @ Ct
+                Re = C @ PCt + R
+                for a in range(no):
+                    for b in range(no):
+                        Reo[a, b] = Re[obs[a], obs[b]]
+                spd_inverse(Reo, no, Lw, Rinv)
+                PCo = np.empty((n, no))
+                SoT = np.empty((no, n))
+                for i in range(n):
+                    for a in range(no):
+                        PCo[i, a] = PCt[i, obs[a]]
+                        SoT[a, i] = S[i, obs[a]]
+                cross -= (PCo @ np.ascontiguousarray(Rinv[:no, :no])) @ SoT
+        P = np.ascontiguousarray(Pp[k + 1])
+        root = np.empty(n)
+        for i in range(n):
+            if not P[i, i] > 0.0:
+                return k + 1
+            root[i] = math.sqrt(P[i, i])
+        corr = P / np.outer(root, root)
+        # P^-1 through the correlation matrix (unit-free; its conditioning is what the trace
+        # test below judges)
+        try:
+            L = np.linalg.cholesky(corr)
+        except Exception:  # not positive definite
+            return k + 1
+        Linv = np.linalg.inv(L)
+        inv_corr = Linv.T @ Linv
+        trace = 0.0
+        for i in range(n):
+            trace += inv_corr[i, i]
+        if not trace * rtol <= 1.0:
+            return k + 1
+        Pinv = inv_corr / np.outer(root, root)
+        J = cross @ Pinv
+        Jk[k] = J
+        T = Pf[k] + (J @ (Ps[k + 1] - Pp[k + 1])) @ np.ascontiguousarray(J.T)
+        for i in range(n):
+            for j in range(n):
+                Ps[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+    return -1

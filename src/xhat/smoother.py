@@ -7,10 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _memory, parallel
+from . import _kernels, _large_kernels, _memory, parallel
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
-from .kalman import KalmanResult, check_estimates, confidence_bounds, kalman_filter
+from .kalman import LARGE, KalmanResult, check_estimates, confidence_bounds, kalman_filter
 from .model import LinearModel
 
 __all__ = ["SmootherResult", "rts_smoother"]
@@ -156,9 +156,9 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     J = np.empty((N, n, n))
     Ps = np.empty((N + 1, n, n))
     mask = np.where(np.isnan(innovations), np.nan, 0.0)  # only the gaps matter
-    failed = _kernels.rts_covariances(model.A, model.C, model.Ry, model.Sxy, mask,
-                                      np.ascontiguousarray(Pp), np.ascontiguousarray(Pf), J, Ps,
-                                      DEFINITE_RTOL)
+    kernel = _large_kernels.rts_covariances if n >= LARGE else _kernels.rts_covariances
+    failed = kernel(model.A, model.C, model.Ry, model.Sxy, mask, np.ascontiguousarray(Pp),
+                    np.ascontiguousarray(Pf), J, Ps, DEFINITE_RTOL)
     if failed >= 0:  # a singular P(k+1|k): the gain through a generalized inverse
         J = _generalized_gains(model, np.isnan(innovations), np.ascontiguousarray(Pp),
                                np.ascontiguousarray(Pf), Ps)
