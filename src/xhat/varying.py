@@ -164,11 +164,24 @@ def _noise_factors(model: LinearModel) -> np.ndarray:
     """``F[k]`` with ``F F' = [[Ry, Sxy'], [Sxy, Qx]]`` of step k, (N or 1, p+n, p+n)."""
     Ry, Sxy, Qx = (steps_of(X) for X in (model.Ry, model.Sxy, model.Qx))
     K = max(len(Ry), len(Sxy), len(Qx))
-    factors = np.empty((K, model.p + model.n, model.p + model.n))
-    for k in range(K):
-        r, s, q = Ry[min(k, len(Ry) - 1)], Sxy[min(k, len(Sxy) - 1)], Qx[min(k, len(Qx) - 1)]
-        factors[k] = psd_factor(np.block([[r, s.T], [s, q]]))
-    return factors
+    Ry, Sxy, Qx = (np.broadcast_to(X, (K, *X.shape[1:])) for X in (Ry, Sxy, Qx))
+    return psd_factors(np.concatenate([np.concatenate([Ry, np.swapaxes(Sxy, 1, 2)], axis=2),
+                                       np.concatenate([Sxy, Qx], axis=2)], axis=1))
+
+
+def psd_factors(M: np.ndarray) -> np.ndarray:
+    """:func:`xhat.kalman.psd_factor` of each of the matrices M (K, r, r), by one stacked
+    eigen-decomposition where every variance is positive (the others one by one)."""
+    d = np.sqrt(np.clip(np.diagonal(M, axis1=1, axis2=2), 0.0, None))
+    live = (d > 0).all(axis=1)
+    F = np.empty_like(M)
+    if live.any():
+        dl = d[live]
+        w, V = np.linalg.eigh(M[live] / dl[:, :, None] / dl[:, None, :])
+        F[live] = dl[:, :, None] * V * np.sqrt(np.clip(w, 0.0, None))[:, None, :]
+    for k in np.flatnonzero(~live):
+        F[k] = psd_factor(M[k])
+    return np.ascontiguousarray(F)
 
 
 def _square_root(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
@@ -394,10 +407,7 @@ def simulate(model: LinearModel, u: np.ndarray, x0: np.ndarray, rng: np.random.G
 def _joint_factors(Q: np.ndarray, S: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Factors of ``[[Q[k], S[k]], [S[k]', R[k]]]``, one per step (or one when constant)."""
     K = max(len(Q), len(S), len(R))
-    out = []
-    for k in range(K):
-        q, s, r = Q[min(k, len(Q) - 1)], S[min(k, len(S) - 1)], R[min(k, len(R) - 1)]
-        out.append(psd_factor(np.block([[q, s], [s.T, r]])))
-    return np.array(out)
-
-
+    Q, S, R = (np.broadcast_to(X, (K, *X.shape[1:])) for X in (Q, S, R))
+    return psd_factors(np.concatenate([np.concatenate([Q, S], axis=2),
+                                       np.concatenate([np.swapaxes(S, 1, 2), R], axis=2)],
+                                      axis=1))
