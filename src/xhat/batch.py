@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _kernels, _memory, _qp, parallel
+from . import _batch_kernels, _kernels, _memory, _qp, parallel, per_series
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -337,7 +337,9 @@ def batch_estimate(
 
     Parameters
     ----------
-    model : LinearModel
+    model : LinearModel or sequence of LinearModel
+        A sequence of S models of equal dimensions is one model per series, for ``y`` of
+        shape (S, N, p): the same as S separate calls (:mod:`xhat.per_series`).
         A singular joint noise
         covariance (noise entering through G with q < n, the usual case) confines the noise to
         its own space, ``x[k+1] = A x[k] + B u[k] + G w[k]``: J weighs it by a generalized

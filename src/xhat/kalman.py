@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels, _large_kernels, _memory, parallel
+from . import _filter_kernels, _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import (
     all_finite,
     as_batch,
@@ -181,7 +181,9 @@ def kalman_filter(
 
     Parameters
     ----------
-    model : LinearModel
+    model : LinearModel or sequence of LinearModel
+        A sequence of S models of equal dimensions is one model per series, for ``y`` of
+        shape (S, N, p): the same as S separate calls (:mod:`xhat.per_series`).
     y : (..., N, p) array_like
         Measurements; a 1-D array for a single-output model. Leading dimensions are independent
         series of the same model (a batch).

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _large_kernels, _memory, parallel
+from . import _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
 from .kalman import LARGE, KalmanResult, check_estimates, confidence_bounds, kalman_filter
@@ -80,7 +80,9 @@ def rts_smoother(
 
     Parameters
     ----------
-    model : LinearModel
+    model : LinearModel or sequence of LinearModel
+        A sequence of S models of equal dimensions is one model per series, for ``y`` of
+        shape (S, N, p): the same as S separate calls (:mod:`xhat.per_series`).
     y : (..., N, p) array_like
         Leading dimensions are independent series.
     u : (N, m) or (..., N, m) array_like, optional
