@@ -378,6 +378,9 @@ def batch_estimate(
     >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
     True
     """
+    if per_series.is_sequence_of_models(model):
+        return per_series.run(batch_estimate, model, y, u, x0=x0, P0=P0, series=series,
+                              constraints=constraints, inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)

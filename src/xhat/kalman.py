@@ -226,6 +226,9 @@ def kalman_filter(
     >>> round(float(r.gains[0, 0, 0]), 4), round(float(r.predicted_covariances[1, 0, 0]), 4)
     (0.1774, 0.2605)
     """
+    if per_series.is_sequence_of_models(model):
+        return per_series.run(kalman_filter, model, y, u, x0=x0, P0=P0, series=series,
+                              method=method, store=store, inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)

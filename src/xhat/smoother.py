@@ -108,6 +108,9 @@ def rts_smoother(
     >>> s.means.shape, bool(s.covariances[10, 0, 0] < 0.4602)
     ((51, 1), True)
     """
+    if per_series.is_sequence_of_models(model):
+        return per_series.run(rts_smoother, model, y, u, x0=x0, P0=P0, series=series,
+                              inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
