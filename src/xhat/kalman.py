@@ -447,7 +447,10 @@ def check_estimates(means: np.ndarray, loglik: np.ndarray | None = None,
 
 
 def expand(compact: np.ndarray, total: int) -> np.ndarray:
-    """The full sequence of a converged recursion: ``compact``, then its last entry repeated."""
+    """The full sequence of a converged recursion: ``compact``, then its last entry repeated
+    (``compact`` itself when it is whole: a recursion that never converged, as with gaps)."""
+    if len(compact) == total:
+        return compact
     out = np.empty((total, *compact.shape[1:]))
     K = min(len(compact), total)
     out[:K] = compact[:K]
