@@ -378,6 +378,10 @@ def batch_estimate(
     >>> bool(abs(b.means[-1, 0] - k.predicted_means[-1, 0]) < 1e-9)
     True
     """
+    from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
+    if _dask.is_dask(y, u, x0):
+        return _dask.run(batch_estimate, model, y, u, x0=x0, P0=P0,
+                         constraints=constraints, inputs=inputs, series=series)
     if per_series.is_sequence_of_models(model):
         return per_series.run(batch_estimate, model, y, u, x0=x0, P0=P0, series=series,
                               constraints=constraints, inputs=inputs)

@@ -226,6 +226,10 @@ def kalman_filter(
     >>> round(float(r.gains[0, 0, 0]), 4), round(float(r.predicted_covariances[1, 0, 0]), 4)
     (0.1774, 0.2605)
     """
+    from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
+    if _dask.is_dask(y, u, x0):
+        return _dask.run(kalman_filter, model, y, u, x0=x0, P0=P0, method=method,
+                         store=store, inputs=inputs, series=series)
     if per_series.is_sequence_of_models(model):
         return per_series.run(kalman_filter, model, y, u, x0=x0, P0=P0, series=series,
                               method=method, store=store, inputs=inputs)

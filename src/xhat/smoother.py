@@ -108,6 +108,10 @@ def rts_smoother(
     >>> s.means.shape, bool(s.covariances[10, 0, 0] < 0.4602)
     ((51, 1), True)
     """
+    from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
+    if _dask.is_dask(y, u, x0):
+        return _dask.run(rts_smoother, model, y, u, x0=x0, P0=P0, inputs=inputs,
+                         series=series)
     if per_series.is_sequence_of_models(model):
         return per_series.run(rts_smoother, model, y, u, x0=x0, P0=P0, series=series,
                               inputs=inputs)

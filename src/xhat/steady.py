@@ -367,6 +367,10 @@ def steady_state_filter(
     >>> round(float(r.gains[0, 0, 0]), 4)
     0.3981
     """
+    from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
+    if _dask.is_dask(y, u, x0):
+        return _dask.run(steady_state_filter, model, y, u, x0=x0, inputs=inputs,
+                         series=series)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     return with_labels(_steady_filter(model, y, u, x0), labels)

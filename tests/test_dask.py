@@ -1,0 +1,297 @@
+"""Dask arrays in, Dask arrays out (xhat._dask): each chunk of series is one in-memory batched
+call, the result is lazy, and it equals the in-memory run."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+from dask.callbacks import Callback
+from dask.delayed import Delayed
+from dask.local import get_sync
+from systems import random_model
+
+import xhat
+
+BATCH, N = (3, 4), 30
+CHUNKS = (2, 2)  # four chunks of (2, 2), (2, 2), (1, 2), (1, 2) series
+
+
+@pytest.fixture(scope="module")
+def case():
+    """A 3x2 model with B, D and S; a (3, 4) batch with gaps in two series (chunks (0, 0) and
+    (1, 1)), the others complete; inputs and prior means per series."""
+    rng = np.random.default_rng(11)
+    model = random_model(rng, 3, 2, 1)
+    u = rng.standard_normal((*BATCH, N, 1))
+    x0 = rng.standard_normal((*BATCH, 3))
+    y = rng.standard_normal((*BATCH, N, 2))
+    y[0, 1, 5, 0] = np.nan
+    y[2, 3, 10:12] = np.nan
+    return model, y, u, x0, 0.5 * np.eye(3)
+
+
+def lazy(arr: np.ndarray) -> da.Array:
+    return da.from_array(arr, chunks=(*CHUNKS, *arr.shape[2:]))
+
+
+def fields(result) -> dict[str, object]:
+    """Every field of a (nested) result by dotted name."""
+    out = {}
+    for f in dataclasses.fields(result):
+        value = getattr(result, f.name)
+        if f.name == "labels":
+            continue
+        if dataclasses.is_dataclass(value):
+            out.update({f"{f.name}.{k}": v for k, v in fields(value).items()})
+        else:
+            out[f.name] = value
+    return out
+
+
+def assert_same(lazy_result, eager, exact=()):
+    """``lazy_result`` computes to ``eager``: the fields in ``exact`` bitwise, the others to
+    round-off; array fields are Dask arrays with the batch chunks of y."""
+    (computed,) = dask.compute(lazy_result)
+    got, want = fields(computed), fields(eager)
+    assert got.keys() == want.keys()
+    for name, value in fields(lazy_result).items():
+        if isinstance(want[name], np.ndarray):
+            assert isinstance(value, da.Array), name
+            assert value.chunks[:2] == ((2, 1), (2, 2)), name
+        if want[name] is None:
+            assert got[name] is None, name
+        elif isinstance(want[name], str):
+            assert got[name] == want[name], name
+        elif name.split(".")[-1] in exact:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+        else:
+            np.testing.assert_allclose(got[name], want[name], rtol=1e-13, atol=1e-13,
+                                       err_msg=name)
+
+
+def test_kalman_filter_equals_in_memory(case):
+    model, y, u, x0, P0 = case
+    eager = xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+    r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
+    assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood",
+                                 "predicted_covariances", "gains"))
+
+
+@pytest.mark.parametrize("u_chunks", [(2, 2), (3, 1)])
+def test_dask_inputs_and_prior_per_series(case, u_chunks):
+    """A Dask u and x0, chunked like y or not (then rechunked to y's batch chunks)."""
+    model, y, u, x0, P0 = case
+    eager = xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+    r = xhat.kalman_filter(model, lazy(y), da.from_array(u, chunks=(*u_chunks, N, 1)),
+                           x0=da.from_array(x0, chunks=(*u_chunks, 3)), P0=P0)
+    assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood"))
+
+
+def test_shared_inputs_and_prior(case):
+    """u shared by every series (NumPy or Dask) and x0 shared (NumPy or Dask)."""
+    model, y, u, x0, P0 = case
+    eager = xhat.kalman_filter(model, y, u[0, 0], x0=x0[0, 0], P0=P0)
+    for uu, xx in ((u[0, 0], x0[0, 0]), (da.from_array(u[0, 0]), da.from_array(x0[0, 0]))):
+        r = xhat.kalman_filter(model, lazy(y), uu, x0=xx, P0=P0)
+        assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood"))
+
+
+def test_numpy_y_with_dask_prior_is_one_chunk(case):
+    model, y, u, x0, P0 = case
+    r = xhat.kalman_filter(model, y, u, x0=da.from_array(x0), P0=P0)
+    assert r.predicted_means.chunks[:2] == ((3,), (4,))
+    np.testing.assert_array_equal(r.predicted_means.compute(),
+                                  xhat.kalman_filter(model, y, u, x0=x0, P0=P0).predicted_means)
+
+
+@pytest.mark.parametrize("options", [dict(method="square_root"), dict(store="means"),
+                                     dict(inputs="hold")])
+def test_kalman_filter_options(case, options):
+    model, y, u, x0, P0 = case
+    u = u.copy()
+    if options.get("inputs") == "hold":
+        u[1, 2, 7:9] = np.nan  # held inside its own series, as in memory
+    eager = xhat.kalman_filter(model, y, u, x0=x0, P0=P0, **options)
+    r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0, **options)
+    assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood"))
+
+
+def test_rts_smoother_equals_in_memory(case):
+    model, y, u, x0, P0 = case
+    eager = xhat.rts_smoother(model, y, u, x0=x0, P0=P0)
+    r = xhat.rts_smoother(model, lazy(y), u, x0=x0, P0=P0)
+    assert_same(r, eager, exact=("means", "predicted_means", "filtered_means",
+                                 "log_likelihood"))
+
+
+def test_batch_estimate_equals_in_memory(case):
+    model, y, u, x0, P0 = case
+    eager = xhat.batch_estimate(model, y, u, x0=x0, P0=P0)
+    r = xhat.batch_estimate(model, lazy(y), u, x0=x0, P0=P0)
+    assert r.status == "solved"  # the direct solve's, known before anything runs
+    assert_same(r, eager, exact=("means", "cost"))
+
+
+def test_constrained_batch_estimate_equals_in_memory(case):
+    """The QP route: no covariances, and the status, known once the chunks ran, is lazy."""
+    model, y, u, x0, P0 = case
+    y, u, x0 = y[:, :2, :12], u[:, :2, :12], x0[:, :2]
+    eager_free = xhat.batch_estimate(model, y, u, x0=x0, P0=P0)
+    box = xhat.Constraints(x_min=np.quantile(eager_free.means, 0.4, axis=(0, 1, 2)))
+    eager = xhat.batch_estimate(model, y, u, x0=x0, P0=P0, constraints=box)
+    r = xhat.batch_estimate(model, da.from_array(y, chunks=(2, 1, 12, 2)), u, x0=x0, P0=P0,
+                            constraints=box)
+    assert r.covariances is None and isinstance(r.status, Delayed)
+    (computed,) = dask.compute(r)
+    assert computed.status == eager.status
+    np.testing.assert_array_equal(computed.means, eager.means)
+    np.testing.assert_array_equal(computed.cost, eager.cost)
+
+
+def test_steady_state_filter_equals_in_memory(case):
+    model, y, u, x0, _ = case
+    y = np.nan_to_num(y, nan=0.5)  # the steady filter refuses gaps
+    eager = xhat.steady_state_filter(model, y, u, x0=x0)
+    r = xhat.steady_state_filter(model, lazy(y), u, x0=x0)
+    assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood",
+                                 "predicted_covariances", "gains"))
+
+
+def test_single_series():
+    """No batch axes: one chunk, per-series scalars as 0-d Dask arrays; a 1-D y."""
+    model = xhat.tank()
+    data = xhat.simulate(model, np.ones(40), 10.0, seed=3)
+    eager = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
+    for y in (da.from_array(data.y), da.from_array(data.y[:, 0])):
+        r = xhat.kalman_filter(model, y, data.u, x0=10.0, P0=0.2)
+        assert r.log_likelihood.shape == () and r.predicted_means.shape == (41, 1)
+        (c,) = dask.compute(r)
+        np.testing.assert_array_equal(c.predicted_means, eager.predicted_means)
+        assert float(c.log_likelihood) == eager.log_likelihood
+
+
+class Counter(Callback):
+    """The keys of the tasks Dask runs while it is active."""
+
+    def __init__(self):
+        super().__init__()
+        self.keys = []
+
+    def _pretask(self, key, dsk, state):
+        self.keys.append(key)
+
+
+@pytest.mark.parametrize("estimator", [xhat.kalman_filter, xhat.rts_smoother,
+                                       xhat.batch_estimate])
+def test_nothing_runs_until_computed(case, estimator):
+    model, y, u, x0, P0 = case
+    with Counter() as counter:
+        r = estimator(model, lazy(y), u, x0=x0, P0=P0)
+    assert counter.keys == []
+    for value in fields(r).values():
+        assert value is None or isinstance(value, da.Array | str)
+    with Counter() as counter:
+        dask.compute(r)
+    assert counter.keys
+
+
+def test_one_task_per_chunk(case):
+    """Each chunk is one call of the in-memory estimator on all its series, shared by every
+    field computed together."""
+    model, y, u, x0, P0 = case
+    r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
+    with Counter() as counter:
+        dask.compute(r.predicted_means, r.filtered_means, r.log_likelihood, r.gains,
+                     scheduler="sync")
+    runs = [k for k in counter.keys if k[0].startswith("xhat_kalman_filter-")]
+    assert sorted(k[1:] for k in runs) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+
+
+def test_shared_covariances_are_views_in_every_block(case):
+    """A chunk without gaps holds one covariance sequence, broadcast (no copy per series);
+    a chunk with gaps its series' own."""
+    model, y, u, x0, P0 = case
+    r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
+    for field in (r.predicted_covariances, r.gains, r.innovation_covariances):
+        blocks = get_sync(dict(field.__dask_graph__()), field.__dask_keys__())
+        views = [[b[0][0][0].strides[:2] == (0, 0) for b in row] for row in blocks]
+        assert views == [[False, True], [True, False]]  # gaps in chunks (0, 0) and (1, 1)
+    s = xhat.rts_smoother(model, lazy(y), u, x0=x0, P0=P0)
+    blocks = get_sync(dict(s.covariances.__dask_graph__()), s.covariances.__dask_keys__())
+    assert blocks[0][1][0][0][0].strides[:2] == (0, 0)
+    np.testing.assert_array_equal(r.predicted_covariances[0, 2].compute(),
+                                  xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+                                  .predicted_covariances[0, 2])
+
+
+@pytest.mark.parametrize("chunks, axis", [((2, 2, 10, 2), "time"), ((2, 2, N, 1), "outputs")])
+def test_chunks_along_time_or_outputs_refused(case, chunks, axis):
+    model, y, u, x0, P0 = case
+    with pytest.raises(xhat.ShapeError, match=r"y: .*" + axis) as err:
+        xhat.kalman_filter(model, da.from_array(y, chunks=chunks), u, x0=x0, P0=P0)
+    assert "y.rechunk({-2: -1, -1: -1})" in str(err.value)
+
+
+def test_inputs_and_prior_split_along_their_records_refused(case):
+    model, y, u, x0, P0 = case
+    with pytest.raises(xhat.ShapeError, match=r"u: .*time.*u\.rechunk\(\{-2: -1, -1: -1\}\)"):
+        xhat.kalman_filter(model, lazy(y), da.from_array(u, chunks=(2, 2, 10, 1)), x0=x0,
+                           P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"x0: .*states.*x0\.rechunk\(-1\)"):
+        xhat.kalman_filter(model, lazy(y), u, x0=da.from_array(x0[0, 0], chunks=2), P0=P0)
+
+
+def test_shape_errors_name_the_argument(case):
+    model, y, u, x0, P0 = case
+    with pytest.raises(xhat.ShapeError, match=r"u: expected 30 samples"):
+        xhat.kalman_filter(model, lazy(y), da.from_array(u[0, 0, :20]), x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"dimensions of x0: expected the batch shape"):
+        xhat.kalman_filter(model, lazy(y), u, x0=x0[:2], P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"dimensions of y"):
+        xhat.kalman_filter(model, lazy(y[..., :1]), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"P0"):  # checked now, not when computed
+        xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=np.eye(2))
+
+
+def test_bad_data_raise_when_computed(case):
+    model, y, u, x0, P0 = case
+    y = y.copy()
+    y[2, 0, 3, 1] = np.inf
+    r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.DataError, match=r"y: infinite value at sample 3"):
+        r.predicted_means.compute()
+
+
+def test_import_and_numpy_calls_never_import_dask():
+    code = ("import sys, numpy as np, xhat; "
+            "xhat.kalman_filter(xhat.tank(), np.full(5, 2.0), np.ones(5), x0=10.0, P0=0.2); "
+            "assert not [m for m in sys.modules if m.split('.')[0] == 'dask'], 'dask imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_local_cluster_two_worker_processes(case):
+    """A LocalCluster of two worker processes computes the chunks: the same numbers."""
+    from dask.distributed import Client, LocalCluster
+
+    model, y, u, x0, P0 = case
+    eager = xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+    cluster = LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                           dashboard_address=None)
+    try:
+        with Client(cluster) as client:
+            r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
+            means, loglik, cov = client.compute([r.predicted_means, r.log_likelihood,
+                                                 r.predicted_covariances], sync=True)
+            ran = client.run(lambda: "xhat._dask" in sys.modules)
+    finally:
+        cluster.close()
+    assert len(ran) == 2
+    np.testing.assert_array_equal(means, eager.predicted_means)
+    np.testing.assert_array_equal(loglik, eager.log_likelihood)
+    np.testing.assert_array_equal(cov, eager.predicted_covariances)
