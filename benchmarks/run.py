@@ -38,6 +38,7 @@ FULL = dict(
     dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=5, single_N=10**6,
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=1000, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=5,
+    dask_S=2000, dask_N=1000, dask_reps=5,
 )
 QUICK = dict(
     reps=3, reps_slow=1, reps_fast=7,
@@ -51,9 +52,11 @@ QUICK = dict(
     dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=2, single_N=10**6,
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=200, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=30, mhe_scale_osqp=150, cores_S=2000, cores_N=1000, cores_reps=2,
+    dask_S=2000, dask_N=1000, dask_reps=2,
 )
 CASES = ("scalar", "multi", "batch", "mhe", "mhe_constrained", "many", "memory", "compile",
-         "scale_kf", "scale_dynamax", "scale_single", "scale_mhe", "scale_cold", "scale_cores")
+         "scale_kf", "scale_dynamax", "scale_single", "scale_mhe", "scale_cold", "scale_cores",
+         "dask")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.simplefilter("ignore")  # peers' deprecation chatter would bury the table
     import bench_batch
+    import bench_dask
     import bench_kalman
     import bench_mhe
     import bench_process
@@ -104,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "scale_mhe": lambda: bench_scale.mhe_case(cfg),
         "scale_cold": lambda: bench_scale.cold_case(cfg),
         "scale_cores": lambda: bench_scale.cores_case(cfg),
+        "dask": lambda: bench_dask.dask_case(cfg),
     }
     for name in cases:
         t0 = time.perf_counter()

@@ -133,8 +133,6 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
         functools.partial(_chunk, call), ",".join(core) + "->" + outs, *blocks,
         output_dtypes=[arr.dtype for arr in fields.values()], output_sizes=sizes,
         token=f"xhat_{getattr(func, '__name__', 'estimate')}")
-    if len(fields) == 1:
-        lazy = (lazy,)
     values = {path: arr[0] if single else arr for path, arr in zip(fields, lazy, strict=True)}
     if constrained:
         values[("covariances",)] = None
