@@ -257,6 +257,19 @@ def test_shape_errors_name_the_argument(case):
         xhat.kalman_filter(model, lazy(y[..., :1]), u, x0=x0, P0=P0)
     with pytest.raises(xhat.ShapeError, match=r"P0"):  # checked now, not when computed
         xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=np.eye(2))
+    with pytest.raises(xhat.ShapeError, match=r"model: one model per series"):
+        xhat.kalman_filter([model] * 12, lazy(y), u, x0=x0, P0=P0)
+
+
+def test_time_varying_model():
+    """A model given per step runs chunk by chunk like any other."""
+    tank = xhat.tank()
+    A = tank.A * np.linspace(0.9, 1.0, N)[:, None, None]
+    model = xhat.LinearModel(A, tank.B, tank.C, Q=tank.Q, R=tank.R)
+    y = 2.0 + 0.1 * np.random.default_rng(4).standard_normal((*BATCH, N, 1))
+    eager = xhat.kalman_filter(model, y, np.ones(N), x0=10.0, P0=0.2)
+    r = xhat.kalman_filter(model, lazy(y), np.ones(N), x0=10.0, P0=0.2)
+    assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood"))
 
 
 def test_bad_data_raise_when_computed(case):

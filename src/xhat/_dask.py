@@ -99,6 +99,9 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
     import dask
     import dask.array as da
 
+    if isinstance(model, list | tuple):
+        raise ShapeError("model: one model per series is not taken with Dask arrays; give one "
+                         "LinearModel, or split the batch by model")
     check_model(model)
     yd = _outputs(y, model.p, da)
     single = yd.ndim == 2
