@@ -5,12 +5,14 @@ unconstrained (or equality-constrained) minimizer is a precomputed affine map ``
 ``v = [xbar; vec(window data)]``, and with the inverse ``M`` of the Hessian (on the equalities'
 null space when there are any) every constrained minimizer is ``X = X_u - M A_a' mu`` for the
 active rows ``A_a``. In the rows' own values ``c = A X`` (rows scaled to unit norm in standard
-deviations), ``c = c_u - S[:, a] mu`` with the precomputed ``S = A M A'``: a primal-dual
-active-set iteration on the few active rows costs O(r a + a^3) a step (r rows, a active), its
-Schur complement ``S[a, a]`` factored afresh. The iteration starts from the previous window's
-active set shifted by one sample and is accepted only once its point is verified: every row
-within its bounds and every multiplier of the right sign, both relative to the problem's own
-scale. Otherwise the caller solves the window QP by DAQP (and the sparse solvers after it).
+deviations), ``c = c_u - S[:, a] mu`` with the precomputed ``S = A M A'``, so the QP is solved
+in its dual, a QP in the multipliers ``mu`` of the few active rows: a dual active-set method
+(Lawson and Hanson's, as Goldfarb and Idnani's: add the most violated row, drop a row whose
+multiplier would change sign) costs O(r a + a^3) a step for r rows, a active, the Schur
+complement ``S[a, a]`` factored afresh. It starts from the previous window's active set shifted
+by one sample, and its point is accepted only once verified: every row within its bounds and
+every multiplier of its sign, relative to the problem's own scale. Otherwise (dependent active
+rows, an iteration limit) the caller solves the window QP by DAQP and the sparse solvers.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 # Relative tolerance of the KKT checks (as in :mod:`xhat._qp`): a few thousand ulps of the
 # problem's scale, far above the rounding of the solve, far below any wrong active set's error.
 TOL = 2.0**-40
-ITERATIONS = 8  # active-set steps per start (warm, then cold) before DAQP takes over
+ITERATIONS = 8  # solves that prune a starting set; the main loop has 4 ITERATIONS + r
 
 FEASIBLE = 0  # the unconstrained minimizer meets every row: it is the estimate
 SOLVED = 7  # the active-set iteration verified a point with active rows
@@ -37,98 +39,162 @@ FALLBACK = 4  # not verified: the caller solves the QP by DAQP
 
 @_jit
 def _cholesky_solve(S, idx, na, rhs, L, out):
-    """``S[idx, idx]^-1 rhs`` (first ``na`` entries) by Cholesky into ``out``; False when a
-    pivot is not positive relative to its diagonal (dependent active rows)."""
+    """``S[idx, idx]^-1 rhs`` (first ``na`` entries) by Cholesky into ``out``, leaving out a
+    row whose pivot is not positive relative to its diagonal: one dependent on the rows before
+    it (on the equalities' null space), whose multiplier is then zero and whose value the
+    caller checks. Returns the number of rows kept."""
+    keep = np.empty(na, dtype=np.int64)
+    nk = 0
     for i in range(na):
-        for j in range(i + 1):
-            s = S[idx[i], idx[j]]
+        for j in range(nk):
+            s = S[idx[i], idx[keep[j]]]
             for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > TOL * S[idx[i], idx[i]]:
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    for i in range(na):
-        s = rhs[i]
+                s -= L[nk, k] * L[j, k]
+            L[nk, j] = s / L[j, j]
+        s = S[idx[i], idx[i]]
+        for k in range(nk):
+            s -= L[nk, k] * L[nk, k]
+        if s > TOL * S[idx[i], idx[i]]:
+            L[nk, nk] = math.sqrt(s)
+            keep[nk] = i
+            nk += 1
+    z = np.empty(nk)
+    for i in range(nk):
+        s = rhs[keep[i]]
         for k in range(i):
-            s -= L[i, k] * out[k]
-        out[i] = s / L[i, i]
-    for i in range(na - 1, -1, -1):
-        s = out[i]
-        for k in range(i + 1, na):
-            s -= L[k, i] * out[k]
-        out[i] = s / L[i, i]
-    return True
+            s -= L[i, k] * z[k]
+        z[i] = s / L[i, i]
+    for i in range(nk - 1, -1, -1):
+        s = z[i]
+        for k in range(i + 1, nk):
+            s -= L[k, i] * z[k]
+        z[i] = s / L[i, i]
+    for i in range(na):
+        out[i] = 0.0
+    for i in range(nk):
+        out[keep[i]] = z[i]
+    return nk
 
 
 @_jit
-def _iterate(cu, lo, hi, S, side, sigma, idx, bnd, mu, c):
-    """Primal-dual active-set steps from the rows held at ``side`` (+1 upper, -1 lower, 0
-    free). Returns the number of active rows of a verified point (``mu`` their multipliers,
-    ``idx`` their rows, ``c`` all row values), or -1."""
+def _solve_held(cu, lo, hi, S, side, idx, bnd, mu):
+    """The multipliers of the rows held at ``side``: ``S[a, a] mu = cu[a] - b_a``. Returns
+    the number of held rows (their indices in ``idx``), -1 when none is independent."""
+    na = 0
+    for i in range(cu.shape[0]):
+        if side[i] != 0:
+            idx[na] = i
+            bnd[na] = cu[i] - (hi[i] if side[i] > 0 else lo[i])
+            na += 1
+    if na and _cholesky_solve(S, idx, na, bnd, np.empty((na, na)), mu) == 0:
+        return -1
+    return na
+
+
+@_jit
+def _iterate(cu, lo, hi, S, side, sigma, idx, bnd, mu, lam, c):
+    """The dual active-set method (Lawson and Hanson's, on the dual: a QP in the
+    multipliers ``lam >= 0`` of the rows held at ``side``, +1 upper, -1 lower): add the most
+    violated row, step back to the last sign-feasible multipliers when one would change
+    sign, and drop it. From the rows held at ``side`` (the previous window's, less those of
+    the wrong sign). Returns the number of active rows of a verified point (``mu`` their
+    signed multipliers, ``idx`` their rows, ``c`` all row values), or -1."""
     r = cu.shape[0]
     tol_p = TOL * sigma
-    for _ in range(ITERATIONS):
-        na = 0
-        for i in range(r):
-            if side[i] != 0:
-                idx[na] = i
-                b = hi[i] if side[i] > 0 else lo[i]
-                bnd[na] = cu[i] - b
-                na += 1
-        if na == 0:
-            return -1  # called only for an infeasible unconstrained point
-        if not _cholesky_solve(S, idx, na, bnd, np.empty((na, na)), mu):
+    for _ in range(ITERATIONS):  # the starting set: drop the rows of the wrong sign
+        na = _solve_held(cu, lo, hi, S, side, idx, bnd, mu)
+        if na < 0:
             return -1
-        big = 0.0
+        wrong = False
         for k in range(na):
-            big = max(big, abs(mu[k]))
-        tol_d = TOL * big
+            if side[idx[k]] * mu[k] <= 0.0:
+                side[idx[k]] = 0
+                wrong = True
+        if not wrong:
+            break
+    if wrong:
+        return -1
+    for k in range(na):
+        lam[idx[k]] = side[idx[k]] * mu[k]
+    added = -1
+    for _ in range(4 * ITERATIONS + r):
+        if added >= 0:
+            na = _solve_held(cu, lo, hi, S, side, idx, bnd, mu)
+            if na < 0:
+                return -1
+            big = 0.0
+            for k in range(na):
+                big = max(big, abs(mu[k]))
+            alpha = 1.0
+            drop = -1
+            for k in range(na):
+                i = idx[k]
+                new = side[i] * mu[k]
+                if i == added and new <= TOL * big:
+                    return -1  # a row dependent on the held ones: DAQP decides
+                if new <= 0.0:
+                    step = lam[i] / (lam[i] - new)
+                    if step < alpha:
+                        alpha, drop = step, i
+            if drop >= 0:  # back to the last sign-feasible point; drop the row that left
+                for k in range(na):
+                    i = idx[k]
+                    lam[i] += alpha * (side[i] * mu[k] - lam[i])
+                lam[drop] = 0.0
+                side[drop] = 0
+                for k in range(na):
+                    if lam[idx[k]] <= 0.0:
+                        side[idx[k]] = 0
+                        lam[idx[k]] = 0.0
+                continue
+            for k in range(na):
+                lam[idx[k]] = side[idx[k]] * mu[k]
         for i in range(r):
             s = cu[i]
             for k in range(na):
                 s -= S[i, idx[k]] * mu[k]
             c[i] = s
-        changed = False
-        for k in range(na):
-            i = idx[k]
-            b = hi[i] if side[i] > 0 else lo[i]
-            if abs(c[i] - b) > tol_p + TOL * abs(b):
-                return -1  # the active rows contradict each other
-            if side[i] * mu[k] < -tol_d:  # the wrong sign: release it
-                side[i] = 0
-                changed = True
+        worst = 0.0
+        added = -1
         for i in range(r):
-            if side[i] == 0:
-                if c[i] > hi[i] + tol_p + TOL * abs(hi[i]):
-                    side[i] = 1
-                    changed = True
-                elif c[i] < lo[i] - tol_p - TOL * abs(lo[i]):
-                    side[i] = -1
-                    changed = True
-        if not changed:
-            return na
+            if side[i] != 0:
+                b = hi[i] if side[i] > 0 else lo[i]
+                if abs(c[i] - b) > tol_p + TOL * abs(b):
+                    return -1  # the held rows contradict each other
+                continue
+            up = c[i] - hi[i] - tol_p - TOL * abs(hi[i])
+            dn = lo[i] - c[i] - tol_p - TOL * abs(lo[i])
+            if up > worst:
+                worst, added = up, i
+            if dn > worst:
+                worst, added = dn, i
+        if added < 0:
+            return na  # feasible, every multiplier of its sign: verified
+        side[added] = 1 if c[added] > hi[added] else -1
+        lam[added] = 0.0
     return -1
 
 
 @_jit
-def active_window(v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev, side,
+def active_window(v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev, side,
                   out):
     """The constrained window's last state from ``v = [xbar; vec(data)]``, into ``out``.
 
-    ``Gx`` (Kn, n + q) maps v to the unconstrained minimizer; the rows are the state box
-    (``box``: the first Kn rows, ``D * X``) and ``rest`` (scaled, in X); the scaled bounds are
-    ``slo0``, ``shi0`` plus, on the rows ``dep``, ``sLo @ d``, ``sHi @ d``. ``S`` (r, r) and
-    ``T`` (r, n) are ``A M A'`` and ``A M`` on the last state. ``prev`` holds the previous
-    window's active sides, ``src[i]`` the previous row that row i continues (-1: none);
-    ``side`` receives this window's. Returns FEASIBLE, SOLVED or FALLBACK.
+    ``GxT`` (n + q, Kn) maps v to the unconstrained minimizer (transposed). The rows are the
+    state box (``box``: the first Kn rows, ``D * X``) and ``rest`` (scaled, in X); their scaled
+    bounds ``slo0``, ``shi0`` plus, on the rows ``dep``, ``sLo @ d`` and ``sHi @ d``. ``S``
+    (r, r) and ``T`` (r, n) are ``A M A'`` and ``A M`` on the last state. ``prev`` holds the
+    previous window's active sides, ``src[i]`` the previous row that row i continues (-1:
+    none); ``side`` receives this window's. Returns FEASIBLE, SOLVED or FALLBACK.
     """
-    Kn = Gx.shape[0]
+    Kn = GxT.shape[1]
     n = out.shape[0]
     r = slo0.shape[0]
-    Xu = np.dot(Gx, v)
+    Xu = np.zeros(Kn)
+    for j in range(v.shape[0]):  # column by column: vectorized, and no BLAS call to wake up
+        vj = v[j]
+        for i in range(Kn):
+            Xu[i] += GxT[j, i] * vj
     cu = np.empty(r)
     nb_ = 0
     if box:
@@ -136,7 +202,11 @@ def active_window(v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, pre
         for i in range(Kn):
             cu[i] = D[i] * Xu[i]
     if rest.shape[0]:
-        cu[nb_:] = np.dot(rest, Xu)
+        for i in range(rest.shape[0]):
+            s = 0.0
+            for j in range(Kn):
+                s += rest[i, j] * Xu[j]
+            cu[nb_ + i] = s
     lo = slo0.copy()
     hi = shi0.copy()
     d = v[n:]
@@ -167,17 +237,14 @@ def active_window(v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, pre
     idx = np.empty(r, dtype=np.int64)
     bnd = np.empty(r)
     mu = np.empty(r)
+    lam = np.zeros(r)
     c = np.empty(r)
     for start in range(2):
         for i in range(r):
             j = src[i]
             side[i] = prev[j] if start == 0 and j >= 0 else 0
-            if side[i] == 0:
-                if cu[i] > hi[i]:
-                    side[i] = 1
-                elif cu[i] < lo[i]:
-                    side[i] = -1
-        na = _iterate(cu, lo, hi, S, side, sigma, idx, bnd, mu, c)
+            lam[i] = 0.0
+        na = _iterate(cu, lo, hi, S, side, sigma, idx, bnd, mu, lam, c)
         if na > 0:
             for j in range(n):
                 s = Xu[Kn - n + j]
@@ -194,7 +261,7 @@ def active_window(v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, pre
 
 
 @_jit
-def active_fast_step(data, h, Nw, y, u, xbar, v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi,
+def active_fast_step(data, h, Nw, y, u, xbar, v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi,
                      S, T, src, prev, side, out):
     """Store a sample (``mhe_store``) and solve the full window ending at slot h.
 
@@ -203,12 +270,12 @@ def active_fast_step(data, h, Nw, y, u, xbar, v, Gx, rest, box, D, slo0, shi0, d
     status = mhe_store(data, h, Nw, y, u)
     if status != 0:
         return status
-    return active_data_window(data, h + 1, Nw, xbar, v, Gx, rest, box, D, slo0, shi0, dep,
+    return active_data_window(data, h + 1, Nw, xbar, v, GxT, rest, box, D, slo0, shi0, dep,
                               sLo, sHi, S, T, src, prev, side, out)
 
 
 @_jit
-def active_data_window(data, start, L, xbar, v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi,
+def active_data_window(data, start, L, xbar, v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi,
                        S, T, src, prev, side, out):
     """``active_window`` on the window ``data[start:start + L]`` with arrival mean xbar."""
     n = xbar.shape[0]
@@ -220,5 +287,5 @@ def active_data_window(data, start, L, xbar, v, Gx, rest, box, D, slo0, shi0, de
         for j in range(q):
             v[col] = data[start + k, j]
             col += 1
-    return active_window(v, Gx, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev,
+    return active_window(v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev,
                          side, out)

@@ -279,7 +279,7 @@ class ActiveSet:
     window Hessian (on the equalities' null space), and the row shift from one window to the
     next (``src``, -1 where a row has no predecessor)."""
 
-    Gx: np.ndarray     # (Kn, n + q)
+    GxT: np.ndarray    # (n + q, Kn) the unconstrained minimizer's map, transposed
     rest: np.ndarray   # (r - Kn or r, Kn) the rows past the box, scaled, in X
     box: bool
     D: np.ndarray      # (Kn,)
@@ -293,7 +293,7 @@ class ActiveSet:
     src: np.ndarray    # (r,) int64
 
     def args(self) -> tuple:
-        return (self.Gx, self.rest, self.box, self.D, self.slo0, self.shi0, self.dep, self.sLo,
+        return (self.GxT, self.rest, self.box, self.D, self.slo0, self.shi0, self.dep, self.sLo,
                 self.sHi, self.S, self.T, self.src)
 
 
@@ -310,7 +310,7 @@ def active_set(qp: ScaledQP, M: np.ndarray, G: np.ndarray, g0: np.ndarray, n: in
     S = 0.5 * (S + S.T)  # symmetric to the last bit, as its Cholesky factor assumes
     lo_rows, hi_rows = G[2 * Kn:2 * Kn + r, n:], G[2 * Kn + r:2 * Kn + 2 * r, n:]
     dep = np.flatnonzero(np.any(lo_rows != 0.0, axis=1) | np.any(hi_rows != 0.0, axis=1))
-    return ActiveSet(np.ascontiguousarray(G[:Kn]),
+    return ActiveSet(np.ascontiguousarray(G[:Kn].T),
                      np.ascontiguousarray(rows[Kn:] if qp.box else rows), qp.box,
                      np.ascontiguousarray(qp.D), g0[2 * Kn:2 * Kn + r].copy(),
                      g0[2 * Kn + r:2 * Kn + 2 * r].copy(), dep.astype(np.int64),

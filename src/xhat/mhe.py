@@ -929,7 +929,7 @@ class MovingHorizonEstimator:
         r = len(wm.active.slo0)
         if self._side is None or len(self._side) != r:
             self._side, self._side_next = np.zeros(r, np.int8), np.zeros(r, np.int8)
-            self._v = np.empty(wm.active.Gx.shape[1])
+            self._v = np.empty(wm.active.GxT.shape[0])
             self._qp_buf = np.empty(wm.G.shape[0])
 
     def _constrained_estimate(self, wm: _QPMap, start: int, xbar: np.ndarray, status: int,
