@@ -434,3 +434,18 @@ def test_estimators_without_a_steady_state_refuse_a_time_varying_model():
         xhat.batch_estimate(model, y, u, x0=X0, P0=P0, constraints=xhat.Constraints(x_min=-9))
     with pytest.raises(xhat.ShapeError, match=r"time-varying model \(12 steps\) is not one"):
         model.to_control()
+
+
+def test_streams_forecasts_and_model_files_refuse_a_time_varying_model(tmp_path):
+    from xhat.modelfile import write_model
+
+    model = varying_model(24)
+    _, y, u = data_for(model, 25)
+    with pytest.raises(xhat.ShapeError, match=r"model: KalmanFilter \(for now"):
+        xhat.KalmanFilter(model, x0=X0, P0=P0)
+    r = xhat.kalman_filter(model, y, u, x0=X0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"model: forecast \(past the model's steps\)"):
+        xhat.forecast(model, r, 3, u[:3])
+    with pytest.raises(xhat.ShapeError, match=r"model: a model file"):
+        write_model(tmp_path / "m.json", model)
+    assert not (tmp_path / "m.json").exists()

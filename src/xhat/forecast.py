@@ -22,6 +22,7 @@ from .kalman import KalmanResult, confidence_bounds
 from .mhe import MHEResult
 from .model import LinearModel
 from .smoother import SmootherResult
+from .varying import refuse_time_varying
 
 __all__ = ["Forecast", "forecast"]
 
@@ -139,6 +140,7 @@ def forecast(
     (200, 1)
     """
     check_model(model)
+    refuse_time_varying(model, "forecast (past the model's steps)")
     steps = as_positive_int(steps, "steps")
     level = as_probability(level)
     x, P = _start(result, model.n)

@@ -25,6 +25,7 @@ from ._validate import as_covariance, as_state, check_model
 from .exceptions import DataError, XhatError
 from .io import _brief, _decode, _quote, _read_bytes, atomic_write
 from .model import LinearModel
+from .varying import refuse_time_varying
 
 __all__ = ["read_model", "read_model_period", "write_model"]
 
@@ -276,6 +277,7 @@ def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None
     (True, [[0.2]])
     """
     check_model(model)
+    refuse_time_varying(model, "a model file (constant matrices)")
     entries: dict[str, np.ndarray] = {"A": model.A}
     if model.m:
         entries["B"] = model.B

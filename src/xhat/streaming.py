@@ -20,6 +20,7 @@ from ._validate import (
 from .exceptions import DataError, NumericalError, ShapeError
 from .kalman import covariance_sequence
 from .model import LinearModel, _frozen
+from .varying import refuse_time_varying
 
 __all__ = ["KalmanFilter"]
 
@@ -104,6 +105,7 @@ class KalmanFilter:
     def __init__(self, model: LinearModel, *, x0: Any, P0: Any,
                  inputs: str = "complete") -> None:
         check_model(model)
+        refuse_time_varying(model, "KalmanFilter (for now: use kalman_filter)")
         self._model = model
         self._hold = as_input_policy(inputs) == "hold"
         self._u: np.ndarray | None = None  # the last input given, for inputs="hold"
