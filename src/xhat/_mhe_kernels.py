@@ -176,37 +176,100 @@ def _iterate(cu, lo, hi, S, side, sigma, idx, bnd, mu, lam, c):
 
 
 @_jit
-def active_window(v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev, side,
-                  out):
+def _stage_minimizer(v, Li, W, Pinv, Sk, Sn, Xu):
+    """The unconstrained window minimizer ``H^-1 R v`` from the precomputed block Cholesky
+    factor of its block-tridiagonal Hessian (``Li[k]`` the inverse of the k-th diagonal
+    factor, ``W[k]`` the sub-diagonal one, both flattened to n * n): O(K n (n + p + m)),
+    linear in the horizon. ``R v``: ``Pinv xbar`` on the first state, sample j's data through
+    ``Sk`` on state j and ``Sn`` on state j + 1 (the data's blocks side by side, (n, 2 q))."""
+    K = Li.shape[0]
+    n = Pinv.shape[0]
+    q = Sk.shape[1]
+    y = np.empty(K * n)  # forward: L y = R v, the right side assembled on the way
+    t = np.empty(n)
+    carry = np.empty(n)  # sample k-1's data through Sn, for state k
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Pinv[i, j] * v[j]
+        t[i] = s
+    for k in range(K):
+        if k:
+            for i in range(n):
+                s = carry[i]
+                for j in range(n):
+                    s -= W[k - 1, i * n + j] * y[(k - 1) * n + j]
+                t[i] += s
+        if k < K - 1:
+            off = n + k * q
+            for i in range(n):
+                s0 = 0.0
+                s1 = 0.0
+                for j in range(q):
+                    dj = v[off + j]
+                    s0 += Sk[i, j] * dj
+                    s1 += Sn[i, j] * dj
+                t[i] += s0
+                carry[i] = s1
+        for i in range(n):
+            s = 0.0
+            for j in range(i + 1):
+                s += Li[k, i * n + j] * t[j]
+            y[k * n + i] = s
+        for i in range(n):
+            t[i] = 0.0
+    for k in range(K - 1, -1, -1):  # backward: L' x = y
+        for i in range(n):
+            s = y[k * n + i]
+            if k < K - 1:
+                for j in range(n):
+                    s -= W[k, j * n + i] * Xu[(k + 1) * n + j]
+            t[i] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(i, n):
+                s += Li[k, j * n + i] * t[j]
+            Xu[k * n + i] = s
+
+
+@_jit
+def active_window(v, GxT, stage, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev,
+                  side, out):
     """The constrained window's last state from ``v = [xbar; vec(data)]``, into ``out``.
 
-    ``GxT`` (n + q, Kn) maps v to the unconstrained minimizer (transposed). The rows are the
-    state box (``box``: the first Kn rows, ``D * X``) and ``rest`` (scaled, in X); their scaled
+    ``GxT`` (n + q, Kn) maps v to the unconstrained minimizer (transposed), unless ``stage``
+    (the arguments of ``_stage_minimizer`` after v) has a factor. The rows are the state box
+    (``box``: the first Kn rows, ``D * X``) and ``rest`` (scaled, in X, CSR: pointers,
+    columns, values); their scaled
     bounds ``slo0``, ``shi0`` plus, on the rows ``dep``, ``sLo @ d`` and ``sHi @ d``. ``S``
     (r, r) and ``T`` (r, n) are ``A M A'`` and ``A M`` on the last state. ``prev`` holds the
     previous window's active sides, ``src[i]`` the previous row that row i continues (-1:
     none); ``side`` receives this window's. Returns FEASIBLE, SOLVED or FALLBACK.
     """
-    Kn = GxT.shape[1]
     n = out.shape[0]
     r = slo0.shape[0]
+    Li, W, Pinv, Sk, Sn = stage
+    Kn = Li.shape[0] * n if Li.shape[0] else GxT.shape[1]
     Xu = np.zeros(Kn)
-    for j in range(v.shape[0]):  # column by column: vectorized, and no BLAS call to wake up
-        vj = v[j]
-        for i in range(Kn):
-            Xu[i] += GxT[j, i] * vj
+    if Li.shape[0]:
+        _stage_minimizer(v, Li, W, Pinv, Sk, Sn, Xu)
+    else:
+        for j in range(v.shape[0]):  # column by column: vectorized, no BLAS call to wake up
+            vj = v[j]
+            for i in range(Kn):
+                Xu[i] += GxT[j, i] * vj
     cu = np.empty(r)
     nb_ = 0
     if box:
         nb_ = Kn
         for i in range(Kn):
             cu[i] = D[i] * Xu[i]
-    if rest.shape[0]:
-        for i in range(rest.shape[0]):
-            s = 0.0
-            for j in range(Kn):
-                s += rest[i, j] * Xu[j]
-            cu[nb_ + i] = s
+    ptr, col, val = rest
+    for i in range(ptr.shape[0] - 1):
+        s = 0.0
+        for k in range(ptr[i], ptr[i + 1]):
+            s += val[k] * Xu[col[k]]
+        cu[nb_ + i] = s
     lo = slo0.copy()
     hi = shi0.copy()
     d = v[n:]
@@ -261,8 +324,8 @@ def active_window(v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, pr
 
 
 @_jit
-def active_fast_step(data, h, Nw, y, u, xbar, v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi,
-                     S, T, src, prev, side, out):
+def active_fast_step(data, h, Nw, y, u, xbar, v, GxT, stage, rest, box, D, slo0, shi0, dep,
+                     sLo, sHi, S, T, src, prev, side, out):
     """Store a sample (``mhe_store``) and solve the full window ending at slot h.
 
     Returns ``mhe_store``'s status when it is not 0, else ``active_window``'s.
@@ -270,13 +333,13 @@ def active_fast_step(data, h, Nw, y, u, xbar, v, GxT, rest, box, D, slo0, shi0, 
     status = mhe_store(data, h, Nw, y, u)
     if status != 0:
         return status
-    return active_data_window(data, h + 1, Nw, xbar, v, GxT, rest, box, D, slo0, shi0, dep,
-                              sLo, sHi, S, T, src, prev, side, out)
+    return active_data_window(data, h + 1, Nw, xbar, v, GxT, stage, rest, box, D, slo0, shi0,
+                              dep, sLo, sHi, S, T, src, prev, side, out)
 
 
 @_jit
-def active_data_window(data, start, L, xbar, v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi,
-                       S, T, src, prev, side, out):
+def active_data_window(data, start, L, xbar, v, GxT, stage, rest, box, D, slo0, shi0, dep,
+                       sLo, sHi, S, T, src, prev, side, out):
     """``active_window`` on the window ``data[start:start + L]`` with arrival mean xbar."""
     n = xbar.shape[0]
     q = data.shape[1]
@@ -287,5 +350,5 @@ def active_data_window(data, start, L, xbar, v, GxT, rest, box, D, slo0, shi0, d
         for j in range(q):
             v[col] = data[start + k, j]
             col += 1
-    return active_window(v, GxT, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev,
+    return active_window(v, GxT, stage, rest, box, D, slo0, shi0, dep, sLo, sHi, S, T, src, prev,
                          side, out)

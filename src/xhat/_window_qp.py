@@ -274,13 +274,15 @@ def equality_solve(H: sp.spmatrix, Ae: sp.spmatrix, b: np.ndarray, sample: int) 
 @dataclass(frozen=True, eq=False)
 class ActiveSet:
     """A full window's precomputed data for the compiled active-set solve
-    (:func:`xhat._mhe_kernels.active_window`): the unconstrained map, the scaled rows and
-    bounds, ``S = A M A'`` and ``T = A M`` on the last state, with ``M`` the inverse of the
-    window Hessian (on the equalities' null space), and the row shift from one window to the
-    next (``src``, -1 where a row has no predecessor)."""
+    (:func:`xhat._mhe_kernels.active_window`): the unconstrained minimizer's map (``stage``,
+    the block Cholesky factor of a definite window's Hessian, linear in the horizon; else the
+    dense ``GxT``), the scaled rows and bounds, ``S = A M A'`` and ``T = A M`` on the last
+    state, with ``M`` the inverse of the window Hessian (on the equalities' null space), and
+    the row shift from one window to the next (``src``, -1 where a row has no predecessor)."""
 
-    GxT: np.ndarray    # (n + q, Kn) the unconstrained minimizer's map, transposed
-    rest: np.ndarray   # (r - Kn or r, Kn) the rows past the box, scaled, in X
+    GxT: np.ndarray    # (n + q, Kn) the unconstrained minimizer's map, transposed (or empty)
+    stage: tuple       # (Li, W, Pinv, Sk, Sn), see _mhe_kernels._stage_minimizer (or empty)
+    rest: tuple        # the rows past the box, scaled, in X: CSR (pointers, columns, values)
     box: bool
     D: np.ndarray      # (Kn,)
     slo0: np.ndarray   # (r,) scaled bounds without the data
@@ -291,17 +293,44 @@ class ActiveSet:
     S: np.ndarray      # (r, r)
     T: np.ndarray      # (r, n)
     src: np.ndarray    # (r,) int64
+    args: tuple = ()   # the kernel's arguments, in its order
 
-    def args(self) -> tuple:
-        return (self.GxT, self.rest, self.box, self.D, self.slo0, self.shi0, self.dep, self.sLo,
-                self.sHi, self.S, self.T, self.src)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "args", (
+            self.GxT, self.stage, self.rest, self.box, self.D, self.slo0, self.shi0, self.dep,
+            self.sLo, self.sHi, self.S, self.T, self.src))
+
+
+def stage_factor(Hd: np.ndarray, Hs: np.ndarray, Pinv: np.ndarray, step_k: np.ndarray,
+                 step_next: np.ndarray, sample: int) -> tuple:
+    """The block Cholesky factor ``H = L L'`` of a block-tridiagonal window Hessian (diagonal
+    blocks ``Hd`` (K, n, n), sub-diagonal ``Hs`` (K - 1, n, n)) as the kernel's ``stage``:
+    the inverses of the diagonal factors, the sub-diagonal factors, and the data's blocks."""
+    K, n, _ = Hd.shape
+    Li = np.empty((K, n, n))
+    W = np.empty((max(K - 1, 0), n, n))
+    Dk = Hd[0]
+    try:
+        for k in range(K):
+            Lk = np.linalg.cholesky(Dk)
+            Li[k] = np.linalg.inv(Lk)
+            if k < K - 1:
+                W[k] = Hs[k] @ Li[k].T
+                Dk = Hd[k + 1] - W[k] @ W[k].T
+    except np.linalg.LinAlgError:
+        raise NumericalError(f"the MHE window Hessian at sample {sample} is not positive "
+                             "definite; the model's Q (or the arrival covariance) is too "
+                             "ill-conditioned") from None
+    return (Li.reshape(K, n * n), W.reshape(-1, n * n), np.ascontiguousarray(Pinv),
+            np.ascontiguousarray(step_k), np.ascontiguousarray(step_next))
 
 
 def active_set(qp: ScaledQP, M: np.ndarray, G: np.ndarray, g0: np.ndarray, n: int,
-               src: np.ndarray) -> ActiveSet:
+               src: np.ndarray, stage: tuple | None = None) -> ActiveSet:
     """The :class:`ActiveSet` of a full window from its scaled QP ``qp``, the inverse ``M``
-    (Kn, Kn) of its Hessian in the unscaled X and the affine map ``g0 + G [xbar; d]`` of
-    ``_QPMap`` (the unconstrained minimizer first, the scaled bounds after the linear term)."""
+    (Kn, Kn) of its Hessian in the unscaled X, the affine map ``g0 + G [xbar; d]`` of
+    ``_QPMap`` (the unconstrained minimizer first, the scaled bounds after the linear term)
+    and, for a definite window, its ``stage`` factor (:func:`stage_factor`)."""
     Kn = len(qp.D)
     r = len(qp.scale) - qp.eq
     rows = qp.rows
@@ -310,8 +339,14 @@ def active_set(qp: ScaledQP, M: np.ndarray, G: np.ndarray, g0: np.ndarray, n: in
     S = 0.5 * (S + S.T)  # symmetric to the last bit, as its Cholesky factor assumes
     lo_rows, hi_rows = G[2 * Kn:2 * Kn + r, n:], G[2 * Kn + r:2 * Kn + 2 * r, n:]
     dep = np.flatnonzero(np.any(lo_rows != 0.0, axis=1) | np.any(hi_rows != 0.0, axis=1))
-    return ActiveSet(np.ascontiguousarray(G[:Kn].T),
-                     np.ascontiguousarray(rows[Kn:] if qp.box else rows), qp.box,
+    rest = sp.csr_matrix(rows[Kn:] if qp.box else rows)
+    empty = np.zeros((0, 0))
+    if stage is None:
+        GxT, stage = np.ascontiguousarray(G[:Kn].T), (empty, empty, empty, empty, empty)
+    else:
+        GxT = np.zeros((0, Kn))
+    return ActiveSet(GxT, stage, (rest.indptr.astype(np.int64), rest.indices.astype(np.int64),
+                                  rest.data.astype(float)), qp.box,
                      np.ascontiguousarray(qp.D), g0[2 * Kn:2 * Kn + r].copy(),
                      g0[2 * Kn + r:2 * Kn + 2 * r].copy(), dep.astype(np.int64),
                      np.ascontiguousarray(lo_rows[dep]), np.ascontiguousarray(hi_rows[dep]),

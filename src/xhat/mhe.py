@@ -435,7 +435,7 @@ class MovingHorizonEstimator:
                 return out.copy()
         else:
             status = _mhe_kernels.active_fast_step(self._data, t % Nw, Nw, y, u, xbar, self._v,
-                                                   *fast.active.args(), self._side,
+                                                   *fast.active.args, self._side,
                                                    self._side_next, out)
             if status in (0, _mhe_kernels.SOLVED, _mhe_kernels.FALLBACK):
                 est, active = self._constrained_estimate(fast, t % Nw + 1, xbar, status, t,
@@ -603,7 +603,7 @@ class MovingHorizonEstimator:
             self._active_buffers(wm)
             est = np.empty(n)
             status = _mhe_kernels.active_data_window(self._data, start, L, xbar, self._v,
-                                                     *wm.active.args(), self._side,
+                                                     *wm.active.args, self._side,
                                                      self._side_next, est)
             est, active = self._constrained_estimate(wm, start, xbar, status, t, est)
             self._side, self._side_next = self._side_next, self._side
@@ -833,6 +833,8 @@ class MovingHorizonEstimator:
             eq_rows = np.zeros((0, n + q))
             # H^-1 from the scaled Hessian (unit diagonal), scaled back by powers of two
             M = _window_qp.dense_solve(qp.H, np.eye(Kn), t) / qp.D[:, None] / qp.D[None, :]
+            # each update's unconstrained minimizer by the stage structure, not by X's map
+            stage = _window_qp.stage_factor(Hd, Hs, Pinv, step_k, step_next, t)
         else:
             # X: the equality-constrained minimizer; the equalities Ae X = Be [xbar; d] (the
             # noise's on d, the arrival's on xbar) go to DAQP as equality rows, their right
@@ -847,6 +849,7 @@ class MovingHorizonEstimator:
                                                      np.hstack([Be, np.zeros((e, Kn))])]), t)
             X, M = Z[:Kn, :n + q], Z[:Kn, n + q:]
             M = 0.5 * (M + M.T)
+            stage = None  # the equalities' minimizer by its dense map
             qp = _window_qp.scaled_qp(H, np.vstack([A, Ae.toarray()]), n, self._state_box, t,
                                       eq=e)
             eq_rows = Be * qp.scale[len(lo0):, None]
@@ -857,7 +860,8 @@ class MovingHorizonEstimator:
                        np.hstack([pad, Hi * qp.scale[:r, None]]), eq_rows])
         g0 = np.concatenate([np.zeros(2 * Kn), slo, shi, np.zeros(len(eq_rows))])
         G = np.ascontiguousarray(G)
-        return _QPMap(qp, G, g0, _window_qp.active_set(qp, M, G, g0, n, self._row_shift(r)))
+        return _QPMap(qp, G, g0, _window_qp.active_set(qp, M, G, g0, n, self._row_shift(r),
+                                                       stage))
 
     def _row_shift(self, r: int) -> np.ndarray:
         """For each constraint row of the full window, the row of the window before that
@@ -929,7 +933,7 @@ class MovingHorizonEstimator:
         r = len(wm.active.slo0)
         if self._side is None or len(self._side) != r:
             self._side, self._side_next = np.zeros(r, np.int8), np.zeros(r, np.int8)
-            self._v = np.empty(wm.active.GxT.shape[0])
+            self._v = np.empty(wm.G.shape[1])
             self._qp_buf = np.empty(wm.G.shape[0])
 
     def _constrained_estimate(self, wm: _QPMap, start: int, xbar: np.ndarray, status: int,
