@@ -352,3 +352,28 @@ def active_set(qp: ScaledQP, M: np.ndarray, G: np.ndarray, g0: np.ndarray, n: in
                      np.ascontiguousarray(lo_rows[dep]), np.ascontiguousarray(hi_rows[dep]),
                      np.ascontiguousarray(S), np.ascontiguousarray(AM[:, Kn - n:]),
                      np.ascontiguousarray(src, dtype=np.int64))
+
+
+def row_shift(constraints, n: int, p: int, K: int, r: int) -> np.ndarray:
+    """For each of the ``r`` constraint rows of a full window of K states, the row of the
+    window before that constrains the same thing one sample later (-1: none): the blocks of
+    :meth:`xhat.Constraints.rows` (box, w, v, G) hold one group of rows per sample."""
+    c = constraints
+    blocks = []  # (rows per sample, samples)
+    if c.x_min is not None or c.x_max is not None:
+        blocks.append((n, K))
+    if c.w_min is not None or c.w_max is not None:
+        blocks.append((n, K - 1))
+    if c.v_min is not None or c.v_max is not None:
+        blocks.append((p, K - 1))
+    if c.G is not None:
+        blocks.append((c.G.shape[0], K))
+    src = np.full(r, -1, dtype=np.int64)
+    first = 0
+    for per, count in blocks:
+        size = per * count
+        src[first:first + size - per] = np.arange(first + per, first + size)
+        first += size
+    if first != r:  # rows of another shape: no warm start
+        src[:] = -1
+    return src

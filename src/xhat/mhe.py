@@ -420,10 +420,11 @@ class MovingHorizonEstimator:
         fast = self._fast
         if fast is None:
             return self._general(y, u, t, -1)
-        # A full, gap-free window with a fixed arrival weight: one compiled call (and a QP
-        # when a constraint binds). The kernels write the sample into ring slot t % Nw and
-        # the estimate into prediction slot t + 1; both held data of time t - Nw, which no
-        # later window reads, so a failure below leaves nothing that matters changed.
+        # A full, gap-free window with a fixed arrival weight: one compiled call, constraints
+        # and all (DAQP only for a window the active-set solve does not verify). The kernels
+        # write the sample into ring slot t % Nw and the estimate into prediction slot t + 1;
+        # both held data of time t - Nw, which no later window reads, so a failure below
+        # leaves nothing that matters changed.
         Nw = self.horizon
         out = self._pred[(t + 1) % (Nw + 1)]
         xbar = self._pred[(t + 1 - Nw) % (Nw + 1)]
@@ -606,7 +607,6 @@ class MovingHorizonEstimator:
                                                      *wm.active.args, self._side,
                                                      self._side_next, est)
             est, active = self._constrained_estimate(wm, start, xbar, status, t, est)
-            self._side, self._side_next = self._side_next, self._side
         if not all(map(math.isfinite, est.tolist())):
             raise self._overflow(t, y, u)
         # ---- commit
@@ -624,8 +624,10 @@ class MovingHorizonEstimator:
         self._pred[(t + 1) % (Nw + 1)] = est
         self._count = t + 1
         self.last_active = active
+        if wm is not None and self.constraints is not None:
+            self._side, self._side_next = self._side_next, self._side  # the next one's guess
         # From here on every window is full, gap-free and has this arrival weight, so the
-        # whole update is one compiled call (and a QP when a constraint binds) until a gap.
+        # whole update is one compiled call until a gap.
         if wm is not None and s > 0 and (cov is None or (
                 cov[2] and bool(np.all(self._P_id == cov[1])))):
             self._fast = wm
@@ -860,33 +862,8 @@ class MovingHorizonEstimator:
                        np.hstack([pad, Hi * qp.scale[:r, None]]), eq_rows])
         g0 = np.concatenate([np.zeros(2 * Kn), slo, shi, np.zeros(len(eq_rows))])
         G = np.ascontiguousarray(G)
-        return _QPMap(qp, G, g0, _window_qp.active_set(qp, M, G, g0, n, self._row_shift(r),
-                                                       stage))
-
-    def _row_shift(self, r: int) -> np.ndarray:
-        """For each constraint row of the full window, the row of the window before that
-        constrains the same thing one sample later (-1: none): the blocks of
-        :meth:`Constraints.rows` (box, w, v, G) hold one group of rows per sample."""
-        c = self.constraints
-        n, p, K = self._n, self._p, self.horizon + 1
-        blocks = []  # (rows per sample, samples)
-        if self._state_box:
-            blocks.append((n, K))
-        if c.w_min is not None or c.w_max is not None:
-            blocks.append((n, K - 1))
-        if c.v_min is not None or c.v_max is not None:
-            blocks.append((p, K - 1))
-        if c.G is not None:
-            blocks.append((c.G.shape[0], K))
-        src = np.full(r, -1, dtype=np.int64)
-        first = 0
-        for per, count in blocks:
-            size = per * count
-            src[first:first + size - per] = np.arange(first + per, first + size)
-            first += size
-        if first != r:  # rows of another shape: no warm start
-            src[:] = -1
-        return src
+        src = _window_qp.row_shift(self.constraints, n, self._p, L + 1, r)
+        return _QPMap(qp, G, g0, _window_qp.active_set(qp, M, G, g0, n, src, stage))
 
     def _full_bounds(self) -> tuple[np.ndarray, ...] | None:
         """The full gap-free window's constraint rows, dense, with bounds affine in its data
