@@ -113,7 +113,12 @@ def covariances(Dinv, Mk, Kc, cov):
         else:
             done = False
         if done:
-            cov[Kc:k] = cov[k]
+            # Written out: the broadcasting slice assignment ``cov[Kc:k] = cov[k]`` compiles
+            # numba's generic broadcast with its error formatting, ~2.5 s of a cold first run.
+            for r in range(Kc, k):
+                for i in range(n):
+                    for j in range(n):
+                        cov[r, i, j] = cov[k, i, j]
             k = Kc - 1
             continue
         k -= 1

@@ -65,7 +65,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             for j in range(n):
                 Pp[k, i, j] = P[i, j]
-        no = 0
+        no = np.int64(0)  # not Literal[int](0): one specialization of the callees
         for r in range(p):
             if all_observed or observed[k, r]:
                 obs[no] = r

@@ -328,7 +328,7 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                     s += Pf[k, i, a] * A[j, a]
                 cross[i, j] = s
         if has_cross:
-            no = 0
+            no = np.int64(0)  # not Literal[int](0): one specialization of the callees
             for r in range(p):
                 if not math.isnan(y[k, r]):
                     obs[no] = r
@@ -438,7 +438,7 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
             xp[k, i] = x[i]
             for j in range(n):
                 Pp[k, i, j] = 0.5 * (P[i, j] + P[j, i])
-        no = 0
+        no = np.int64(0)  # not Literal[int](0): one specialization of the callees
         for r in range(p):
             yhat = 0.0
             for j in range(m):

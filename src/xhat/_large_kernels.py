@@ -53,7 +53,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     change = math.inf
     for k in range(cap):
         Pp[k] = P
-        no = 0
+        no = np.int64(0)  # not Literal[int](0): one specialization of the callees
         for r in range(p):
             if all_observed or observed[k, r]:
                 obs[no] = r
@@ -166,7 +166,7 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     for k in range(N - 1, -1, -1):
         cross = Pf[k] @ At
         if correlated:
-            no = 0
+            no = np.int64(0)  # not Literal[int](0): one specialization of the callees
             for r in range(p):
                 if not math.isnan(y[k, r]):
                     obs[no] = r

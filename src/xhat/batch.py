@@ -205,6 +205,8 @@ def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.nd
     blocks = [_weights(model, obs) for obs in observed]
     stack = {k: np.ascontiguousarray(np.array([b[k] for b in blocks]))
              for k in blocks[0] if k not in ("W", "E")}
+    for weights in stack.values():  # read-only as the MHE's cached ones: one specialization
+        weights.flags.writeable = False
     n = model.n
     Hd = np.empty((N + 1, n, n))
     Hs = np.empty((N, n, n))

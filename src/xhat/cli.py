@@ -522,6 +522,52 @@ def _estimate(args: argparse.Namespace) -> None:
     _report("; ".join(summary) + f"; wrote {out}", out)
 
 
+COMPILING = ("xhat: compiling the numerical kernels (first run after install; later runs start "
+             "at once)")
+_WATCHED: set[int] = set()  # numba caches whose misses are announced (ids; once per process)
+_SAID: list[bool] = []
+
+
+def _announce_compiling() -> None:
+    """Print :data:`COMPILING` once on stderr when a kernel is about to be compiled.
+
+    A kernel is compiled exactly when numba's cache has no machine code for it (the first run
+    after an install or an upgrade, or a new ``NUMBA_CACHE_DIR``): its cache's lookup comes
+    back empty. Watching that lookup, rather than guessing from a clock, says it on every cold
+    run and never on a warm one, whatever the load of the machine.
+    """
+    from numba.core.caching import Cache
+
+    from . import (
+        _batch_kernels,
+        _filter_kernels,
+        _kernels,
+        _large_kernels,
+        _mhe_kernels,
+        _varying_kernels,
+    )
+
+    def watch(cache: Cache) -> None:
+        load = cache.load_overload
+
+        def load_or_say(sig: Any, target_context: Any) -> Any:
+            found = load(sig, target_context)
+            if found is None and not _SAID:
+                _SAID.append(True)
+                print(COMPILING, file=sys.stderr, flush=True)
+            return found
+
+        cache.load_overload = load_or_say  # type: ignore[method-assign]
+
+    for module in (_filter_kernels, _kernels, _batch_kernels, _large_kernels, _mhe_kernels,
+                   _varying_kernels):
+        for value in vars(module).values():
+            cache = getattr(value, "_cache", None)  # a numba dispatcher's (NullCache: no cache)
+            if isinstance(cache, Cache) and id(cache) not in _WATCHED:
+                _WATCHED.add(id(cache))
+                watch(cache)
+
+
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
     "lab": _lab,
     "simulate": _simulate,
@@ -581,6 +627,7 @@ def _main(argv: Sequence[str] | None) -> int:
             warnings.simplefilter("error", RuntimeWarning)
             argv = sys.argv[1:] if argv is None else argv
             args = _parser().parse_args(_attach_negative_values([str(a) for a in argv]))
+            _announce_compiling()
             _COMMANDS[args.command](args)
     except _UsageError as exc:
         print(_one_line(str(exc)), file=sys.stderr)

@@ -376,8 +376,6 @@ def write_lab(report: LabReport, out: str | os.PathLike[str], *, plots: bool = T
     """Write ``summary.json``, ``data.csv``, ``data.mat`` and (optionally) the pictures."""
     import scipy.io
 
-    from .plot import Band, Line, Panel, save_figure
-
     out = Path(out)
     d = report.data
     truth = report.truth
@@ -390,6 +388,8 @@ def write_lab(report: LabReport, out: str | os.PathLike[str], *, plots: bool = T
     ]
     if not plots:
         return written
+    from .plot import Band, Line, Panel, save_figure  # matplotlib: only when drawing
+
     kv = float(report.model.C[0, 0])
     by_name = {m.name: m for m in report.methods}
     true_line = Line("true state", truth[:, 0], "tab:blue")
