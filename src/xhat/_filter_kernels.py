@@ -29,7 +29,6 @@ EPS = np.finfo(np.float64).eps
 LOST_RTOL = EPS / 1e-6
 
 
-@_jit
 def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                     Pp, Pf, G, M, Re, W, logdet):
     """The covariance recursion, stopping at convergence. Returns ``(K, failed)``.
@@ -43,7 +42,20 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     missing; ``failed`` is the sample whose innovation covariance is not positive definite,
     ``-2 - k`` when a variance of step k lost its accuracy to cancellation (or its sign), or
     -1.
+
+    One state and one output (the tank, the lab's system) go to ``covariance_pass_scalar``,
+    the same operations in the same order without loops: it compiles in a fraction of the
+    general kernel's time, which is most of a first run's compile.
     """
+    kernel = covariance_pass_scalar if A.shape[0] == 1 and C.shape[0] == 1 else \
+        covariance_pass_loops
+    return kernel(A, C, Q, R, S, P0, observed, last_missing, N, Pp, Pf, G, M, Re, W, logdet)
+
+
+@_jit
+def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
+                          Pp, Pf, G, M, Re, W, logdet):
+    """``covariance_pass`` for any number of states and outputs."""
     n = A.shape[0]
     p = C.shape[0]
     cap = logdet.shape[0]
@@ -198,6 +210,116 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                     Pp[k + 1, i, j] = P[i, j]
             return k + 1, -1
     return -1, -1
+
+
+@_jit
+def covariance_pass_scalar(A, C, Q, R, S, P0, observed, last_missing, N,
+                           Pp, Pf, G, M, Re, W, logdet):
+    """``covariance_pass_loops`` for one state and one output, written out.
+
+    Every expression is the loop kernel's with n = p = 1, term for term and in its order
+    (``0.0 + x`` where a loop sum starts from 0.0, which turns -0.0 into 0.0 as the loop
+    does), so that the two agree bit for bit; a missing output is ``no = 0``: the loops over
+    the observed outputs do nothing.
+    """
+    a = A[0, 0]
+    c = C[0, 0]
+    q = Q[0, 0]
+    r = R[0, 0]
+    sv = S[0, 0]
+    cap = logdet.shape[0]
+    all_observed = observed.shape[0] == 0
+    P = P0[0, 0]
+    Rinv = 0.0
+    change = math.inf
+    for k in range(cap):
+        Pp[k, 0, 0] = P
+        seen = all_observed or observed[k, 0]
+        PCt = 0.0 + P * c
+        Re_k = r + c * PCt
+        Re[k, 0, 0] = Re_k
+        ld = 0.0
+        if seen:  # spd_inverse of the 1 x 1 Re_o
+            if not 0.0 < Re_k < math.inf:
+                return k, k
+            d = math.sqrt(Re_k)
+            ld = 0.0 + 2.0 * math.log(d)
+            inv = 1.0 / d
+            Rinv = 0.0 + inv * inv
+        logdet[k] = ld
+        W[k, 0, 0] = Rinv if seen else 0.0
+        Mo = 0.0
+        Go = 0.0
+        if seen:
+            Mo = 0.0 + PCt * Rinv
+            Go = (0.0 + a * Mo) + sv * Rinv
+        G[k, 0, 0] = Go
+        M[k, 0, 0] = Mo
+        # Joseph forms, as in the loop kernel
+        F = 1.0
+        E = 1.0
+        if seen:
+            F = F - Mo * c
+            E = E + abs(Mo * c)
+        Pn = 0.0 + (0.0 + F * P) * F
+        T = Pn
+        if seen:
+            T = T + Mo * r * Mo
+        Pf_k = 0.5 * (T + T)
+        Pf[k, 0, 0] = Pf_k
+        cond = 0.0
+        if seen:
+            cond = max(cond, Re_k * Rinv)
+        gain_error = (EPS * cond) ** 2
+        size = 0.0 + E * (0.0 + abs(P) * abs(F))
+        second = 0.0
+        if seen:
+            size += abs(Mo * r * Mo)
+            second += abs(Mo * Re_k * Mo)
+        if not Pf_k >= LOST_RTOL * size + gain_error * second / 1e-6:
+            return k, -2 - k
+        F = a
+        E = abs(F)
+        if seen:
+            F = F - Go * c
+            E = E + abs(Go * c)
+        Pn = 0.0 + (0.0 + F * P) * F
+        T = Pn + q
+        if seen:
+            T = T - (sv * Go + Go * sv)
+            T = T + Go * r * Go
+        P_prior = P
+        P = 0.5 * (T + T)
+        size = (0.0 + E * (0.0 + abs(P_prior) * abs(F))) + abs(q)
+        if seen:
+            size += 2.0 * abs(sv * Go)
+            size += abs(Go * r * Go)
+        if not P >= LOST_RTOL * size:
+            return k, -2 - k
+        previous = change
+        change = _relative_change_scalar(P, P_prior)
+        cycle = _relative_change_scalar(P, Pp[k - 1, 0, 0]) if k > 0 else math.inf
+        if k > last_missing and settled(change, previous, cycle):
+            Pp[k + 1, 0, 0] = P_prior
+            return k + 1, -1
+        if k + 1 == N:
+            Pp[k + 1, 0, 0] = P
+            return k + 1, -1
+    return -1, -1
+
+
+@_jit
+def _relative_change_scalar(new, old):
+    """``_kernels.relative_change`` of 1 x 1 matrices, operation for operation."""
+    root = math.sqrt(abs(new))
+    worst = 0.0
+    d = abs(new - old)
+    if d == 0.0:
+        return worst
+    scale = root * root
+    if not d <= worst * scale:
+        worst = d / scale if scale > 0.0 else math.inf
+    return worst
 
 
 @_jit
