@@ -34,6 +34,7 @@ from bench_kalman import random_model
 from bench_mhe import WindowQP
 
 import xhat
+from xhat.parallel import available_cores
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -174,11 +175,16 @@ def dynamax_case(cfg: dict) -> list[Row]:
         Y = np.stack([xhat.simulate(model, N, rng.standard_normal(n), seed=rng).y
                       for _ in range(S)])
         steps = S * N
-        t_x, res, _ = timed(lambda Y=Y, model=model, x0=x0, P0=P0:
-                            xhat.kalman_filter(model, Y, x0=x0, P0=P0), cfg["scale_reps"],
-                            warmup=2)
-        rows.append(Row(case, "xhat.kalman_filter batch (store='all')", steps, "series-step",
-                        t_x, t_x / steps, 1.0, note=f"{steps / t_x:.3g} series-steps/s"))
+        cores = available_cores()  # jax uses every core: so does xhat here
+
+        def run(Y=Y, model=model, x0=x0, P0=P0, cores=cores):
+            with xhat.workers(cores):
+                return xhat.kalman_filter(model, Y, x0=x0, P0=P0)
+
+        t_x, res, _ = timed(run, cfg["scale_reps"], warmup=2)
+        rows.append(Row(case, f"xhat.kalman_filter batch (store='all', {cores} threads)", steps,
+                        "series-step", t_x, t_x / steps, 1.0,
+                        note=f"{steps / t_x:.3g} series-steps/s"))
         tool = "dynamax jit(vmap(lgssm_filter)), CPU, float64"
         if not have:
             rows.append(unavailable(case, tool, dynamax_unavailable(), "xhat >= 5x faster"))
@@ -453,9 +459,9 @@ def cores_case(cfg: dict) -> list[Row]:
         for threads in (1, 2):
             dst = str(Path(tmp) / f"xp{threads}.npy")
             _, info, err = _child(["child", "batch", str(S), str(N), str(cfg["cores_reps"]),
-                                   dst], NUMBA_NUM_THREADS=str(threads))
+                                   dst], XHAT_WORKERS=str(threads))
             if err or info is None:
-                rows.append(Row(case, f"xhat.kalman_filter batch, NUMBA_NUM_THREADS={threads}",
+                rows.append(Row(case, f"xhat.kalman_filter batch, XHAT_WORKERS={threads}",
                                 S * N, "series-step", status="error", note=err or "no output"))
                 return rows
             runs[threads] = (info, np.load(dst))
@@ -463,13 +469,13 @@ def cores_case(cfg: dict) -> list[Row]:
     steps = S * N
     t1, t2 = i1["seconds"], i2["seconds"]
     speed = t1 / t2
-    rows.append(Row(case, "xhat.kalman_filter batch, NUMBA_NUM_THREADS=1", steps, "series-step",
+    rows.append(Row(case, "xhat.kalman_filter batch, XHAT_WORKERS=1", steps, "series-step",
                     t1, t1 / steps, 1.0, note=f"{steps / t1:.3g} series-steps/s (child process)"))
-    rows.append(Row(case, "xhat.kalman_filter batch, NUMBA_NUM_THREADS=2", steps, "series-step",
+    rows.append(Row(case, "xhat.kalman_filter batch, XHAT_WORKERS=2", steps, "series-step",
                     t2, t2 / steps, t2 / t1, target=">= 1.7x faster on 2 threads",
                     passed=speed >= 1.7, max_diff=abs_diff(xp2, xp1),
                     diff_what="xp abs vs 1 thread",
-                    note=(f"{speed:.2f}x the 1-thread speed; numba threads seen by the child "
+                    note=(f"{speed:.2f}x the 1-thread speed; threads seen by the child "
                           f"{i2['threads']}; {os.cpu_count()} CPUs, shared with whatever else "
                           "runs")))
     return rows

@@ -6,7 +6,7 @@
 ``first_call`` times ``import xhat`` and the first and second ``kalman_filter`` calls of this
 process (run it with an empty ``NUMBA_CACHE_DIR``). ``batch`` filters a seeded batch of S
 series x N steps of the suite's 4x2 model, reports the median of REPS calls and the numba
-threads it saw (set ``NUMBA_NUM_THREADS`` from outside), and saves the predictions to OUT.npy
+threads it saw (set ``XHAT_WORKERS`` from outside), and saves the predictions to OUT.npy
 so the parent can check that the thread count changes nothing.
 """
 
@@ -36,7 +36,6 @@ def first_call() -> dict:
 
 
 def batch(S: int, N: int, reps: int, out: str) -> dict:
-    import numba
     import numpy as np
     from bench_kalman import random_model
 
@@ -56,7 +55,7 @@ def batch(S: int, N: int, reps: int, out: str) -> dict:
         times.append(time.perf_counter() - t0)
     np.save(out, res.predicted_means)
     return dict(seconds=float(np.median(times)), times=times,
-                threads=int(numba.config.NUMBA_NUM_THREADS))
+                threads=xhat.get_workers())
 
 
 def main(argv: list[str]) -> int:

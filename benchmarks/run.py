@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import os
 
-# xhat's kernels are serial; pin numba's pool anyway so "one core" is unambiguous.
+# One thread for every row that compares with a serial peer (a C loop, filterpy, ...), so that
+# "one core" is unambiguous; the rows against peers that use every core (dynamax) and the
+# all-cores case set their own.
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("XHAT_WORKERS", "1")
 
 import argparse
 import datetime
