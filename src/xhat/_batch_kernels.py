@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 
-from ._kernels import relative_change, settled, spd_inverse
+from ._kernels import kernel_jit, relative_change, settled, spd_inverse
 
-_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+_jit = kernel_jit()
 
 
 @_jit

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 
-from ._kernels import relative_change, settled, spd_inverse
+from ._kernels import kernel_jit, relative_change, settled, spd_inverse
 from ._validate import LARGEST  # data values whose square overflows: a compiled constant
 
-_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+_jit = kernel_jit()
 
 LOG_2PI = math.log(2.0 * math.pi)
 # A variance smaller than this fraction of the terms it was summed from has lost all but about

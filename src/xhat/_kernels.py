@@ -10,11 +10,46 @@ estimation problems (n, p of a few) that beats calling LAPACK per step by an ord
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba as nb
 import numpy as np
+from numba.core import config
+from numba.core.compiler_lock import global_compiler_lock
 
-_jit = nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+# LLVM's optimization level for the kernels. Their loops run over a few states, where -O3's
+# vectorizer and unroller find nothing to win: every benchmark runs as fast at -O1, with the
+# same bits, and a cold start compiles a tenth faster. (The level is numba's process-wide
+# setting, changed only while the compiler lock is held, for a kernel's own compilation.)
+OPT_LEVEL = 1
+
+
+def kernel_jit(**options: Any) -> Any:
+    """``numba.njit(cache=True, nogil=True, error_model="numpy", **options)``, each
+    specialization compiled at LLVM level :data:`OPT_LEVEL` (loaded from numba's cache when
+    it is there)."""
+    decorate = nb.njit(cache=True, nogil=True, error_model="numpy", **options)
+
+    def jit(fn: Any) -> Any:
+        dispatcher = decorate(fn)
+        compile_ = dispatcher.compile
+
+        def compile(sig: Any) -> Any:
+            with global_compiler_lock:
+                saved = config.OPT
+                config.OPT = type(saved)(OPT_LEVEL)
+                try:
+                    return compile_(sig)
+                finally:
+                    config.OPT = saved
+
+        dispatcher.compile = compile  # numba calls self.compile: cold calls and callers' typing
+        return dispatcher
+
+    return jit
+
+
+_jit = kernel_jit(fastmath=False)
 
 LOG_2PI = math.log(2.0 * math.pi)
 
