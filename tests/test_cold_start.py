@@ -138,3 +138,35 @@ def test_covariance_pass_takes_the_scalar_kernel_for_one_state_and_one_output(mo
     r = xhat.kalman_filter(xhat.tank(), np.full(100, 2.0), np.ones(100), x0=10.0, P0=0.2)
     assert calls == [(1, 1)]
     assert round(float(r.gains[0, 0, 0]), 4) == 0.1774
+
+
+def test_the_scalar_factor_is_the_loop_kernel_bit_for_bit():
+    # the full-information Hessian's block LDL' of one state: converged, not converged, a
+    # singular block, several observation patterns, zeros and -0.0
+    from xhat import _batch_kernels
+
+    rng = np.random.default_rng(11)
+    outcomes = set()
+    for _ in range(600):
+        N, npat = int(rng.integers(0, 120)), int(rng.integers(1, 4))
+        scale = 10.0 ** rng.uniform(-6, 6, 3)
+        Hkk = np.abs(rng.standard_normal((npat, 1, 1))) * scale[0] \
+            * rng.choice([1.0, 0.0], (npat, 1, 1), p=[0.8, 0.2])
+        Hnn = np.abs(rng.standard_normal((npat, 1, 1))) * scale[1]
+        Hoff = rng.standard_normal((npat, 1, 1)) * scale[2] * rng.choice([1.0, -0.0], (npat, 1, 1))
+        if rng.random() < 0.7:  # mostly definite Hessians, so that most runs converge
+            Hoff = np.sign(Hoff) * np.minimum(abs(Hoff), 0.9 * np.sqrt(Hkk * Hnn))
+        P0inv = np.array([[rng.choice([abs(rng.standard_normal()) * scale[0], 0.0])]])
+        pattern = rng.integers(0, npat, N).astype(np.int64)
+        last = int(rng.integers(-1, max(N, 1)))
+        runs = []
+        for kernel in (_batch_kernels.factor_loops, _batch_kernels.factor_scalar):
+            Dinv, Mk = np.full((N + 2, 1, 1), 7.0), np.full((N, 1, 1), 7.0)
+            runs.append((kernel(pattern, Hkk, Hnn, Hoff, P0inv, last, Dinv, Mk), Dinv, Mk))
+        (ret1, D1, M1), (ret2, D2, M2) = runs
+        assert ret1 == ret2
+        assert np.array_equal(D1.view(np.int64), D2.view(np.int64))
+        assert np.array_equal(M1.view(np.int64), M2.view(np.int64))
+        Kc, failed = ret1
+        outcomes.add("singular" if failed >= 0 else "converged" if Kc < N else "every block")
+    assert outcomes == {"singular", "converged", "every block"}

@@ -11,12 +11,17 @@ import math
 
 import numpy as np
 
-from ._kernels import kernel_jit, relative_change, settled, spd_inverse
+from ._kernels import (
+    kernel_jit,
+    relative_change,
+    relative_change_scalar,
+    settled,
+    spd_inverse,
+)
 
 _jit = kernel_jit()
 
 
-@_jit
 def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     """Block LDL' of the Hessian: ``Dinv[k] = D[k]^-1``, ``Mk[k] = H[k+1, k] D[k]^-1``.
 
@@ -26,7 +31,17 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     the last missing sample, the interior blocks stop changing. ``Dinv`` has N + 2 slots:
     slots ``0..Kc`` hold blocks ``0..Kc`` and every interior block ``k > Kc`` equals slot Kc;
     the last block (k = N, which has no ``Hkk``) goes to slot N + 1. Returns ``(Kc, failed)``.
+
+    One state (the tank) goes to ``factor_scalar``, the loop kernel's operations without the
+    loops: a fraction of its compile time on a first run.
     """
+    kernel = factor_scalar if Dinv.shape[1] == 1 else factor_loops
+    return kernel(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk)
+
+
+@_jit
+def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+    """``factor`` for any number of states."""
     N = Mk.shape[0]
     n = Dinv.shape[1]
     D = np.empty((n, n))
@@ -68,6 +83,42 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
             previous = change
             change = relative_change(Dinv[k], Dinv[k - 1])
             cycle = relative_change(Dinv[k], Dinv[k - 2]) if k > 1 else math.inf
+            if settled(change, previous, cycle):
+                Kc = k
+                k = N  # every later interior block equals this one; only the last remains
+                continue
+        k += 1
+
+
+@_jit
+def factor_scalar(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+    """``factor_loops`` for one state, term for term and in its order (``spd_inverse`` of a
+    1 x 1 block is ``0.0 + (1 / sqrt(d))^2``), so that the two agree bit for bit."""
+    N = Mk.shape[0]
+    Kc = N
+    k = 0
+    change = math.inf
+    while True:
+        last = k == N
+        slot = N + 1 if last else k
+        prev = min(k - 1, Kc)
+        s = P0inv[0, 0] if k == 0 else Hnn[pattern[k - 1], 0, 0]
+        if not last:
+            s += Hkk[pattern[k], 0, 0]
+        if k > 0:
+            s -= Mk[prev, 0, 0] * Hoff[pattern[k - 1], 0, 0]
+        if not 0.0 < s < math.inf:
+            return Kc, k
+        inv = 1.0 / math.sqrt(s)
+        Dinv[slot, 0, 0] = 0.0 + inv * inv
+        if last:
+            return Kc, -1
+        Mk[slot, 0, 0] = 0.0 + Hoff[pattern[k], 0, 0] * Dinv[slot, 0, 0]
+        if k > max(last_missing, 0) and Kc == N:
+            previous = change
+            change = relative_change_scalar(Dinv[k, 0, 0], Dinv[k - 1, 0, 0])
+            cycle = relative_change_scalar(Dinv[k, 0, 0], Dinv[k - 2, 0, 0]) if k > 1 \
+                else math.inf
             if settled(change, previous, cycle):
                 Kc = k
                 k = N  # every later interior block equals this one; only the last remains

@@ -15,7 +15,13 @@ import math
 
 import numpy as np
 
-from ._kernels import kernel_jit, relative_change, settled, spd_inverse
+from ._kernels import (
+    kernel_jit,
+    relative_change,
+    relative_change_scalar,
+    settled,
+    spd_inverse,
+)
 from ._validate import LARGEST  # data values whose square overflows: a compiled constant
 
 _jit = kernel_jit()
@@ -296,8 +302,8 @@ def covariance_pass_scalar(A, C, Q, R, S, P0, observed, last_missing, N,
         if not P >= LOST_RTOL * size:
             return k, -2 - k
         previous = change
-        change = _relative_change_scalar(P, P_prior)
-        cycle = _relative_change_scalar(P, Pp[k - 1, 0, 0]) if k > 0 else math.inf
+        change = relative_change_scalar(P, P_prior)
+        cycle = relative_change_scalar(P, Pp[k - 1, 0, 0]) if k > 0 else math.inf
         if k > last_missing and settled(change, previous, cycle):
             Pp[k + 1, 0, 0] = P_prior
             return k + 1, -1
@@ -305,20 +311,6 @@ def covariance_pass_scalar(A, C, Q, R, S, P0, observed, last_missing, N,
             Pp[k + 1, 0, 0] = P
             return k + 1, -1
     return -1, -1
-
-
-@_jit
-def _relative_change_scalar(new, old):
-    """``_kernels.relative_change`` of 1 x 1 matrices, operation for operation."""
-    root = math.sqrt(abs(new))
-    worst = 0.0
-    d = abs(new - old)
-    if d == 0.0:
-        return worst
-    scale = root * root
-    if not d <= worst * scale:
-        worst = d / scale if scale > 0.0 else math.inf
-    return worst
 
 
 @_jit

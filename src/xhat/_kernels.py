@@ -123,6 +123,20 @@ def relative_change(new, old):
 
 
 @_jit
+def relative_change_scalar(new, old):
+    """``_kernels.relative_change`` of 1 x 1 matrices, operation for operation."""
+    root = math.sqrt(abs(new))
+    worst = 0.0
+    d = abs(new - old)
+    if d == 0.0:
+        return worst
+    scale = root * root
+    if not d <= worst * scale:
+        worst = d / scale if scale > 0.0 else math.inf
+    return worst
+
+
+@_jit
 def settled(change, previous, cycle):
     """Whether a contracting recursion has converged to round-off.
 
