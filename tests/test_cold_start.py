@@ -170,3 +170,31 @@ def test_the_scalar_factor_is_the_loop_kernel_bit_for_bit():
         Kc, failed = ret1
         outcomes.add("singular" if failed >= 0 else "converged" if Kc < N else "every block")
     assert outcomes == {"singular", "converged", "every block"}
+
+
+def test_the_scalar_information_solve_is_the_loop_kernel_bit_for_bit():
+    # the MHE window's block-tridiagonal solve of one state, with and without covariances,
+    # definite and not (a pivot that is zero, negative or lost on the way)
+    from xhat import _kernels
+
+    rng = np.random.default_rng(12)
+    outcomes = set()
+    for _ in range(600):
+        N = int(rng.integers(1, 100))
+        scale = 10.0 ** rng.uniform(-6, 6, 3)
+        Hd = np.abs(rng.standard_normal((N, 1, 1))) * scale[0] + scale[1]
+        Hs = rng.standard_normal((N - 1, 1, 1)) * np.sqrt(Hd[:-1] * Hd[1:]) * rng.uniform(0, 0.6)
+        Hd[rng.random(N) < 0.005] = rng.choice([0.0, -1.0, np.inf])
+        Hs[rng.random(N - 1) < 0.1] = -0.0
+        rhs = rng.standard_normal((N, 1)) * scale[2]
+        want = bool(rng.random() < 0.5)
+        runs = []
+        for kernel in (_kernels.information_solve_loops, _kernels.information_solve_scalar):
+            D, S = Hd.copy(), Hs.copy()
+            x, cov = np.full((N, 1), 7.0), np.full((N if want else 0, 1, 1), 7.0)
+            runs.append((kernel(D, S, rhs, x, cov, want), D, S, x, cov))
+        assert runs[0][0] == runs[1][0]
+        for a, b in zip(runs[0][1:], runs[1][1:], strict=True):
+            assert np.array_equal(a.view(np.int64), b.view(np.int64))
+        outcomes.add("singular" if runs[0][0] >= 0 else "solved")
+    assert outcomes == {"singular", "solved"}

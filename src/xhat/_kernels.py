@@ -214,7 +214,6 @@ def _inverse_in_place(M, work):
     return True
 
 
-@_jit
 def information_solve(Hd, Hs, rhs, x, cov, want_cov):
     """Solve the SPD block-tridiagonal system ``H x = rhs`` in O(N n^3).
 
@@ -224,7 +223,17 @@ def information_solve(Hd, Hs, rhs, x, cov, want_cov):
     recursion ``Sigma[k] = D[k]^-1 + M[k]' Sigma[k+1] M[k]``. ``Hd`` is overwritten with
     ``D^-1`` and ``Hs`` with ``M``. Returns the first block index that is not positive
     definite, or -1.
+
+    One state (the tank's MHE windows) goes to ``information_solve_scalar``, the loop
+    kernel's operations without the loops: a fraction of its compile time on a first run.
     """
+    kernel = information_solve_scalar if Hd.shape[1] == 1 else information_solve_loops
+    return kernel(Hd, Hs, rhs, x, cov, want_cov)
+
+
+@_jit
+def information_solve_loops(Hd, Hs, rhs, x, cov, want_cov):
+    """``information_solve`` for any number of states."""
     K = Hd.shape[0]
     n = Hd.shape[1]
     work = np.empty(n)
@@ -300,6 +309,36 @@ def information_solve(Hd, Hs, rhs, x, cov, want_cov):
                     s = 0.5 * (cov[k, i, j] + cov[k, j, i])
                     cov[k, i, j] = s
                     cov[k, j, i] = s
+    return -1
+
+
+@_jit
+def information_solve_scalar(Hd, Hs, rhs, x, cov, want_cov):
+    """``information_solve_loops`` for one state, term for term and in its order (the
+    1 x 1 ``_inverse_in_place`` is ``1 / pivot``), so that the two agree bit for bit."""
+    K = Hd.shape[0]
+    for k in range(K):
+        if k > 0:
+            t = 0.0 + Hs[k - 1, 0, 0] * Hd[k - 1, 0, 0]
+            Hd[k, 0, 0] = Hd[k, 0, 0] - t * Hs[k - 1, 0, 0]
+            Hs[k - 1, 0, 0] = t
+            x[k, 0] = rhs[k, 0] - t * x[k - 1, 0]
+        else:
+            x[0, 0] = rhs[0, 0]
+        pivot = Hd[k, 0, 0]
+        if not pivot > 0.0:
+            return k
+        Hd[k, 0, 0] = 1.0 / pivot
+    for k in range(K - 1, -1, -1):
+        z = 0.0 + Hd[k, 0, 0] * x[k, 0]
+        if k < K - 1:
+            z = z - Hs[k, 0, 0] * x[k + 1, 0]
+        x[k, 0] = z
+    if want_cov:
+        cov[K - 1, 0, 0] = Hd[K - 1, 0, 0]
+        for k in range(K - 2, -1, -1):
+            t = 0.0 + cov[k + 1, 0, 0] * Hs[k, 0, 0]
+            cov[k, 0, 0] = Hd[k, 0, 0] + Hs[k, 0, 0] * t
     return -1
 
 
