@@ -627,7 +627,10 @@ def _main(argv: Sequence[str] | None) -> int:
             warnings.simplefilter("error", RuntimeWarning)
             argv = sys.argv[1:] if argv is None else argv
             args = _parser().parse_args(_attach_negative_values([str(a) for a in argv]))
-            _announce_compiling()
+            try:
+                _announce_compiling()
+            except (ImportError, AttributeError):  # numba's internals moved: only the notice
+                pass
             _COMMANDS[args.command](args)
     except _UsageError as exc:
         print(_one_line(str(exc)), file=sys.stderr)
