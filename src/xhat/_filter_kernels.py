@@ -592,19 +592,6 @@ def mhe_fast_step(data, h, Nw, y, u, Kx, Kd, xbar, out):
 
 
 @_jit
-def mhe_fast_qp_step(data, h, Nw, y, u, G, g0, A, xbar, qp):
-    """``mhe_fast_step`` with constraints: store the sample and fill the QP data ``qp``.
-
-    Returns 0 when the unconstrained window is feasible (so ``qp[Kn - n:Kn]``, the last state,
-    is the estimate), 4 when the QP must be solved, or ``mhe_store``'s status 1, 2, 3, 5, 6.
-    """
-    status = mhe_store(data, h, Nw, y, u)
-    if status != 0:
-        return status
-    return 0 if mhe_qp_data(G, g0, A, data, h + 1, Nw, xbar, qp) else 4
-
-
-@_jit
 def estimator_pass_scalar(A, Bu, By, C, Du, Dy, u, y, x0, out):
     """``estimator_pass`` for one state, one output and at most one input (two outputs:
     the output estimate and the state estimate), written out."""
