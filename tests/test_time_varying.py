@@ -429,9 +429,7 @@ def test_estimators_without_a_steady_state_refuse_a_time_varying_model():
         xhat.MovingHorizonEstimator(model, 5, x0=X0, P0=P0)
     with pytest.raises(xhat.ShapeError, match="batch_problem needs a time-invariant"):
         xhat.batch_problem(model, y, u, x0=X0, P0=P0)
-    with pytest.raises(xhat.ShapeError, match="constraints: full information with "
-                                              "constraints is not available"):
-        xhat.batch_estimate(model, y, u, x0=X0, P0=P0, constraints=xhat.Constraints(x_min=-9))
+    # (constrained full information takes it: tests/test_varying_constrained.py)
     with pytest.raises(xhat.ShapeError, match=r"time-varying model \(12 steps\) is not one"):
         model.to_control()
 

@@ -392,6 +392,10 @@ def batch_estimate(
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 
+        if isinstance(constraints, Constraints) and not constraints.is_empty:
+            from ._varying_qp import constrained_estimate
+
+            return with_labels(constrained_estimate(model, y, u, x0, P0, constraints), labels)
         return with_labels(varying.batch_estimate(model, y, u, x0, P0, constraints), labels)
     return with_labels(_batch_estimate(model, y, u, x0, P0, constraints), labels)
 

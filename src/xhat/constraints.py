@@ -138,16 +138,16 @@ class Constraints:
         if self.w_min is not None or self.w_max is not None:
             # w[k] = x[k+1] - A x[k] - B u[k]
             shift = sp.hstack([sp.csr_matrix((N * n, n)), sp.identity(N * n)])
-            prop = sp.hstack([sp.kron(sp.identity(N), model.A), sp.csr_matrix((N * n, n))])
+            prop = sp.hstack([_per_step(model.A, N), sp.csr_matrix((N * n, n))])
             blocks.append((shift - prop).tocsr())
-            bu = (u @ model.B.T).reshape(-1)
+            bu = _times(model.B, u).reshape(-1)
             lows.append(self._side(self.w_min, n, N, -np.inf, "w_min") + bu)
             highs.append(self._side(self.w_max, n, N, np.inf, "w_max") + bu)
         if self.v_min is not None or self.v_max is not None:
             # v[k] = y[k] - C x[k] - D u[k], so C x[k] in [y - D u - v_max, y - D u - v_min]
             obs = ~np.isnan(y.reshape(-1))
-            out = sp.hstack([sp.kron(sp.identity(N), model.C), sp.csr_matrix((N * p, n))])
-            base = (y - u @ model.D.T).reshape(-1)
+            out = sp.hstack([_per_step(model.C, N), sp.csr_matrix((N * p, n))])
+            base = (y - _times(model.D, u)).reshape(-1)
             lo = base - self._side(self.v_max, p, N, np.inf, "v_max")
             hi = base - self._side(self.v_min, p, N, -np.inf, "v_min")
             blocks.append(out.tocsr()[obs])
@@ -173,3 +173,16 @@ class Constraints:
             raise ShapeError(f"Incompatible dimensions of {name}: expected a scalar or "
                              f"({size},) but found {value.shape}")
         return np.tile(np.broadcast_to(value, (size,)), times).astype(float)
+
+
+def _per_step(M: np.ndarray, N: int) -> sp.csr_matrix:
+    """The block diagonal of N steps of a model matrix: the same block (a time-invariant
+    model) or step k's own (a time-varying one, M of shape (N, r, c))."""
+    if M.ndim == 2:
+        return sp.kron(sp.identity(N), M, format="csr")
+    return sp.block_diag(list(M), format="csr")
+
+
+def _times(M: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``M u[k]`` for every step k: (N, r) from u (N, c), M constant or per step."""
+    return u @ M.T if M.ndim == 2 else np.einsum("kij,kj->ki", M, u)
