@@ -7,6 +7,11 @@ measurement is missing later on); every later step uses the converged gains. ``m
 then runs only the mean recursion, for any number of series at once, reading the gains of step
 ``min(k, K - 1)``. Small dense algebra is written out as loops over preallocated buffers: no
 allocation and no LAPACK call per step.
+
+The recursions read "matrix at step k" (the ``*_steps`` kernels): each matrix is (N, ., .) per
+step or (1, ., .) when constant (``_kernels.as_steps``, a stride of zero), so time-varying
+models run the same code; only a model with every matrix constant stops at convergence. The
+2-D entry points (``covariance_pass``, ``means_pass``) keep the time-invariant callers' form.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import math
 import numpy as np
 
 from ._kernels import (
+    as_steps,
     kernel_jit,
     relative_change,
     relative_change_scalar,
@@ -52,17 +58,34 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
     the same operations in the same order without loops: it compiles in a fraction of the
     general kernel's time, which is most of a first run's compile.
     """
-    kernel = covariance_pass_scalar if A.shape[0] == 1 and C.shape[0] == 1 else \
-        covariance_pass_loops
-    return kernel(A, C, Q, R, S, P0, observed, last_missing, N, Pp, Pf, G, M, Re, W, logdet)
+    if A.ndim == 2 and A.shape[0] == 1 and C.shape[0] == 1:
+        return covariance_pass_scalar(A, C, Q, R, S, P0, observed, last_missing, N,
+                                      Pp, Pf, G, M, Re, W, logdet)
+    return covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
+                                 Pp, Pf, G, M, Re, W, logdet)
+
+
+def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
+                          Pp, Pf, G, M, Re, W, logdet):
+    """``covariance_pass`` for any number of states and outputs; the matrices constant
+    (2-D) or per step (``as_steps``)."""
+    return covariance_pass_steps(as_steps(A), as_steps(C), as_steps(Q), as_steps(R),
+                                 as_steps(S), P0, observed, last_missing, N,
+                                 Pp, Pf, G, M, Re, W, logdet)
 
 
 @_jit
-def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
+def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
                           Pp, Pf, G, M, Re, W, logdet):
-    """``covariance_pass`` for any number of states and outputs."""
-    n = A.shape[0]
-    p = C.shape[0]
+    """The covariance recursion with step k's matrices, each (N or 1, ., .).
+
+    Outputs and returns as ``covariance_pass``. Only a model whose A, C, Q, R and S are all
+    constant has a fixed point to stop at: a time-varying one runs to ``cap`` (or N).
+    """
+    n = Pp.shape[1]
+    p = Re.shape[1]
+    constant = (A.shape[0] == 1 and C.shape[0] == 1 and Q.shape[0] == 1 and R.shape[0] == 1
+                and S.shape[0] == 1)
     cap = logdet.shape[0]
     all_observed = observed.shape[0] == 0
     P = P0.copy()
@@ -79,6 +102,13 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
     Pn = np.empty((n, n))
     change = math.inf
     for k in range(cap):
+        # step k's matrices by index, a constant one at 0: no view (and no reference
+        # count) per matrix and step
+        kA = k if A.shape[0] > 1 else 0
+        kC = k if C.shape[0] > 1 else 0
+        kQ = k if Q.shape[0] > 1 else 0
+        kR = k if R.shape[0] > 1 else 0
+        kS = k if S.shape[0] > 1 else 0
         for i in range(n):
             for j in range(n):
                 Pp[k, i, j] = P[i, j]
@@ -91,13 +121,13 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
             for r in range(p):
                 s = 0.0
                 for j in range(n):
-                    s += P[i, j] * C[r, j]
+                    s += P[i, j] * C[kC, r, j]
                 PCt[i, r] = s
         for r in range(p):
             for c in range(p):
-                s = R[r, c]
+                s = R[kR, r, c]
                 for j in range(n):
-                    s += C[r, j] * PCt[j, c]
+                    s += C[kC, r, j] * PCt[j, c]
                 Re[k, r, c] = s
         for a in range(no):
             for b in range(no):
@@ -123,9 +153,9 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
             for b in range(no):
                 s = 0.0
                 for j in range(n):
-                    s += A[i, j] * Mo[j, b]
+                    s += A[kA, i, j] * Mo[j, b]
                 for a in range(no):
-                    s += S[i, obs[a]] * Rinv[a, b]
+                    s += S[kS, i, obs[a]] * Rinv[a, b]
                 Go[i, b] = s
         for i in range(n):
             for r in range(p):
@@ -141,8 +171,8 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
                 s = 1.0 if i == j else 0.0
                 e = s
                 for b in range(no):
-                    s -= Mo[i, b] * C[obs[b], j]
-                    e += abs(Mo[i, b] * C[obs[b], j])
+                    s -= Mo[i, b] * C[kC, obs[b], j]
+                    e += abs(Mo[i, b] * C[kC, obs[b], j])
                 F[i, j] = s
                 E[i, j] = e
         _sandwich(F, P, T, Pn)
@@ -151,7 +181,7 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
                 s = Pn[i, j]
                 for a in range(no):
                     for b in range(no):
-                        s += Mo[i, a] * R[obs[a], obs[b]] * Mo[j, b]
+                        s += Mo[i, a] * R[kR, obs[a], obs[b]] * Mo[j, b]
                 T[i, j] = s
         for i in range(n):
             for j in range(n):
@@ -168,47 +198,48 @@ def covariance_pass_loops(A, C, Q, R, S, P0, observed, last_missing, N,
             second = 0.0
             for a in range(no):
                 for b in range(no):
-                    size += abs(Mo[i, a] * R[obs[a], obs[b]] * Mo[i, b])
+                    size += abs(Mo[i, a] * R[kR, obs[a], obs[b]] * Mo[i, b])
                     second += abs(Mo[i, a] * Reo[a, b] * Mo[i, b])
             if not Pf[k, i, i] >= LOST_RTOL * size + gain_error * second / 1e-6:
                 return k, -2 - k
         for i in range(n):
             for j in range(n):
-                s = A[i, j]
+                s = A[kA, i, j]
                 e = abs(s)
                 for b in range(no):
-                    s -= Go[i, b] * C[obs[b], j]
-                    e += abs(Go[i, b] * C[obs[b], j])
+                    s -= Go[i, b] * C[kC, obs[b], j]
+                    e += abs(Go[i, b] * C[kC, obs[b], j])
                 F[i, j] = s
                 E[i, j] = e
         _sandwich(F, P, T, Pn)
         for i in range(n):
             for j in range(n):
-                s = Pn[i, j] + Q[i, j]
+                s = Pn[i, j] + Q[kQ, i, j]
                 for a in range(no):
-                    s -= S[i, obs[a]] * Go[j, a] + Go[i, a] * S[j, obs[a]]
+                    s -= S[kS, i, obs[a]] * Go[j, a] + Go[i, a] * S[kS, j, obs[a]]
                     for b in range(no):
-                        s += Go[i, a] * R[obs[a], obs[b]] * Go[j, b]
+                        s += Go[i, a] * R[kR, obs[a], obs[b]] * Go[j, b]
                 T[i, j] = s
         for i in range(n):
             for j in range(n):
                 P[i, j] = 0.5 * (T[i, j] + T[j, i])
         for i in range(n):
-            size = _sandwich_size(E, F, Pp[k], i) + abs(Q[i, i])
+            size = _sandwich_size(E, F, Pp[k], i) + abs(Q[kQ, i, i])
             for a in range(no):
-                size += 2.0 * abs(S[i, obs[a]] * Go[i, a])
+                size += 2.0 * abs(S[kS, i, obs[a]] * Go[i, a])
                 for b in range(no):
-                    size += abs(Go[i, a] * R[obs[a], obs[b]] * Go[i, b])
+                    size += abs(Go[i, a] * R[kR, obs[a], obs[b]] * Go[i, b])
             if not P[i, i] >= LOST_RTOL * size:
                 return k, -2 - k
-        previous = change
-        change = relative_change(P, Pp[k])
-        cycle = relative_change(P, Pp[k - 1]) if k > 0 else math.inf
-        if k > last_missing and settled(change, previous, cycle):
-            for i in range(n):
-                for j in range(n):
-                    Pp[k + 1, i, j] = Pp[k, i, j]
-            return k + 1, -1
+        if constant:
+            previous = change
+            change = relative_change(P, Pp[k])
+            cycle = relative_change(P, Pp[k - 1]) if k > 0 else math.inf
+            if k > last_missing and settled(change, previous, cycle):
+                for i in range(n):
+                    for j in range(n):
+                        Pp[k + 1, i, j] = Pp[k, i, j]
+                return k + 1, -1
         if k + 1 == N:
             for i in range(n):
                 for j in range(n):
@@ -346,17 +377,26 @@ def _sandwich(F, P, T, out):
             out[i, j] = s
 
 
-@_jit
 def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, keep_filtered):
     """The mean recursion of many series with gains from ``covariance_pass``.
 
     ``y`` (S, N, p), ``u`` (S or 1, N, m), ``x0`` (S or 1, n); outputs ``xp`` (S, N+1, n),
     ``xf`` (S, N, n) when ``keep_filtered``, ``innov`` (S, N, p) (or (S, 0, p) to skip),
     ``loglik`` (S,). Step k uses the gains of step ``min(k, K - 1)``; NaN in y is missing.
+    A, B, C and D are constant (2-D) or per step (``as_steps``).
     """
+    means_pass_steps(as_steps(A), as_steps(B), as_steps(C), as_steps(D), G, M, W, logdet, K,
+                     y, u, x0, xp, xf, innov, loglik, keep_filtered)
+
+
+@_jit
+def means_pass_steps(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik,
+                     keep_filtered):
+    """``means_pass`` with step k's matrices, each (N or 1, ., .), and the gains of step
+    ``min(k, K - 1)``."""
     nser, N, p = y.shape
-    n = A.shape[0]
-    m = B.shape[1]
+    n = xp.shape[2]
+    m = u.shape[2]
     keep_innov = innov.shape[1] > 0
     e = np.empty(p)
     x = np.empty(n)
@@ -370,6 +410,12 @@ def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, 
         ll = 0.0
         for k in range(N):
             j = k if k < K else K - 1
+            # step k's matrices by index, a constant one at 0: no view (and no reference
+            # count) per matrix and step
+            kA = k if A.shape[0] > 1 else 0
+            kB = k if B.shape[0] > 1 else 0
+            kC = k if C.shape[0] > 1 else 0
+            kD = k if D.shape[0] > 1 else 0
             for i in range(n):
                 xp[s_, k, i] = x[i]
             nobs = 0
@@ -377,9 +423,9 @@ def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, 
                 yr = y[s_, k, r]
                 v = yr
                 for c in range(m):
-                    v -= D[r, c] * u[us, k, c]
+                    v -= D[kD, r, c] * u[us, k, c]
                 for c in range(n):
-                    v -= C[r, c] * x[c]
+                    v -= C[kC, r, c] * x[c]
                 if keep_innov:
                     innov[s_, k, r] = v
                 if math.isnan(yr):
@@ -397,9 +443,9 @@ def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, 
                 s = 0.0
                 f = x[i]
                 for c in range(n):
-                    s += A[i, c] * x[c]
+                    s += A[kA, i, c] * x[c]
                 for c in range(m):
-                    s += B[i, c] * u[us, k, c]
+                    s += B[kB, i, c] * u[us, k, c]
                 for r in range(p):
                     s += G[j, i, r] * e[r]
                     f += M[j, i, r] * e[r]

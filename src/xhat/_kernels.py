@@ -54,6 +54,26 @@ _jit = kernel_jit(fastmath=False)
 LOG_2PI = math.log(2.0 * math.pi)
 
 
+def as_steps(X: np.ndarray) -> np.ndarray:
+    """A model matrix as the kernels that read "matrix at step k" take it: (N, ., .) per step
+    as given, a constant (., .) as (1, ., .) (a view: a stride of zero along the steps).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> as_steps(np.eye(2)).shape, as_steps(np.zeros((5, 2, 2))).shape
+    ((1, 2, 2), (5, 2, 2))
+    """
+    return np.ascontiguousarray(X if X.ndim == 3 else X[None])
+
+
+@_jit
+def at_step(X, k):
+    """Step k of a per-step (N, ., .) or constant (1, ., .) matrix: one kernel serves
+    time-invariant and time-varying models, a constant matrix read at index 0 every step."""
+    return X[k if X.shape[0] > 1 else 0]
+
+
 @_jit
 def spd_inverse(S, no, L, out):
     """inv(S[:no, :no]) into out[:no, :no] through the Cholesky factor L (scratch, at least
@@ -378,7 +398,6 @@ def information_assemble(pattern, Hkk, Hnn, Hoff, Ju_next, Jy_next, Ju_k, Jy_k,
                 Hs[k, i, j] = Hoff[c, i, j]
 
 
-@_jit
 def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     """The Rauch-Tung-Striebel gains and smoothed covariances, which need no data.
 
@@ -387,16 +406,19 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     and ``Ps[k] = P(k|k) + J[k] (Ps[k+1] - P(k+1|k)) J[k]'``. ``y`` is used only for its
     missing (NaN) pattern. Returns the first sample whose predicted covariance is singular,
     or -1: singular also to round-off, when the trace of the inverse of its correlation matrix
-    (at least the inverse of its smallest eigenvalue) exceeds ``1 / rtol``.
+    (at least the inverse of its smallest eigenvalue) exceeds ``1 / rtol``. A, C, R and S are
+    constant (2-D) or per step (``as_steps``): ``rts_covariances_steps`` reads them at step k.
     """
+    return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y, Pp,
+                                 Pf, Jk, Ps, rtol)
+
+
+@_jit
+def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
+    """``rts_covariances`` with step k's A, C, R and S, each (N or 1, ., .)."""
     N = Pf.shape[0]
-    n = A.shape[0]
-    p = C.shape[0]
-    has_cross = False
-    for i in range(n):
-        for j in range(p):
-            if S[i, j] != 0.0:
-                has_cross = True
+    n = Pf.shape[1]
+    p = y.shape[1]
     for i in range(n):
         for j in range(n):
             Ps[N, i, j] = Pp[N, i, j]
@@ -409,11 +431,22 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     Pinv = np.empty((n, n))
     dP = np.empty((n, n))
     for k in range(N - 1, -1, -1):
+        # step k's matrices by index, a constant one at 0: no view (and no reference
+        # count) per matrix and step
+        kA = k if A.shape[0] > 1 else 0
+        kC = k if C.shape[0] > 1 else 0
+        kR = k if R.shape[0] > 1 else 0
+        kS = k if S.shape[0] > 1 else 0
+        has_cross = False
+        for i in range(n):
+            for j in range(p):
+                if S[kS, i, j] != 0.0:
+                    has_cross = True
         for i in range(n):
             for j in range(n):
                 s = 0.0
                 for a in range(n):
-                    s += Pf[k, i, a] * A[j, a]
+                    s += Pf[k, i, a] * A[kA, j, a]
                 cross[i, j] = s
         if has_cross:
             no = np.int64(0)  # not Literal[int](0): one specialization of the callees
@@ -424,10 +457,10 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
             if no > 0:
                 for a in range(no):
                     for b in range(no):
-                        s = R[obs[a], obs[b]]
+                        s = R[kR, obs[a], obs[b]]
                         for i in range(n):
                             for j in range(n):
-                                s += C[obs[a], i] * Pp[k, i, j] * C[obs[b], j]
+                                s += C[kC, obs[a], i] * Pp[k, i, j] * C[kC, obs[b], j]
                         Re[a, b] = s
                 spd_inverse(Re, no, Lw, Rinv)
                 # cross -= P C_o' Re^-1 S_o'
@@ -437,9 +470,9 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                         for a in range(no):
                             pc = 0.0
                             for t in range(n):
-                                pc += Pp[k, i, t] * C[obs[a], t]
+                                pc += Pp[k, i, t] * C[kC, obs[a], t]
                             for b in range(no):
-                                s += pc * Rinv[a, b] * S[j, obs[b]]
+                                s += pc * Rinv[a, b] * S[kS, j, obs[b]]
                         cross[i, j] -= s
         for i in range(n):
             for j in range(n):
@@ -500,7 +533,6 @@ def _lower_factor(M):
     return np.ascontiguousarray(r.T)
 
 
-@_jit
 def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
                      xp, Pp, xf, Pf, gains, innov, innov_cov, factor_out):
     """The Kalman filter propagating Cholesky-like factors of the covariances (array form).
@@ -510,17 +542,32 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
     ``[[Re^1/2, 0], [Kbar, P+^1/2]]``: the covariance is never formed by subtraction, so it stays
     positive semi-definite whatever the conditioning. Same outputs and return convention as
     ``kalman_step_loop``; ``factor_out`` (n, n) receives the last factor ``P[N]^1/2``, so that a
-    long record can be run in pieces without ever forming P.
+    long record can be run in pieces without ever forming P. The matrices and ``F`` are
+    constant (2-D) or per step (``as_steps``): ``sqrt_kalman_steps`` reads them at step k.
     """
+    return sqrt_kalman_steps(as_steps(A), as_steps(B), as_steps(C), as_steps(D), as_steps(F),
+                             y, u, x0, P0_factor, xp, Pp, xf, Pf, gains, innov, innov_cov,
+                             factor_out)
+
+
+@_jit
+def sqrt_kalman_steps(A, B, C, D, F, y, u, x0, P0_factor,
+                      xp, Pp, xf, Pf, gains, innov, innov_cov, factor_out):
+    """``sqrt_kalman_loop`` with step k's matrices and noise factor, each (N or 1, ., .)."""
     N, p = y.shape
-    n = A.shape[0]
-    m = B.shape[1]
+    n = xp.shape[1]
+    m = u.shape[1]
     x = x0.copy()
     Ps = P0_factor.copy()
     loglik = 0.0
     obs = np.empty(p, np.int64)
     e = np.empty(p)
     for k in range(N):
+        Ak = at_step(A, k)
+        Bk = at_step(B, k)
+        Ck = at_step(C, k)
+        Dk = at_step(D, k)
+        Fk = at_step(F, k)
         P = Ps @ Ps.T
         for i in range(n):
             xp[k, i] = x[i]
@@ -530,21 +577,21 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
         for r in range(p):
             yhat = 0.0
             for j in range(m):
-                yhat += D[r, j] * u[k, j]
+                yhat += Dk[r, j] * u[k, j]
             for j in range(n):
-                yhat += C[r, j] * x[j]
+                yhat += Ck[r, j] * x[j]
             e[r] = y[k, r] - yhat
             innov[k, r] = e[r]
             if not math.isnan(y[k, r]):
                 obs[no] = r
                 no += 1
-        CP = C @ Ps
+        CP = Ck @ Ps
         Re_full = CP @ CP.T
         for r in range(p):
             for c in range(p):
                 s = Re_full[r, c]
                 for j in range(p + n):
-                    s += F[r, j] * F[c, j]
+                    s += Fk[r, j] * Fk[c, j]
                 innov_cov[k, r, c] = s
         width = n + p + n
         pre = np.zeros((no + n, width))
@@ -554,15 +601,15 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
                 pre[a, j] = CP[obs[a], j]
                 post[a, j] = CP[obs[a], j]
             for j in range(p + n):
-                pre[a, n + j] = F[obs[a], j]
-                post[a, n + j] = F[obs[a], j]
-        APs = A @ Ps
+                pre[a, n + j] = Fk[obs[a], j]
+                post[a, n + j] = Fk[obs[a], j]
+        APs = Ak @ Ps
         for i in range(n):
             for j in range(n):
                 pre[no + i, j] = APs[i, j]
                 post[no + i, j] = Ps[i, j]
             for j in range(p + n):
-                pre[no + i, n + j] = F[p + i, j]
+                pre[no + i, n + j] = Fk[p + i, j]
         if not np.isfinite(pre).all():  # the factor overflowed: no QR of infinities
             return math.nan, k
         Lp = _lower_factor(pre)
@@ -611,9 +658,9 @@ def sqrt_kalman_loop(A, B, C, D, F, y, u, x0, P0_factor,
         for i in range(n):
             s = 0.0
             for j in range(n):
-                s += A[i, j] * x[j]
+                s += Ak[i, j] * x[j]
             for j in range(m):
-                s += B[i, j] * u[k, j]
+                s += Bk[i, j] * u[k, j]
             for a in range(no):
                 s += Lp[no + i, a] * z[a]
             xn[i] = s

@@ -22,35 +22,55 @@ import math
 import numpy as np
 
 from ._filter_kernels import LOST_RTOL
-from ._kernels import kernel_jit, relative_change, settled, spd_inverse
+from ._kernels import as_steps, at_step, kernel_jit, relative_change, settled, spd_inverse
 
 _jit = kernel_jit()
 
 
-@_jit
 def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                     Pp, Pf, G, M, Re, W, logdet):
-    """``_filter_kernels.covariance_pass`` through BLAS: same arguments, outputs and returns."""
-    n = A.shape[0]
-    p = C.shape[0]
+    """``_filter_kernels.covariance_pass`` through BLAS: same arguments, outputs and returns;
+    the matrices constant (2-D) or per step (``as_steps``)."""
+    return covariance_pass_steps(as_steps(A), as_steps(C), as_steps(Q), as_steps(R),
+                                 as_steps(S), P0, observed, last_missing, N,
+                                 Pp, Pf, G, M, Re, W, logdet)
+
+
+@_jit
+def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
+                          Pp, Pf, G, M, Re, W, logdet):
+    """``covariance_pass`` with step k's matrices, each (N or 1, ., .); as the loop kernel's
+    ``covariance_pass_steps``, only a model with every matrix constant stops at convergence."""
+    n = Pp.shape[1]
+    p = Re.shape[1]
+    constant = (A.shape[0] == 1 and C.shape[0] == 1 and Q.shape[0] == 1 and R.shape[0] == 1
+                and S.shape[0] == 1)
     cap = logdet.shape[0]
     all_observed = observed.shape[0] == 0
-    correlated = False
-    for i in range(n):
-        for r in range(p):
-            if S[i, r] != 0.0:
-                correlated = True
-    At = np.ascontiguousarray(A.T)
-    Ct = np.ascontiguousarray(C.T)
+    # the transposes (and whether w and v are correlated) once for a constant matrix
+    At = np.ascontiguousarray(A[0].T)
+    Ct = np.ascontiguousarray(C[0].T)
+    correlated = _nonzero(S[0])
     P = P0.copy()
     obs = np.empty(p, np.int64)
     Reo = np.empty((p, p))
     Lw = np.empty((p, p))
     Rinv = np.empty((p, p))
-    absA = np.abs(A)
     root = np.empty(n)
     change = math.inf
     for k in range(cap):
+        Ak = at_step(A, k)
+        Ck = at_step(C, k)
+        Qk = at_step(Q, k)
+        Rk = at_step(R, k)
+        Sk = at_step(S, k)
+        if k > 0:
+            if A.shape[0] > 1:
+                At = np.ascontiguousarray(Ak.T)
+            if C.shape[0] > 1:
+                Ct = np.ascontiguousarray(Ck.T)
+            if S.shape[0] > 1:
+                correlated = _nonzero(Sk)
         Pp[k] = P
         no = np.int64(0)  # not Literal[int](0): one specialization of the callees
         for r in range(p):
@@ -58,7 +78,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                 obs[no] = r
                 no += 1
         PCt = P @ Ct
-        Re[k] = C @ PCt + R
+        Re[k] = Ck @ PCt + Rk
         for a in range(no):
             for b in range(no):
                 Reo[a, b] = Re[k, obs[a], obs[b]]
@@ -75,10 +95,10 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             for a in range(no):
                 PCo[i, a] = PCt[i, obs[a]]
-                So[i, a] = S[i, obs[a]]
+                So[i, a] = Sk[i, obs[a]]
         Ri = np.ascontiguousarray(Rinv[:no, :no])
         Mo = PCo @ Ri
-        AM = A @ Mo
+        AM = Ak @ Mo
         SR = So @ Ri
         G[k] = 0.0
         M[k] = 0.0
@@ -103,7 +123,7 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
             size = abs(P[i, i]) + (1.0 + cond) * terms
             if not Pf[k, i, i] >= LOST_RTOL * size:
                 return k, -2 - k
-        T = (A @ Pf[k]) @ At + Q
+        T = (Ak @ Pf[k]) @ At + Qk
         if correlated and no:
             T -= AM @ So.T
             T -= So @ AM.T
@@ -118,21 +138,22 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
         for i in range(n):
             s = 0.0
             for a in range(n):
-                s += absA[i, a] * root[a]
-            size = s * s + abs(Q[i, i])
+                s += abs(Ak[i, a]) * root[a]
+            size = s * s + abs(Qk[i, i])
             if correlated:
                 for b in range(no):
                     size += 2.0 * abs(AM[i, b] * So[i, b]) + abs(SR[i, b] * So[i, b])
             if not P[i, i] >= LOST_RTOL * size:
                 return k, -2 - k
-        previous = change
-        # no stop before the last gap: its changes are not needed until the step before
-        if k >= last_missing:
-            change = relative_change(P, Pp[k])
-        cycle = relative_change(P, Pp[k - 1]) if k > last_missing else math.inf
-        if k > last_missing and settled(change, previous, cycle):
-            Pp[k + 1] = Pp[k]
-            return k + 1, -1
+        if constant:
+            previous = change
+            # no stop before the last gap: its changes are not needed until the step before
+            if k >= last_missing:
+                change = relative_change(P, Pp[k])
+            cycle = relative_change(P, Pp[k - 1]) if k > last_missing else math.inf
+            if k > last_missing and settled(change, previous, cycle):
+                Pp[k + 1] = Pp[k]
+                return k + 1, -1
         if k + 1 == N:
             Pp[k + 1] = P
             return k + 1, -1
@@ -140,29 +161,53 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
 
 
 @_jit
+def _nonzero(X):
+    """Whether any entry of the matrix X is nonzero."""
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            if X[i, j] != 0.0:
+                return True
+    return False
+
+
 def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     """``_kernels.rts_covariances`` through BLAS: same arguments, outputs and return.
 
     ``J[k] = (P(k|k) A' - M_o S_o') P(k+1|k)^-1`` by a Cholesky solve, and
     ``Ps[k] = P(k|k) + J[k] (Ps[k+1] - P(k+1|k)) J[k]'``: ``O(n^3)`` a step in matrix products,
-    where the loop kernel's last product alone is ``n^4``.
+    where the loop kernel's last product alone is ``n^4``. The matrices are constant (2-D) or
+    per step (``as_steps``).
     """
+    return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y, Pp,
+                                 Pf, Jk, Ps, rtol)
+
+
+@_jit
+def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
+    """``rts_covariances`` with step k's A, C, R and S, each (N or 1, ., .)."""
     N = Pf.shape[0]
-    n = A.shape[0]
-    p = C.shape[0]
-    correlated = False
-    for i in range(n):
-        for r in range(p):
-            if S[i, r] != 0.0:
-                correlated = True
-    At = np.ascontiguousarray(A.T)
-    Ct = np.ascontiguousarray(C.T)
+    n = Pf.shape[1]
+    p = y.shape[1]
+    last = N - 1
+    At = np.ascontiguousarray(at_step(A, last).T)
+    Ct = np.ascontiguousarray(at_step(C, last).T)
+    correlated = _nonzero(at_step(S, last))
     Ps[N] = Pp[N]
     obs = np.empty(p, np.int64)
     Reo = np.empty((p, p))
     Lw = np.empty((p, p))
     Rinv = np.empty((p, p))
     for k in range(N - 1, -1, -1):
+        Ck = at_step(C, k)
+        Rk = at_step(R, k)
+        Sk = at_step(S, k)
+        if k < last:
+            if A.shape[0] > 1:
+                At = np.ascontiguousarray(at_step(A, k).T)
+            if C.shape[0] > 1:
+                Ct = np.ascontiguousarray(Ck.T)
+            if S.shape[0] > 1:
+                correlated = _nonzero(Sk)
         cross = Pf[k] @ At
         if correlated:
             no = np.int64(0)  # not Literal[int](0): one specialization of the callees
@@ -172,7 +217,7 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                     no += 1
             if no > 0:
                 PCt = Pp[k] @ Ct
-                Re = C @ PCt + R
+                Re = Ck @ PCt + Rk
                 for a in range(no):
                     for b in range(no):
                         Reo[a, b] = Re[obs[a], obs[b]]
@@ -182,7 +227,7 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                 for i in range(n):
                     for a in range(no):
                         PCo[i, a] = PCt[i, obs[a]]
-                        SoT[a, i] = S[i, obs[a]]
+                        SoT[a, i] = Sk[i, obs[a]]
                 cross -= (PCo @ np.ascontiguousarray(Rinv[:no, :no])) @ SoT
         P = np.ascontiguousarray(Pp[k + 1])
         root = np.empty(n)

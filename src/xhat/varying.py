@@ -2,8 +2,9 @@
 
 A :class:`~xhat.LinearModel` given some matrix per step (``model.time_varying``) has no steady
 state, so its covariance recursion runs over every step of the record (no convergence
-shortcut); the public estimators hand such a model here, and the compiled loops in
-``_varying_kernels`` read each matrix at step k. A constant matrix is passed with a leading
+shortcut); the public estimators hand such a model here, and the compiled loops they share
+with time-invariant models (``_filter_kernels``, ``_large_kernels``, ``_kernels``, each
+``*_steps`` kernel) read each matrix at step k. A constant matrix is passed with a leading
 axis of one (a zero stride), so one kernel serves any mix of constant and per-step matrices.
 Results are the time-invariant estimators' own types, with the same meaning row by row.
 """
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _memory, _varying_kernels
+from . import _filter_kernels, _kernels, _large_kernels, _memory, _varying_kernels
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -126,11 +127,13 @@ def covariance_steps(model: LinearModel, P0: np.ndarray, observed: np.ndarray
     Re = np.empty((N, p, p))
     W = np.empty((N, p, p))
     logdet = np.empty(N)
-    kernel = (_varying_kernels.covariance_pass_large if n >= LARGE
-              else _varying_kernels.covariance_pass)
-    failed = kernel(steps_of(model.A), steps_of(model.C), steps_of(model.Qx),
-                    steps_of(model.Ry), steps_of(model.Sxy), P0, observed, Pp, Pf, G, M, Re, W,
-                    logdet)
+    kernel = (_large_kernels.covariance_pass_steps if n >= LARGE
+              else _filter_kernels.covariance_pass_steps)
+    # last_missing = N: no stop at convergence, even when only B or D varies (every step of
+    # the record is computed, as the per-step gains say)
+    _, failed = kernel(steps_of(model.A), steps_of(model.C), steps_of(model.Qx),
+                       steps_of(model.Ry), steps_of(model.Sxy), P0, observed, N, N, Pp, Pf,
+                       G, M, Re, W, logdet)
     if failed >= 0:
         check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN)
         raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
@@ -153,9 +156,9 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
     xf = np.empty((nser, N, n))
     innov = np.empty((nser, N if store == "all" else 0, p))
     loglik = np.empty(nser)
-    _varying_kernels.means_pass(steps_of(model.A), steps_of(model.B), steps_of(model.C),
-                                steps_of(model.D), cov.G, cov.M, cov.W, cov.logdet, y3, u3,
-                                x03, xp, xf, innov, loglik, True)
+    _filter_kernels.means_pass_steps(steps_of(model.A), steps_of(model.B), steps_of(model.C),
+                                     steps_of(model.D), cov.G, cov.M, cov.W, cov.logdet, N,
+                                     y3, u3, x03, xp, xf, innov, loglik, True)
     check_estimates(xp, loglik)
     return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
 
@@ -192,10 +195,10 @@ def _square_root(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarra
     xp, xf = np.empty((N + 1, n)), np.empty((N, n))
     Pp, Pf = np.empty((N + 1, n, n)), np.empty((N, n, n))
     gains, innov, innov_cov = np.empty((N, n, p)), np.empty((N, p)), np.empty((N, p, p))
-    loglik, failed = _varying_kernels.sqrt_kalman_loop(
+    loglik, failed = _kernels.sqrt_kalman_steps(
         steps_of(model.A), steps_of(model.B), steps_of(model.C), steps_of(model.D),
         _noise_factors(model), y, np.ascontiguousarray(u), x0, psd_factor(P0), xp, Pp, xf, Pf,
-        gains, innov, innov_cov)
+        gains, innov, innov_cov, np.empty((n, n)))
     if failed >= 0:
         check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN)
         raise NumericalError(f"innovation covariance at sample {failed} is numerically "
@@ -258,9 +261,9 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     Ps = np.empty((N + 1, n, n))
     mask = np.where(np.isnan(innovations), np.nan, 0.0)
     Pp, Pf = np.ascontiguousarray(Pp), np.ascontiguousarray(Pf)
-    failed = _varying_kernels.rts_covariances(steps_of(model.A), steps_of(model.C),
-                                              steps_of(model.Ry), steps_of(model.Sxy), mask,
-                                              Pp, Pf, J, Ps, DEFINITE_RTOL)
+    failed = _kernels.rts_covariances_steps(steps_of(model.A), steps_of(model.C),
+                                            steps_of(model.Ry), steps_of(model.Sxy), mask,
+                                            Pp, Pf, J, Ps, DEFINITE_RTOL)
     if failed >= 0:  # a singular P(k+1|k): the gain through a generalized inverse
         J = _generalized_gains(model, np.isnan(innovations), Pp, Pf, Ps)
     return J, Ps
