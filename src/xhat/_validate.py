@@ -410,7 +410,7 @@ def held_inputs(u: Any, inputs: Any, m: int, name: str = "u") -> Any:
     if as_input_policy(inputs) == "complete" or u is None:
         return u
     arr = as_real_array(series_blocks(u, name), name, allow_nan=True, allow_inf=True,
-                        copy=False, mask_missing=False)
+                        copy=False, mask_missing=True)  # NaN, None, pd.NA, masked: held
     if arr.ndim == 1 and m == 1:
         arr = arr.reshape(-1, 1)
     return hold_missing(arr, name) if arr.ndim >= 2 and arr.shape[-2] else arr
@@ -483,7 +483,7 @@ def _check_stamps(index: Any, name: str) -> None:
     """Refuse a pandas record whose time stamps are not evenly spaced: its rows are read as
     consecutive samples, so a dropped row would silently shift every later sample."""
     if type(index).__name__ not in ("DatetimeIndex", "TimedeltaIndex") or len(index) < 2:
-        return
+        return  # only time stamps can be off the grid; numbered rows are samples
     ticks = np.asarray(index.asi8)
     steps = np.diff(ticks)
     bad = (steps != steps[0]) | (steps <= 0) | (ticks[1:] == np.iinfo(np.int64).min)

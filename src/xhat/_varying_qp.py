@@ -36,8 +36,10 @@ def constrained_estimate(model: Any, y: Any, u: Any, x0: Any, P0: Any,
     (True, 'solved')
     """
     from .batch import _reshape, _stack, prior_weight
+    from .varying import _check_length
 
     y3, u3, batch = as_batch(model, y, u)
+    _check_length(model, y3.shape[1])
     x03 = as_batch_state(x0, "x0", model.n, batch)
     P0inv, E0 = prior_weight(as_covariance(P0, "P0", model.n))
     runs = [_one(model, y3[i], u3[i if len(u3) > 1 else 0], x03[i if len(x03) > 1 else 0],

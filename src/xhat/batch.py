@@ -572,6 +572,8 @@ def noise_equalities(model: LinearModel, form: InformationForm, y: np.ndarray, u
         b = u[steps] @ (Ew @ model.B).T - (yz[steps][:, o] - u[steps] @ model.D[o].T) @ Ev.T
         rhs.append((r.ravel(), b.ravel()))
         rows += steps.size * s
+    if not rows:  # the singular directions involve outputs never observed
+        return sp.csr_matrix((0, (N + 1) * n)), np.empty(0)
     A = sp.csr_matrix((np.concatenate([b[2] for b in blocks]),
                        (np.concatenate([b[0] for b in blocks]),
                         np.concatenate([b[1] for b in blocks]))), shape=(rows, (N + 1) * n))

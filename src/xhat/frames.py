@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._validate import as_choice, as_estimate_kind, check_model, describe
+from ._validate import _check_stamps, as_choice, as_estimate_kind, check_model, describe
 from .exceptions import DataError, ShapeError
 
 if TYPE_CHECKING:
@@ -82,9 +82,11 @@ def take_data(model: Any, y: Any, u: Any, series: Any = None) -> tuple[Any, Any,
     if series == "columns":
         if not isinstance(y, pd.DataFrame):
             raise ShapeError(f"series: 'columns' needs y as a DataFrame, got {describe(y)}")
+        _check_stamps(rows, "y")  # a dropped row would shift every later sample
         arr, labels = _column_series(y, model.p, "y")
         if isinstance(u, pd.DataFrame) and _same_series(u, labels):
-            u = _column_series(u, model.m, "u")[0]
+            _check_stamps(u.index, "u")
+            u = _column_series(_in_order(u, labels), model.m, "u")[0]
         return arr, u, Labels(names, rows, labels)
     if isinstance(rows, pd.MultiIndex):
         outer = rows.droplevel(-1)
@@ -128,11 +130,17 @@ def _column_series(frame: Any, width: int, name: str) -> tuple[np.ndarray, Any]:
 
 
 def _same_series(frame: Any, labels: Any) -> bool:
+    """Whether the columns of ``frame`` are the series ``labels`` (in any order)."""
     import pandas as pd
 
     cols = frame.columns
     outer = cols.get_level_values(0).unique() if isinstance(cols, pd.MultiIndex) else cols
-    return len(outer) == len(labels) and bool((outer == labels).all())
+    return len(outer) == len(labels) and set(outer) == set(labels)
+
+
+def _in_order(frame: Any, labels: Any) -> Any:
+    """``frame``'s series columns in the order of ``labels`` (y's)."""
+    return frame[list(labels)]
 
 
 def _signal(name: str) -> str:

@@ -154,6 +154,9 @@ def model_to_control(model: LinearModel, T: Any = None, *, noise_inputs: bool = 
     >>> sys.dt, sys.ninputs, sys.noutputs
     (1.0, 1, 1)
     """
+    from .varying import refuse_time_varying
+
+    refuse_time_varying(model, "a python-control StateSpace (constant matrices)")
     control = _import("control", "python-control")
     dt = _dt(model.T if T is None else T)
     A, B, C, D = (np.array(a) for a in (model.A, model.B, model.C, model.D))

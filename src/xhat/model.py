@@ -411,7 +411,12 @@ def _constant_fields(A: Any, B: Any, C: Any, D: Any, Q: Any, R: Any, S: Any, G: 
     D = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
     inputs = G is not None or H is not None
     if G is None:
-        G = np.eye(n) if H is None else np.zeros((n, as_matrix(H, "H", (p, None)).shape[1]))
+        # the noise enters every state (G = I) also when only its feed-through H is given
+        if H is not None and as_matrix(H, "H", (p, None), vector_as="row").shape[1] != n:
+            raise ShapeError(f"H: without G the noise enters every state (G = I), so H needs "
+                             f"{n} columns; got shape "
+                             f"{as_matrix(H, 'H', (p, None), vector_as='row').shape}: give G")
+        G = np.eye(n)
     else:
         G = as_matrix(G, "G", (n, None), vector_as="column")
     q = G.shape[1]
@@ -598,6 +603,8 @@ _VAN_LOAN_SIZE = 100.0
 
 
 def _positive_scalar(value: Any, name: str) -> float:
+    if isinstance(value, bool | np.bool_):  # python-control's dt=True is no sample time
+        raise ShapeError(f"{name}: expected a positive number, got {value!r}")
     arr = as_real_array(value, name)
     if arr.ndim != 0 or not arr > 0:
         raise ShapeError(f"{name}: expected a positive number, got {value!r}")

@@ -15,6 +15,7 @@ import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import Any
 
 from .exceptions import ShapeError
 
@@ -66,7 +67,7 @@ def get_workers() -> int:
 
 def set_workers(count: int | None) -> int | None:
     """Set the number of threads batched work uses (None: back to the default); returns the
-    previous setting.
+    previous setting. The setting is the process's, shared by its threads.
 
     Parameters
     ----------
@@ -122,16 +123,18 @@ def run_blocks(work: Callable[[slice], object], parts: list[slice]) -> list[obje
     raised by a block is raised here."""
     if len(parts) == 1:
         return [work(parts[0])]
-    return list(_executor(len(parts)).map(work, parts))
+    futures = _submit(work, parts)
+    return [f.result() for f in futures]
 
 
-def _executor(size: int) -> ThreadPoolExecutor:
-    """A pool kept for the process (threads are started once), grown when asked for more."""
+def _submit(work: Callable[[slice], object], parts: list[slice]) -> list[Any]:
+    """Submit the blocks to the process's pool, under its lock: a call that needs more threads
+    starts a larger pool but never shuts one down that another call may still be using (the
+    old pool's threads finish their work and idle)."""
     global _pool, _pool_size
     with _lock:
-        if _pool is None or _pool_size < size:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="xhat")
-            _pool_size = size
-        return _pool
+        if _pool is None or _pool_size < len(parts):
+            _pool = ThreadPoolExecutor(max_workers=max(len(parts), available_cores()),
+                                       thread_name_prefix="xhat")
+            _pool_size = max(len(parts), available_cores())
+        return [_pool.submit(work, part) for part in parts]

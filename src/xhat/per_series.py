@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import parallel
-from ._validate import as_batch_record, as_real_array, describe
+from ._validate import as_batch_record, as_real_array, describe, held_inputs
 from .exceptions import ShapeError
 from .frames import take_data, with_labels
 from .model import LinearModel
@@ -60,6 +60,7 @@ def run(estimate: Callable[..., Any], models: Sequence[Any], y: Any, u: Any, *, 
     models = _checked(models)
     first = models[0]
     y, u, labels = take_data(first, y, u, series)
+    u = held_inputs(u, options.get("inputs", "complete"), first.m)
     y3, u3, batch = as_batch_record(y, u, first.p, first.m,
                                     required=any(m.inputs_required for m in models))
     S = len(models)
