@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import xhat
+import xhat._mhe_window
 import xhat._window_qp
-import xhat.mhe
 from xhat.lab import drain_scenario
 
 # A measurement 50 with |v| <= 1 needs C x >= 49, x >= 490: impossible under x <= 100.
@@ -125,7 +125,7 @@ def test_when_osqp_fails_too_clarabel_solves_it(monkeypatch):
 
 def test_large_windows_are_solved_sparse_with_the_same_answer(monkeypatch):
     make, y, u, ref = _drain_reference(horizon=12, N=60)
-    monkeypatch.setattr(xhat.mhe, "_DENSE_VARS", 0)
+    monkeypatch.setattr(xhat._mhe_window, "_DENSE_VARS", 0)
     mhe = make()
     r = mhe.run(y, u)
     assert mhe._fast is None
