@@ -118,11 +118,20 @@ def blocks(series: int, steps: int) -> list[slice]:
     return [slice(a, b) for a, b in itertools.pairwise(edges)]
 
 
-def run_blocks(work: Callable[[slice], object], parts: list[slice]) -> list[object]:
+def run_blocks(work: Callable[[slice], object], parts: list[slice],
+               outputs: tuple[Any, ...] = ()) -> list[object]:
     """``work(block)`` for every block, on threads when there are several; the first error
-    raised by a block is raised here."""
+    raised by a block is raised here.
+
+    ``outputs`` are the fresh arrays the blocks write: with several threads they are touched
+    on this thread first. The page faults of fresh memory serialize (in a virtual machine,
+    badly: two threads faulting at once ran at half the speed of one), so that the threads
+    only compute.
+    """
     if len(parts) == 1:
         return [work(parts[0])]
+    for arr in outputs:
+        arr.fill(0.0)
     futures = _submit(work, parts)
     return [f.result() for f in futures]
 
