@@ -145,7 +145,7 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherR
         first = (0,) * len(batch)
         J, Ps = _gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
         parallel.run_blocks(lambda b: _kernels.rts_means(J, xp[b], xf[b], xs[b]),
-                            parallel.blocks(flat, N), (xs,))
+                            parallel.blocks(flat, N), (xs,) if n > 1 else ())
         Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
     else:  # series with different gaps have different covariances
         Ps_all = np.empty((flat, N + 1, n, n))
