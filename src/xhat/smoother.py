@@ -128,7 +128,13 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherR
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")
-    filt = kalman_filter(model, y, u, x0=x0, P0=P0)
+    return smooth_filtered(model, kalman_filter(model, y, u, x0=x0, P0=P0), _gains)
+
+
+def smooth_filtered(model: LinearModel, filt: KalmanResult, gains: Any) -> SmootherResult:
+    """The RTS pass over a filter's result (a batch too), with ``gains(model, innovations,
+    Pp, Pf) -> (J, Ps)`` of one series: once for series that share their covariances, once
+    per series otherwise. The time-varying smoother uses it with its own gains."""
     batch = filt.filtered_means.shape[:-2]
     N, n = filt.filtered_means.shape[-2:]
     flat = int(np.prod(batch, dtype=int))
@@ -143,15 +149,15 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherR
     if shared:
         # the gains need no data: once for the batch, then every series in one pass
         first = (0,) * len(batch)
-        J, Ps = _gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
+        J, Ps = gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
         parallel.run_blocks(lambda b: _kernels.rts_means(J, xp[b], xf[b], xs[b]),
                             parallel.blocks(flat, N), (xs,) if n > 1 else ())
         Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
     else:  # series with different gaps have different covariances
         Ps_all = np.empty((flat, N + 1, n, n))
         for i in range(flat):
-            J, Ps_all[i] = _gains(model, series(filt.innovations)[i], series(Pp)[i],
-                                  series(Pf)[i])
+            J, Ps_all[i] = gains(model, series(filt.innovations)[i], series(Pp)[i],
+                                 series(Pf)[i])
             _kernels.rts_means(J, xp[i:i + 1], xf[i:i + 1], xs[i:i + 1])
         Ps_out = Ps_all.reshape(*batch, N + 1, n, n)
     check_estimates(xs)

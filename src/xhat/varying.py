@@ -222,36 +222,12 @@ def rts_smoother(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> Any:
     >>> rts_smoother(m, np.full(5, 2.0), np.ones(5), 10.0, 0.2).means.shape
     (6, 1)
     """
-    from .smoother import SmootherResult
+    from .smoother import smooth_filtered
 
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")
-    filt = kalman_filter(model, y, u, x0, P0, "standard", "all")
-    batch = filt.filtered_means.shape[:-2]
-    N, n = filt.filtered_means.shape[-2:]
-    flat = int(np.prod(batch, dtype=int))
-
-    def series(arr: np.ndarray) -> np.ndarray:
-        return arr.reshape(flat, *arr.shape[len(batch):])
-
-    xp, xf = series(filt.predicted_means), series(filt.filtered_means)
-    xs = np.empty((flat, N + 1, n))
-    Pp, Pf = filt.predicted_covariances, filt.filtered_covariances
-    if not batch or Pp.strides[0] == 0:  # one covariance sequence for every series
-        first = (0,) * len(batch)
-        J, Ps = _gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
-        _kernels.rts_means(J, xp, xf, xs)
-        Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
-    else:
-        Ps_all = np.empty((flat, N + 1, n, n))
-        for i in range(flat):
-            J, Ps_all[i] = _gains(model, series(filt.innovations)[i], series(Pp)[i],
-                                  series(Pf)[i])
-            _kernels.rts_means(J, xp[i:i + 1], xf[i:i + 1], xs[i:i + 1])
-        Ps_out = Ps_all.reshape(*batch, N + 1, n, n)
-    check_estimates(xs)
-    return SmootherResult(xs.reshape(*batch, N + 1, n), Ps_out, filt)
+    return smooth_filtered(model, kalman_filter(model, y, u, x0, P0, "standard", "all"), _gains)
 
 
 def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.ndarray
