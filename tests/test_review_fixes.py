@@ -90,8 +90,10 @@ def test_a_larger_pool_never_breaks_a_call_already_submitted():
         parallel.run_blocks(slow, [slice(0, 1), slice(1, 2)])))
     caller.start()
     started.wait(5)
+    busy = parallel._pool
     wide = [slice(i, i + 1) for i in range(parallel.available_cores() + 3)]
     assert parallel.run_blocks(lambda b: b.start, wide) == list(range(len(wide)))
+    assert parallel._pool is not busy and not busy._shutdown  # grown, the old one left running
     release.set()
     caller.join(5)
     assert out == [[0, 1]]

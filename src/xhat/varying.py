@@ -278,7 +278,8 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     """:func:`xhat.batch_estimate` of a time-varying model, unconstrained: the minimizer of
     the lab's cost J with step k's matrices is the mean of the states given the record, the
     smoother's (as for singular noise in the time-invariant case); J weighs step k's noise by
-    the (generalized) inverse of its own joint covariance.
+    the (generalized) inverse of its own joint covariance. ``xhat.batch_estimate`` hands
+    constrained problems to ``_varying_qp`` instead; an empty ``Constraints`` is none.
 
     Examples
     --------
@@ -295,10 +296,6 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     if constraints is not None and not isinstance(constraints, Constraints):
         raise ShapeError(f"constraints: expected xhat.Constraints, got "
                          f"{type(constraints).__name__}")
-    if constraints is not None and not constraints.is_empty:
-        raise ShapeError("constraints: full information with constraints is not available for "
-                         f"a time-varying model ({model.steps} steps) yet; give no "
-                         "constraints (the estimate is then the smoother's)")
     y3, u3, batch = as_batch(model, y, u)
     x03 = as_batch_state(x0, "x0", model.n, batch)
     P0 = as_covariance(P0, "P0", model.n)
