@@ -257,8 +257,8 @@ def test_shape_errors_name_the_argument(case):
         xhat.kalman_filter(model, lazy(y[..., :1]), u, x0=x0, P0=P0)
     with pytest.raises(xhat.ShapeError, match=r"P0"):  # checked now, not when computed
         xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=np.eye(2))
-    with pytest.raises(xhat.ShapeError, match=r"model: one model per series"):
-        xhat.kalman_filter([model] * 12, lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"model: expected one model per series, 12 "):
+        xhat.kalman_filter([model] * 11, lazy(y), u, x0=x0, P0=P0)
 
 
 def test_time_varying_model():
@@ -270,6 +270,124 @@ def test_time_varying_model():
     eager = xhat.kalman_filter(model, y, np.ones(N), x0=10.0, P0=0.2)
     r = xhat.kalman_filter(model, lazy(y), np.ones(N), x0=10.0, P0=0.2)
     assert_same(r, eager, exact=("predicted_means", "filtered_means", "log_likelihood"))
+
+
+@pytest.fixture(scope="module")
+def fleet(case):
+    """``case`` with one model per series (row-major over the (3, 4) batch: Q and R scaled
+    per series) and one prior covariance per series."""
+    model, y, u, x0, _ = case
+    models = [xhat.LinearModel(model.A, model.B, model.C, model.D, Q=model.Q * (1 + i),
+                               R=model.R * (0.5 + 0.25 * i), S=model.S * (1 + i) ** 0.5)
+              for i in range(12)]
+    P0 = np.stack([np.eye(3) * (0.5 + 0.1 * i) for i in range(12)]).reshape(*BATCH, 3, 3)
+    return models, y, u, x0, P0
+
+
+def assert_bitwise(lazy_result, eager):
+    """Every field of ``lazy_result`` computes to ``eager``'s bit for bit; array fields are
+    Dask arrays with y's batch chunks."""
+    (computed,) = dask.compute(lazy_result, scheduler="sync")
+    got, want = fields(computed), fields(eager)
+    assert got.keys() == want.keys()
+    for name, value in fields(lazy_result).items():
+        if isinstance(want[name], np.ndarray):
+            assert isinstance(value, da.Array), name
+            assert value.chunks[:2] == ((2, 1), (2, 2)), name
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+        else:
+            assert got[name] == want[name], name
+
+
+@pytest.mark.parametrize("estimator", [xhat.kalman_filter, xhat.rts_smoother,
+                                       xhat.batch_estimate])
+def test_per_series_models_equal_the_in_memory_per_series_run(fleet, estimator):
+    models, y, u, x0, P0 = fleet
+    eager = estimator(models, y, u, x0=x0, P0=P0)
+    with Counter() as counter:
+        r = estimator(models, lazy(y), u, x0=x0, P0=P0)
+    assert counter.keys == []  # lazy: nothing ran
+    assert_bitwise(r, eager)
+    # each series has its own model: series 0 and 5 differ in their covariances
+    cov = eager.predicted_covariances if hasattr(eager, "predicted_covariances") \
+        else eager.covariances
+    assert not np.array_equal(cov[0, 0], cov[1, 1])
+
+
+def test_per_series_models_dask_inputs_prior_and_shared_P0(fleet):
+    """u and x0 as Dask arrays chunked unlike y, a shared P0, tuple of models, other options."""
+    models, y, u, x0, _ = fleet
+    for options in (dict(), dict(method="square_root"), dict(store="means")):
+        eager = xhat.kalman_filter(models, y, u, x0=x0, P0=np.eye(3), **options)
+        r = xhat.kalman_filter(tuple(models), lazy(y), da.from_array(u, chunks=(3, 1, N, 1)),
+                               x0=da.from_array(x0, chunks=(1, 4, 3)), P0=np.eye(3), **options)
+        assert_bitwise(r, eager)
+
+
+def test_per_series_models_constrained_batch_estimate(fleet):
+    models, y, u, x0, P0 = fleet
+    y, u, x0 = y[..., :12, :], u[..., :12, :], x0
+    box = xhat.Constraints(x_min=-0.5)
+    eager = xhat.batch_estimate(models, y, u, x0=x0, P0=P0, constraints=box)
+    r = xhat.batch_estimate(models, da.from_array(y, chunks=(2, 2, 12, 2)), u, x0=x0, P0=P0,
+                            constraints=box)
+    assert r.covariances is None and isinstance(r.status, Delayed)
+    (computed,) = dask.compute(r, scheduler="sync")
+    assert computed.status == eager.status
+    np.testing.assert_array_equal(computed.means, eager.means)
+    np.testing.assert_array_equal(computed.cost, eager.cost)
+
+
+def test_per_series_models_one_task_per_chunk_with_its_own_models(fleet):
+    """Each chunk is one task, and it receives only its own chunk's models."""
+    models, y, u, x0, P0 = fleet
+    r = xhat.kalman_filter(models, lazy(y), u, x0=x0, P0=P0)
+    graph = dict(r.predicted_means.__dask_graph__())
+    values = [get_sync(graph, k) for k in graph if isinstance(k, tuple)]
+    grids = [v for v in values if isinstance(v, np.ndarray) and v.dtype == object]
+    assert sorted(g.shape for g in grids) == [(1, 2), (1, 2), (2, 2), (2, 2)]
+    assert sorted(id(m) for g in grids for m in g.ravel()) == sorted(map(id, models))
+    with Counter() as counter:
+        dask.compute(r.predicted_means, r.log_likelihood, scheduler="sync")
+    runs = [k for k in counter.keys if k[0].startswith("xhat_kalman_filter-")]
+    assert sorted(k[1:] for k in runs) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+
+
+def test_per_series_models_single_series():
+    model = xhat.tank(R=0.3)
+    data = xhat.simulate(model, np.ones(40), 10.0, seed=3)
+    eager = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
+    r = xhat.kalman_filter([model], da.from_array(data.y), data.u, x0=10.0, P0=0.2)
+    (c,) = dask.compute(r, scheduler="sync")
+    assert c.predicted_means.shape == (41, 1) and np.shape(c.log_likelihood) == ()
+    np.testing.assert_array_equal(c.predicted_means, eager.predicted_means)
+    np.testing.assert_array_equal(c.log_likelihood, eager.log_likelihood)
+
+
+def test_per_series_models_bad_input_refused_now(fleet):
+    models, y, u, x0, P0 = fleet
+    with pytest.raises(xhat.ShapeError, match=r"model: expected one model per series, 12 for "
+                       r"y's batch shape \(3, 4\) \(row-major\), got 13 models"):
+        xhat.kalman_filter([*models, models[0]], lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"model: expected one model per series, 4 for"):
+        xhat.kalman_filter(models, da.from_array(y[0], chunks=(2, N, 2)), u[0], x0=x0[0],
+                           P0=P0[0])
+    with pytest.raises(xhat.ShapeError, match=r"model\[3\]: expected the dimensions of "
+                       r"model\[0\] \(n, m, p\) = \(3, 1, 2\), got \(1, 1, 1\)"):
+        xhat.kalman_filter([*models[:3], xhat.tank(), *models[4:]], lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"model\[1\]: expected a LinearModel"):
+        xhat.kalman_filter([models[0], "tank"], lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"model: expected a LinearModel or a non-empty"):
+        xhat.kalman_filter([], lazy(y), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"y: .*time \(axis -2\).*"
+                       r"y\.rechunk\(\{-2: -1, -1: -1\}\)"):
+        xhat.kalman_filter(models, da.from_array(y, chunks=(2, 2, 10, 2)), u, x0=x0, P0=P0)
+    with pytest.raises(xhat.ShapeError, match=r"dimensions of P0: expected the batch shape"):
+        xhat.kalman_filter(models, lazy(y), u, x0=x0, P0=P0[:2])
+    with pytest.raises(xhat.ShapeError, match=r"P0"):  # checked now, not when computed
+        xhat.kalman_filter(models, lazy(y), u, x0=x0, P0=np.eye(2))
+    with pytest.raises(xhat.ShapeError, match=r"u"):  # a model that needs inputs, none given
+        xhat.kalman_filter(models, lazy(y), None, x0=x0, P0=P0)
 
 
 def test_bad_data_raise_when_computed(case):
@@ -288,12 +406,15 @@ def test_import_and_numpy_calls_never_import_dask():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_local_cluster_two_worker_processes(case):
-    """A LocalCluster of two worker processes computes the chunks: the same numbers."""
+def test_local_cluster_two_worker_processes(case, fleet):
+    """A LocalCluster of two worker processes computes the chunks: the same numbers, with one
+    model or one per series (the models shipped to the workers with their chunks)."""
     from dask.distributed import Client, LocalCluster
 
     model, y, u, x0, P0 = case
     eager = xhat.kalman_filter(model, y, u, x0=x0, P0=P0)
+    models, _, _, _, P0s = fleet
+    eager_fleet = xhat.kalman_filter(models, y, u, x0=x0, P0=P0s)
     cluster = LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
                            dashboard_address=None)
     try:
@@ -301,9 +422,14 @@ def test_local_cluster_two_worker_processes(case):
             r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
             means, loglik, cov = client.compute([r.predicted_means, r.log_likelihood,
                                                  r.predicted_covariances], sync=True)
+            f = xhat.kalman_filter(models, lazy(y), u, x0=x0, P0=P0s)
+            fleet_means, fleet_cov = client.compute([f.filtered_means,
+                                                     f.filtered_covariances], sync=True)
             ran = client.run(lambda: "xhat._dask" in sys.modules)
     finally:
         cluster.close()
+    np.testing.assert_array_equal(fleet_means, eager_fleet.filtered_means)
+    np.testing.assert_array_equal(fleet_cov, eager_fleet.filtered_covariances)
     assert len(ran) == 2
     np.testing.assert_array_equal(means, eager.predicted_means)
     np.testing.assert_array_equal(loglik, eager.log_likelihood)

@@ -1,5 +1,7 @@
 """One model per series equals one call per series."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from systems import random_model, record
@@ -72,3 +74,32 @@ def test_bad_fleets_are_refused(fleet):
         xhat.kalman_filter([], y, u, x0=np.zeros(3), P0=np.eye(3))
     with pytest.raises(xhat.ShapeError, match=r"P0: expected \(3, 3\) shared or \(4, 3, 3\)"):
         xhat.kalman_filter(models, y, u, x0=np.zeros(3), P0=np.ones((2, 3, 3)))
+
+
+@pytest.mark.parametrize("estimate", ["kalman", "smoother", "batch"])
+def test_a_batch_of_any_shape_takes_its_models_in_row_major_order(fleet, estimate):
+    """y of batch shape (2, 2) with four models: the (4,) run, reshaped; x0 and P0 per series
+    with the batch shape in front."""
+    models, y, u = fleet
+    func = {"kalman": xhat.kalman_filter, "smoother": xhat.rts_smoother,
+            "batch": xhat.batch_estimate}[estimate]
+    x0 = np.arange(12.0).reshape(4, 3) / 10
+    P0 = np.stack([np.eye(3) * (i + 1) for i in range(4)])
+    flat = func(models, y, u, x0=x0, P0=P0)
+    square = func(models, y.reshape(2, 2, *y.shape[1:]), u, x0=x0.reshape(2, 2, 3),
+                  P0=P0.reshape(2, 2, 3, 3))
+    for f in dataclasses.fields(flat):
+        a, b = getattr(square, f.name), getattr(flat, f.name)
+        if isinstance(b, np.ndarray):
+            assert a.shape == (2, 2, *b.shape[1:]), f.name
+            np.testing.assert_array_equal(a.reshape(b.shape), b, err_msg=f.name)
+
+
+def test_a_batch_of_any_shape_refuses_the_wrong_count_or_prior(fleet):
+    models, y, u = fleet
+    y4 = y.reshape(2, 2, *y.shape[1:])
+    with pytest.raises(xhat.ShapeError, match=r"y: expected one series per model, shape "
+                       r"\(3, N, 2\) \(or a batch of 3 series\) for the 3 models"):
+        xhat.kalman_filter(models[:3], y4, u, x0=np.zeros(3), P0=np.eye(3))
+    with pytest.raises(xhat.ShapeError, match=r"x0: expected \(3,\) shared or \(2, 2, 3\)"):
+        xhat.kalman_filter(models, y4, u, x0=np.zeros((4, 3)), P0=np.eye(3))

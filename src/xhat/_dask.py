@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from . import per_series
 from ._validate import check_model
 from .exceptions import ShapeError
 
@@ -47,13 +48,14 @@ class _Call:
     blocks, and which result fields (paths into nested results) the task hands back."""
 
     func: Callable[..., Any]
-    model: Any
+    model: Any  # the one LinearModel, or None when the models come per series, as a block
     options: dict[str, Any]
     u: Any  # shared inputs, or None when u comes as a block
     x0: Any  # shared prior mean, or None when it comes as a block
     u_block: bool
     x0_block: bool
     paths: tuple[tuple[str, ...], ...]
+    P0_block: bool = False  # per-series models' per-series prior covariances, as a block
 
 
 _STATUS = ("status",)  # a constrained batch's solver status, known only once it has run
@@ -78,6 +80,24 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
     chunk; computing the whole field of a large batch concatenates the blocks, one sequence
     per series. Series with gaps have their own covariances, chunked like ``y``.
 
+    One model per series: ``model`` a sequence of S LinearModels of equal dimensions for the S
+    series of ``y``'s batch (row-major, as :mod:`xhat.per_series` reads them). The models go
+    with their series as an object Dask array chunked like ``y`` (a task ships only its own
+    chunk's models), and each chunk runs :func:`xhat.per_series.run` on its series: the
+    numbers are the in-memory per-series run's, bit for bit. A per-series ``P0`` (``y``'s
+    batch shape in front of ``(n, n)``) is chunked like ``y`` too.
+
+    Why a shared covariance is one sequence per chunk and not one for the whole field: the
+    field has the in-memory shape ``(..., N+1, n, n)``, and a Dask array computed whole is
+    its blocks concatenated, so no Dask field can hand back one broadcast array for several
+    chunks; nor is sharing known when the graph is built, since a gap (seen only when the
+    chunk runs) gives its series its own covariances. A second, unbatched field would say
+    more than the in-memory result does, so the views stop at the chunk, where they are
+    honest. Per-series models are the other case: their covariances are genuinely per series
+    (each model has its own recursion), so their blocks hold one sequence per series, as the
+    in-memory per-series run stacks them; a sequence that repeats one model is still S
+    models (give the one LinearModel to share its covariances).
+
     Chunking: ``y`` must be in one chunk along time and outputs (axes -2, -1); a Dask ``u`` in
     one chunk along time and inputs, a Dask ``x0`` along the states: else a ShapeError names
     the argument and the ``rechunk`` that fixes it. The batch axes of a Dask ``u`` or ``x0``
@@ -95,15 +115,19 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
     >>> r = xhat.kalman_filter(xhat.tank(), y, np.ones(50), x0=10.0, P0=0.2)
     >>> r.predicted_means.chunks[0], r.log_likelihood.shape
     ((2, 2), (4,))
+    >>> fleet = [xhat.tank(R=q) for q in (0.1, 0.2, 0.3, 0.4)]  # one model per series
+    >>> f = xhat.kalman_filter(fleet, y, np.ones(50), x0=10.0, P0=0.2)
+    >>> f.gains.chunks[0], bool(f.gains[0, -1, 0, 0] > f.gains[3, -1, 0, 0])  # R per series
+    ((2, 2), True)
     """
     import dask
     import dask.array as da
 
-    if isinstance(model, list | tuple):
-        raise ShapeError("model: one model per series is not taken with Dask arrays; give one "
-                         "LinearModel, or split the batch by model")
-    check_model(model)
-    yd = _outputs(y, model.p, da)
+    models = per_series.checked(model) if per_series.is_sequence_of_models(model) else None
+    if models is None:
+        check_model(model)
+    first = model if models is None else models[0]
+    yd = _outputs(y, first.p, da)
     single = yd.ndim == 2
     if single:
         yd = yd[None]
@@ -117,17 +141,34 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
             ndim = arr.ndim if arr.ndim <= width else width
             blocks.append(arr)
             core.append("(" + ",".join(f"{name}{j}" for j in range(ndim)) + ")")
+    P0_block = None
+    if models is not None:
+        blocks.append(_models(models, batch, chunks, da))
+        core.append("()")
+        P0_block = _covariances(options.get("P0"), first.n, batch, chunks, da)
+        if P0_block is not None:
+            blocks.append(P0_block)
+            core.append("(P0a,P0b)")
 
     constrained = _constrained(options.get("constraints"))
-    probe_options = dict(options, constraints=None) if constrained else options
-    probe = func(model, np.zeros((1, N, p)), u_probe, x0=x0_probe, **probe_options)
+    probe_options = dict(options, constraints=None) if constrained else dict(options)
+    if models is None:
+        probe_model = model
+    else:  # models are refused or taken as the in-memory per-series run takes them
+        probe_model = [next((m for m in models if m.inputs_required), first)]
+        if P0_block is not None:
+            probe_options["P0"] = np.asarray(options["P0"])[(0,) * len(batch)]
+    probe = func(probe_model, np.zeros((1, N, p)), u_probe, x0=x0_probe, **probe_options)
     fields = dict(_arrays(probe))
     if constrained:  # the QP's estimate has no covariances, and its status is the chunks'
         fields.pop(("covariances",), None)
         fields[_STATUS] = np.empty((1,), dtype=object)
 
-    call = _Call(func, model, options, u_const, x0_const, u_block is not None,
-                 x0_block is not None, tuple(fields))
+    if P0_block is not None:  # each task gets its own chunk's, not the whole array
+        options = dict(options, P0=None)
+    call = _Call(func, model if models is None else None, options, u_const, x0_const,
+                 u_block is not None, x0_block is not None, tuple(fields),
+                 P0_block is not None)
     sizes = {f"o{i}_{j}": s for i, arr in enumerate(fields.values())
              for j, s in enumerate(arr.shape[1:])}
     outs = ",".join("(" + ",".join(f"o{i}_{j}" for j in range(arr.ndim - 1)) + ")"
@@ -159,6 +200,25 @@ def _outputs(y: Any, p: int, da: Any) -> Any:
     _known(yd, "y")
     _one_chunk(yd, "y", 2, ("time", "outputs"))
     return yd
+
+
+def _models(models: tuple[Any, ...], batch: tuple[int, ...], chunks: Any, da: Any) -> Any:
+    """The models, one per series, as an object Dask array of ``batch`` with ``y``'s chunks."""
+    S = int(np.prod(batch, dtype=int))
+    if len(models) != S:
+        raise ShapeError(f"model: expected one model per series, {S} for y's batch shape "
+                         f"{batch} (row-major), got {len(models)} models")
+    grid = np.empty(S, dtype=object)
+    grid[:] = models  # element by element: a model is never read as a nested sequence
+    return da.from_array(grid.reshape(batch), chunks=chunks, name=False)
+
+
+def _covariances(P0: Any, n: int, batch: tuple[int, ...], chunks: Any, da: Any) -> Any:
+    """A per-series ``P0`` of per-series models as a Dask array with ``y``'s batch chunks, or
+    None when it is shared (and goes to every chunk as it is)."""
+    if P0 is None or is_dask(P0) or np.ndim(P0) <= 2:
+        return None  # a Dask P0 is refused by name by the probe, as any non-array is
+    return _per_series(P0, "P0", batch, 2, chunks, da, ("states", "states"))
 
 
 def _known(arr: Any, name: str) -> None:
@@ -251,7 +311,9 @@ def _chunk(call: _Call, y: np.ndarray, *blocks: np.ndarray) -> tuple[np.ndarray,
     rest = iter(blocks)
     u = next(rest) if call.u_block else call.u
     x0 = next(rest) if call.x0_block else call.x0
-    result = call.func(call.model, y, u, x0=x0, **call.options)
+    model = call.model if call.model is not None else list(next(rest).ravel())
+    options = dict(call.options, P0=next(rest)) if call.P0_block else call.options
+    result = call.func(model, y, u, x0=x0, **options)
     out = []
     for path in call.paths:
         if path == _STATUS:

@@ -2,10 +2,12 @@
 
 ``kalman_filter``, ``rts_smoother`` and ``batch_estimate`` take a sequence of
 :class:`~xhat.LinearModel` of equal dimensions in place of ``model`` (one R per sensor, say),
-with ``y`` of shape ``(S, N, p)``: series i is estimated with model i, exactly as a separate call
+with ``y`` of shape ``(S, N, p)`` (or any batch ``(..., N, p)`` of S series, the models in
+the batch's row-major order): series i is estimated with model i, exactly as a separate call
 would (each series has its own covariance recursion, so nothing is shared to gain from running
 them together), on the machine's cores (:mod:`xhat.parallel`), and the results are stacked as a
-batch of S series.
+batch of y's batch shape. :mod:`xhat._dask` runs each chunk of a Dask ``y`` through :func:`run`
+with the chunk's own slice of models.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from .exceptions import ShapeError
 from .frames import take_data, with_labels
 from .model import LinearModel
 
-__all__ = ["is_sequence_of_models", "run"]
+__all__ = ["checked", "is_sequence_of_models", "run"]
 
 
 def is_sequence_of_models(model: Any) -> bool:
@@ -41,11 +43,13 @@ def run(estimate: Callable[..., Any], models: Sequence[Any], y: Any, u: Any, *, 
         ``kalman_filter``, ``rts_smoother`` or ``batch_estimate``.
     models : sequence of S LinearModel
         Equal n, m and p.
-    y : (S, N, p) array_like
-        One series per model (a pandas frame with ``series=`` or a MultiIndex works too).
-    u : (N, m) or (S, N, m) array_like, optional
-    x0 : (n,) or (S, n) array_like
-    P0 : (n, n) or (S, n, n) array_like
+    y : (S, N, p) or (..., N, p) array_like
+        One series per model, S in all, model i for series i of the batch in row-major order
+        (a pandas frame with ``series=`` or a MultiIndex works too).
+    u : (N, m) or (..., N, m) array_like, optional
+    x0 : (n,) or (..., n) array_like
+    P0 : (n, n) or (..., n, n) array_like
+        Shared, or one per series with y's batch shape in front.
     options
         Passed on (``method=``, ``constraints=``, ``inputs=``, ...).
 
@@ -57,18 +61,19 @@ def run(estimate: Callable[..., Any], models: Sequence[Any], y: Any, u: Any, *, 
     >>> r.predicted_means.shape, r.log_likelihood.shape
     ((2, 6, 1), (2,))
     """
-    models = _checked(models)
+    models = checked(models)
     first = models[0]
     y, u, labels = take_data(first, y, u, series)
     u = held_inputs(u, options.get("inputs", "complete"), first.m)
     y3, u3, batch = as_batch_record(y, u, first.p, first.m,
                                     required=any(m.inputs_required for m in models))
     S = len(models)
-    if batch != (S,):
-        raise ShapeError(f"y: expected one series per model, shape ({S}, N, {first.p}) for the "
-                         f"{S} models, got {(*batch, *y3.shape[1:])}")
-    x0s = _per_series(x0, "x0", (first.n,), S)
-    P0s = None if P0 is None else _per_series(P0, "P0", (first.n, first.n), S)
+    if len(y3) != S:
+        raise ShapeError(f"y: expected one series per model, shape ({S}, N, {first.p}) (or a "
+                         f"batch of {S} series) for the {S} models, got "
+                         f"{(*batch, *y3.shape[1:])}")
+    x0s = _per_series(x0, "x0", (first.n,), batch)
+    P0s = None if P0 is None else _per_series(P0, "P0", (first.n, first.n), batch)
 
     def one(i: int) -> Any:
         kw = dict(options, x0=x0s[i])
@@ -78,10 +83,19 @@ def run(estimate: Callable[..., Any], models: Sequence[Any], y: Any, u: Any, *, 
 
     parts = parallel.run_blocks(lambda b: [one(i) for i in range(b.start, b.stop)],
                                 parallel.blocks(S, y3.shape[1] * max(1, first.n ** 2)))
-    return with_labels(_stacked([r for part in parts for r in part]), labels)
+    return with_labels(_stacked([r for part in parts for r in part], batch), labels)
 
 
-def _checked(models: Sequence[Any]) -> tuple[LinearModel, ...]:
+def checked(models: Sequence[Any]) -> tuple[LinearModel, ...]:
+    """``models`` as a tuple, or a ShapeError if it is empty, holds anything but LinearModels
+    or models of different dimensions (naming the first one that differs).
+
+    Examples
+    --------
+    >>> import xhat
+    >>> len(checked([xhat.tank(R=0.1), xhat.tank(R=0.5)]))
+    2
+    """
     if not models:
         raise ShapeError("model: expected a LinearModel or a non-empty sequence of them, got an "
                          "empty sequence")
@@ -96,19 +110,23 @@ def _checked(models: Sequence[Any]) -> tuple[LinearModel, ...]:
     return tuple(models)
 
 
-def _per_series(value: Any, name: str, shape: tuple[int, ...], S: int) -> list[Any]:
-    """``value`` shared (``shape``, or a scalar for a one-state model) or one per series."""
+def _per_series(value: Any, name: str, shape: tuple[int, ...], batch: tuple[int, ...]
+                ) -> list[Any]:
+    """``value`` shared (``shape``, or a scalar for a one-state model) or one per series
+    (``batch`` in front), as one value per series in row-major order."""
     arr = as_real_array(value, name)
-    if arr.ndim == len(shape) + 1:
-        if arr.shape != (S, *shape):
-            raise ShapeError(f"{name}: expected {shape} shared or {(S, *shape)} one per model, "
-                             f"got {arr.shape}")
-        return list(arr)
+    S = int(np.prod(batch, dtype=int))
+    if arr.ndim > len(shape):
+        if arr.shape != (*batch, *shape):
+            raise ShapeError(f"{name}: expected {shape} shared or {(*batch, *shape)} one per "
+                             f"model, got {arr.shape}")
+        return list(arr.reshape(S, *shape))
     return [value] * S
 
 
-def _stacked(results: list[Any]) -> Any:
-    """Results of single series stacked as the batch result of those series."""
+def _stacked(results: list[Any], batch: tuple[int, ...]) -> Any:
+    """Results of single series stacked as the batch result of those series (``batch``, the
+    series in row-major order)."""
     first = results[0]
     fields = {}
     for f in dataclasses.fields(first):
@@ -116,11 +134,12 @@ def _stacked(results: list[Any]) -> Any:
             continue
         values = [getattr(r, f.name) for r in results]
         if dataclasses.is_dataclass(values[0]):
-            fields[f.name] = _stacked(values)
+            fields[f.name] = _stacked(values, batch)
         elif values[0] is None:
             fields[f.name] = None
         elif isinstance(values[0], str):
             fields[f.name] = ", ".join(sorted(set(values)))
         else:
-            fields[f.name] = np.stack([np.asarray(v) for v in values])
+            stacked = np.stack([np.asarray(v) for v in values])
+            fields[f.name] = stacked.reshape(*batch, *stacked.shape[1:])
     return type(first)(**fields)
