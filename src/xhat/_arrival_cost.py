@@ -78,6 +78,11 @@ def arrival_cost(model: LinearModel, P0: np.ndarray, kind: str) -> ArrivalCost:
     return ArrivalCost(kind, prior_weight(P0), steady)
 
 
+def _step(M: np.ndarray, t: int) -> np.ndarray:
+    """Step t of a model matrix as the step kernels read it: (1, ., .), a view."""
+    return M[None] if M.ndim == 2 else M[t:t + 1]
+
+
 class KalmanArrival:
     """``P(t|t-1)`` for the last ``horizon + 1`` times, a ring that grows with the samples.
 
@@ -125,14 +130,27 @@ class KalmanArrival:
             return P_i, int(self.ids[i]), True, self.change
         model = self.model
         w = self._work
-        _, failed = _filter_kernels.covariance_pass(
-            model.A, model.C, model.Qx, model.Ry, model.Sxy, P_i,
-            (self._full if full else observed)[None], 0, 1,
-            w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
+        obs = (self._full if full else observed)[None]
+        if model.time_varying:  # step t's matrices, (1, ., .) each; nothing converges
+            _, failed = _filter_kernels.covariance_pass_steps(
+                *(_step(M, t) for M in (model.A, model.C, model.Qx, model.Ry, model.Sxy)),
+                P_i, obs, 0, 1, w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
+        else:
+            _, failed = _filter_kernels.covariance_pass(
+                model.A, model.C, model.Qx, model.Ry, model.Sxy, P_i, obs, 0, 1,
+                w["Pp"], w["Pf"], w["G"], w["M"], w["Re"], w["W"], w["logdet"])
         if failed >= 0:
             raise NumericalError(f"innovation covariance at sample {t} is not positive "
                                  "definite")
+        if failed <= -2:  # the kernel stopped before writing P(t+1|t)
+            raise NumericalError(f"the arrival covariance's recursion lost definiteness at "
+                                 f"sample {t}: a variance came out negative or below the "
+                                 "round-off of the terms it is made of (a prior far larger "
+                                 "than the noise, or an almost noise-free sensor); use "
+                                 "arrival='fixed'")
         P_new = w["Pp"][1].copy()
+        if model.time_varying:
+            return P_new, self.next_id, False, math.inf
         change = _kernels.relative_change(P_new, P_i)
         cycle = _kernels.relative_change(P_new, self.P[(t - 1) % (Nw + 1)]) if t > 0 \
             else math.inf

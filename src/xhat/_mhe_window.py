@@ -85,18 +85,34 @@ def window_problem(model: LinearModel, constraints: Constraints | None) -> Windo
     # decided once, here, so that a definite model's hot paths do no new work
     singular = bool(blocks["E"].shape[0])
     stack = {k: np.ascontiguousarray(v[None]) for k, v in blocks.items() if k != "E"}
-    c = constraints
-    rows_per_sample = 0
-    state_box = False
-    if c is not None:
-        c.rows(model, np.zeros((1, p)), np.zeros((1, m)))
-        state_box = c.x_min is not None or c.x_max is not None
-        rows_per_sample = (n * state_box
-                           + n * (c.w_min is not None or c.w_max is not None)
-                           + p * (c.v_min is not None or c.v_max is not None)
-                           + (0 if c.G is None else c.G.shape[0]))
-    return WindowProblem(model, n, p, m, blocks, stack, singular, c, state_box,
+    state_box, rows_per_sample = constraint_layout(model, constraints, p, m)
+    return WindowProblem(model, n, p, m, blocks, stack, singular, constraints, state_box,
                          rows_per_sample, min(_DENSE_CAP, _memory.available_bytes() // 16))
+
+
+def constraint_layout(model: Any, constraints: Constraints | None, p: int, m: int
+                      ) -> tuple[bool, int]:
+    """Whether ``constraints`` box the states, and their rows per sample; their shape checks
+    run here, on one sample of ``model`` (a model, or one step's matrices of a time-varying
+    one, :func:`xhat._mhe_varying.steps`).
+
+    Examples
+    --------
+    >>> import xhat
+    >>> constraint_layout(xhat.tank(), xhat.Constraints(x_min=0.0, v_max=1.0), 1, 1)
+    (True, 2)
+    """
+    c = constraints
+    if c is None:
+        return False, 0
+    n = model.n
+    c.rows(model, np.zeros((1, p)), np.zeros((1, m)))
+    state_box = c.x_min is not None or c.x_max is not None
+    rows_per_sample = (n * state_box
+                       + n * (c.w_min is not None or c.w_max is not None)
+                       + p * (c.v_min is not None or c.v_max is not None)
+                       + (0 if c.G is None else c.G.shape[0]))
+    return state_box, rows_per_sample
 
 
 def dense_bytes(Kn: int, r: int, q: int, n: int) -> int:

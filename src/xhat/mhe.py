@@ -79,6 +79,7 @@ from ._mhe_data import (
     read_sample,
 )
 from ._mhe_maps import FullWindow, LinearMap, QPMap, map_estimate
+from ._mhe_varying import check_arrival, past_the_steps, solve_varying_window, varying_problem
 from ._mhe_window import solve_window, window_problem
 from ._validate import (
     as_choice,
@@ -92,7 +93,7 @@ from ._validate import (
 from .constraints import Constraints
 from .exceptions import DataError, ShapeError
 from .model import LinearModel
-from .varying import refuse_time_varying
+from .varying import _check_length
 
 __all__ = ["MHEResult", "MovingHorizonEstimator"]
 
@@ -217,11 +218,11 @@ class MovingHorizonEstimator:
                  arrival: str = "kalman", constraints: Constraints | None = None,
                  inputs: str = "complete") -> None:
         check_model(model)
-        refuse_time_varying(model, "the moving horizon estimator (for now)")
         horizon = as_positive_int(horizon, "horizon")
         self._hold = as_input_policy(inputs) == "hold"
         self.model = model
         self.arrival = as_choice(arrival, "arrival", KINDS)
+        check_arrival(model, self.arrival)
         if constraints is not None and not isinstance(constraints, Constraints):
             raise ShapeError(f"constraints: expected xhat.Constraints, got "
                              f"{type(constraints).__name__}")
@@ -230,7 +231,8 @@ class MovingHorizonEstimator:
         self._n, self._p, self._m = n, p, m
         self._x0 = no_overflow(as_state, x0, "x0", n)
         self._P0 = no_overflow(as_covariance, P0, "P0", n)
-        self._problem = window_problem(model, self.constraints)
+        self._problem = varying_problem(model, self.constraints) if model.time_varying \
+            else window_problem(model, self.constraints)
         _memory.require(_stream_bytes(n, p, m, horizon, self._problem.rows_per_sample),
                         "horizon", f"a window of {_memory.format_count(horizon)} samples (the "
                         "estimator's buffers and window solves)", "use a shorter horizon")
@@ -242,6 +244,7 @@ class MovingHorizonEstimator:
         """Empty streaming state; buffers start small and grow with the samples."""
         n, p, m = self._n, self._p, self._m
         self.horizon = horizon
+        self._steps = self.model.steps  # None: time-invariant
         self._count = 0
         self._u_last: np.ndarray | None = None  # the last input received, for inputs="hold"
         self._last_missing = -(horizon + 1)
@@ -406,6 +409,8 @@ class MovingHorizonEstimator:
         """
         y3, u3, batch, labels = read_record(self.model, y, u, series, self._hold)
         nser, N, _ = y3.shape
+        if self._steps is not None:
+            _check_length(self.model, N)
         n = self._n
         # horizon N + 1: the window grows over the whole record, as it would with any longer
         horizon = min(self.horizon, N + 1)
@@ -425,6 +430,8 @@ class MovingHorizonEstimator:
     def _general(self, y: np.ndarray, u: np.ndarray, t: int, status: int) -> np.ndarray:
         """Every update outside the fast path: compute into locals, then commit."""
         Nw, n = self.horizon, self._n
+        if self._steps is not None and t >= self._steps:
+            raise past_the_steps(self.model, t)
         if status < 0:  # not stored yet
             self._reserve(t)
             if t < Nw:  # growing: sample t in slot t (the doubled ring comes at t = Nw)
@@ -442,9 +449,13 @@ class MovingHorizonEstimator:
         xbar = self._pred[s % (Nw + 1)]
         last_missing = t if missing else self._last_missing
         wm = None
-        if L == Nw and t - last_missing >= Nw and cost.reusable(s, kalman, cov):
+        if self._steps is None and L == Nw and t - last_missing >= Nw \
+                and cost.reusable(s, kalman, cov):
             wm = self._full_map(s, t)
-        if wm is None:
+        if self._steps is not None:  # a time-varying model: every window its own QP
+            est, active = solve_varying_window(self._problem, self._data[start:start + L], s,
+                                               xbar, cost.weight(s, kalman), t)
+        elif wm is None:
             est, active = solve_window(self._problem, self._data[start:start + L], xbar,
                                        cost.weight(s, kalman), t, t - last_missing < Nw,
                                        self._cache)
