@@ -25,7 +25,6 @@ from ._validate import as_covariance, as_state, check_model
 from .exceptions import DataError, XhatError
 from .io import _brief, _decode, _quote, _read_bytes, atomic_write
 from .model import LinearModel
-from .varying import refuse_time_varying
 
 __all__ = ["read_model", "read_model_period", "write_model"]
 
@@ -34,6 +33,10 @@ MODEL_KEYS = ("A", "B", "C", "D", "Q", "R", "S", "G", "H", "T", "x0", "P0")
 # written with all their digits, far less than a record may need.
 MAX_MODEL_BYTES = 1 << 26
 _REQUIRED = ("A", "C", "Q", "R")
+# The keys that may hold a matrix per step (a time-varying model), and those of them that T
+# discretizes (continuous-time, so one matrix for the whole record).
+_PER_STEP = ("A", "B", "C", "D", "Q", "R", "S", "G", "H")
+_DISCRETIZED = ("A", "B", "G")
 
 
 class _DuplicateKey(Exception):
@@ -105,6 +108,30 @@ def _json_matrix(value: Any) -> np.ndarray | str:
     return np.array(rows, dtype=float).reshape(len(rows), lengths[0] if rows else 0)
 
 
+def _is_matrix_list(value: Any) -> bool:
+    """True for a list of matrices (some element is a list of lists): per-step matrices."""
+    return isinstance(value, list) and any(
+        isinstance(v, list) and any(isinstance(r, list) for r in v) for v in value)
+
+
+def _json_steps(value: list[Any]) -> np.ndarray | str:
+    """A list of matrices of one shape as an (N, ., .) array; otherwise the reason, naming the
+    step."""
+    steps = []
+    for k, step in enumerate(value):
+        if not (isinstance(step, list) and step and all(isinstance(r, list) for r in step)):
+            return (f"step {k}: expected a matrix (a list of rows) like every step of a per-step "
+                    f"matrix, got {_describe_json(step)}")
+        arr = _json_matrix(step)
+        if isinstance(arr, str):
+            return f"step {k}: {arr}"
+        if steps and arr.shape != steps[0].shape:
+            return (f"step {k}: expected the shape {steps[0].shape} of step 0, got "
+                    f"{arr.shape}; every step of a per-step matrix has the same shape")
+        steps.append(arr)
+    return np.stack(steps)
+
+
 @contextlib.contextmanager
 def _float_trouble_as_errors() -> Iterator[None]:
     """Overflow and invalid operations raise instead of warning (or passing silently)."""
@@ -126,6 +153,12 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     plain numbers (JSON numbers: ASCII digits only). Any other key is an error. The file must be
     a regular file of at most :data:`MAX_MODEL_BYTES`.
 
+    Any of ``A``, ``B``, ``C``, ``D``, ``Q``, ``R``, ``S``, ``G``, ``H`` may instead be given
+    per step, as a list of N matrices of one shape (each a list of rows, so a scalar over two
+    steps is ``[[[0.9]], [[0.8]]]``): the model is then time-varying with ``steps`` N, as
+    :class:`~xhat.LinearModel` takes a leading axis of N, and every per-step key must have the
+    same N. ``A``, ``B`` and ``G`` stay constant with ``T`` (which discretizes them).
+
     Parameters
     ----------
     path : path-like
@@ -140,9 +173,11 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     ------
     XhatError
         A :class:`~xhat.DataError` for an unreadable file, invalid JSON (with its line and
-        column), an unknown, missing or duplicate key, or a value that is not a matrix; for a
+        column), an unknown, missing or duplicate key, or a value that is not a matrix (for
+        a per-step matrix, naming the step: ``"m.json: line 3: C: step 2: ..."``); for a
         model that fails validation, the model's own error (:class:`~xhat.ShapeError`, ...)
-        with the file name in front, such as ``"m.json: Q: expected a symmetric matrix, ..."``.
+        with the file name in front, such as ``"m.json: Q: expected a symmetric matrix, ..."``
+        or, at step 3 of a per-step Q, ``"m.json: Q[3]: ..."``.
 
     Examples
     --------
@@ -155,6 +190,12 @@ def read_model(path: str | os.PathLike[str]) -> tuple[LinearModel, dict[str, np.
     >>> model, prior = read_model(path)
     >>> round(float(model.A[0, 0]), 6), sorted(prior)
     (0.904837, ['P0', 'x0'])
+    >>> spec["C"] = [[[0.1]], [[0.12]], [[0.14]]]  # the sensor's gain at each of three steps
+    >>> with open(path, "w") as fh:
+    ...     json.dump(spec, fh)
+    >>> model, _ = read_model(path)
+    >>> model.time_varying, model.steps, model.C.shape
+    (True, 3, (3, 1, 1))
     """
     model, prior, _ = read_model_period(path)
     return model, prior
@@ -214,7 +255,15 @@ def read_model_period(
                                 f"time, got {_describe_json(obj[key])}")
             values[key] = T
             continue
-        value = _json_matrix(obj[key])
+        if key in _PER_STEP and _is_matrix_list(obj[key]):
+            if key in _DISCRETIZED and obj.get("T") is not None:
+                raise DataError(f"{src}: {_key_line(text, key)}{key}: per-step matrices with T: "
+                                "T makes A, B and G continuous-time, discretized once for the "
+                                f"whole record; give {key} as one matrix, or the discrete-time "
+                                "per-step matrices without T")
+            value = _json_steps(obj[key])
+        else:
+            value = _json_matrix(obj[key])
         if isinstance(value, str):
             raise DataError(f"{src}: {_key_line(text, key)}{key}: {value}")
         values[key] = value
@@ -240,6 +289,9 @@ def read_model_period(
 
 
 def _json_value_text(arr: np.ndarray, indent: int) -> str:
+    if arr.ndim == 3:  # one matrix per step, each laid out as a constant one
+        steps = [_json_value_text(step, indent + 1) for step in arr]
+        return "[" + (",\n" + " " * (indent + 1)).join(steps) + "]"
     if arr.ndim < 2 or arr.shape[0] <= 1:
         return json.dumps(arr.tolist())
     rows = [json.dumps(row) for row in arr.tolist()]
@@ -251,7 +303,9 @@ def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None
     """Write a model file that :func:`read_model` reads back exactly, atomically.
 
     ``B`` is written when the model has inputs, ``D`` and ``S`` when they are nonzero; every
-    number is written with all its digits.
+    number is written with all its digits. A time-varying model's per-step matrices are
+    written per step (a list of N matrices), always, so that the model read back has the
+    same arrays, bit for bit and shape for shape.
 
     Parameters
     ----------
@@ -275,21 +329,28 @@ def write_model(path: str | os.PathLike[str], model: LinearModel, x0: Any = None
     >>> model, prior = read_model(path)
     >>> bool(np.array_equal(model.A, xhat.tank().A)), prior["P0"].tolist()
     (True, [[0.2]])
+    >>> tv = xhat.tank().replace(R=[[[0.1]], [[0.2]]])
+    >>> read_model(write_model(path, tv))[0].R.tolist()
+    [[[0.1]], [[0.2]]]
     """
     check_model(model)
-    refuse_time_varying(model, "a model file (constant matrices)")
+
+    def kept(X: np.ndarray) -> bool:
+        # a per-step matrix is written even when zero: read back, it keeps its steps
+        return X.ndim == 3 or bool(X.any())
+
     entries: dict[str, np.ndarray] = {"A": model.A}
-    if model.m:
+    if model.m or model.B.ndim == 3:
         entries["B"] = model.B
     entries["C"] = model.C
-    if model.D.any():
+    if kept(model.D):
         entries["D"] = model.D
     entries["Q"], entries["R"] = model.Q, model.R
-    if model.S.any():
+    if kept(model.S):
         entries["S"] = model.S
     if model.has_noise_inputs:
         entries["G"] = model.G
-        if model.H.any():
+        if kept(model.H):
             entries["H"] = model.H
     if x0 is not None:
         entries["x0"] = as_state(x0, "x0", model.n)

@@ -20,7 +20,6 @@ from ._validate import (
 from .exceptions import DataError, NumericalError, ShapeError
 from .kalman import covariance_sequence
 from .model import LinearModel, _frozen
-from .varying import refuse_time_varying
 
 __all__ = ["KalmanFilter"]
 
@@ -39,6 +38,26 @@ class _Step:
     nis: float
 
 
+@dataclass(frozen=True, eq=False)
+class _StepView:
+    """Step k of a time-varying model as the covariance recursion reads a model: each matrix
+    (1, ., .), a view of the model's own numbers (no copy, no second validation), so that the
+    one-step recursion runs the very kernel ``kalman_filter`` runs for every step."""
+
+    A: np.ndarray
+    C: np.ndarray
+    Qx: np.ndarray
+    Ry: np.ndarray
+    Sxy: np.ndarray
+    n: int
+    p: int
+
+
+def _at_step(X: np.ndarray, k: int) -> np.ndarray:
+    """Matrix X at step k as (1, ., .): its slice k when per step, else itself (zero stride)."""
+    return X[k:k + 1] if X.ndim == 3 else X[None]
+
+
 class KalmanFilter:
     """The time-varying Kalman filter of :func:`xhat.kalman_filter`, one sample at a time.
 
@@ -51,6 +70,12 @@ class KalmanFilter:
     compiled covariance recursion for one sample (with its checks for a variance lost to
     round-off and for overflow) and a few small numpy operations for the means: microseconds a
     step; for a whole record at once use :func:`xhat.kalman_filter`.
+
+    A time-varying model (``model.time_varying``) is run as :func:`xhat.kalman_filter` runs
+    it: update number k (counted from 0) uses the model's step k, ``A[k]``, ``B[k]``,
+    ``C[k]``, ``D[k]`` and the noise covariances of step k, so that the stream gives the
+    batch filter's estimates of the same record; an update past the model's ``steps`` is a
+    :class:`~xhat.ShapeError` that leaves the filter as it was.
 
     After each update the attributes below describe that step; they are read-only arrays
     (a new update replaces them, never writes into them). Before the first update the
@@ -100,12 +125,21 @@ class KalmanFilter:
     >>> r = xhat.kalman_filter(xhat.tank(), [2.0, np.nan, 2.1], np.ones(3), x0=10.0, P0=0.2)
     >>> bool(np.allclose(x_next, r.predicted_means[-1], rtol=1e-12))
     True
+
+    A time-varying model, here a sensor whose gain drifts over three samples:
+
+    >>> tv = xhat.tank().replace(C=[[[0.1]], [[0.12]], [[0.14]]])
+    >>> kf = xhat.KalmanFilter(tv, x0=10.0, P0=0.2)
+    >>> for y_k in [2.0, np.nan, 2.1]:
+    ...     x_next = kf.update(y_k, 1.0)
+    >>> r = xhat.kalman_filter(tv, [2.0, np.nan, 2.1], np.ones(3), x0=10.0, P0=0.2)
+    >>> bool(np.allclose(x_next, r.predicted_means[-1], rtol=1e-12)), kf.steps_left
+    (True, 0)
     """
 
     def __init__(self, model: LinearModel, *, x0: Any, P0: Any,
                  inputs: str = "complete") -> None:
         check_model(model)
-        refuse_time_varying(model, "KalmanFilter (for now: use kalman_filter)")
         self._model = model
         self._hold = as_input_policy(inputs) == "hold"
         self._u: np.ndarray | None = None  # the last input given, for inputs="hold"
@@ -116,7 +150,8 @@ class KalmanFilter:
 
     def __repr__(self) -> str:
         m = self._model
-        return f"KalmanFilter(n={m.n}, p={m.p}, m={m.m}, count={self._count})"
+        steps = f", steps={m.steps}" if m.time_varying else ""
+        return f"KalmanFilter(n={m.n}, p={m.p}, m={m.m}{steps}, count={self._count})"
 
     @property
     def model(self) -> LinearModel:
@@ -127,6 +162,20 @@ class KalmanFilter:
     def count(self) -> int:
         """Number of updates so far."""
         return self._count
+
+    @property
+    def steps_left(self) -> int | None:
+        """Updates a time-varying model has steps for (``steps - count``); None when the
+        model is time-invariant (no end).
+
+        Examples
+        --------
+        >>> import xhat
+        >>> xhat.KalmanFilter(xhat.tank(), x0=10.0, P0=0.2).steps_left is None
+        True
+        """
+        steps = self._model.steps
+        return None if steps is None else steps - self._count
 
     @property
     def predicted_mean(self) -> np.ndarray:
@@ -188,7 +237,8 @@ class KalmanFilter:
         ------
         ShapeError, DataError
             For a measurement or input of the wrong shape, or not finite (NaN in ``y_k``
-            excepted). The filter is left as it was.
+            excepted); a ShapeError too for an update past the steps of a time-varying model.
+            The filter is left as it was.
         NumericalError
             When the step breaks down (innovation covariance not positive definite, a
             variance lost to round-off, an overflow). The filter is left as it was;
@@ -202,6 +252,10 @@ class KalmanFilter:
         (11.129045, 9.803922)
         """
         model = self._model
+        if model.steps is not None and self._count >= model.steps:
+            raise ShapeError(f"y_k: sample {self._count} is past the end of the time-varying "
+                             f"model, which has {model.steps} steps (samples 0 to "
+                             f"{model.steps - 1}); the filter is left at its last update")
         y = _measurement(y_k, model.p)
         held = (self._u if self._u is not None else np.full(model.m, np.nan)) if self._hold \
             else None
@@ -266,14 +320,21 @@ def _step(model: LinearModel, x: np.ndarray, P: np.ndarray, y: np.ndarray, u: np
           k: int) -> tuple[_Step, np.ndarray, np.ndarray]:
     """One step of ``kalman_filter``: its own compiled covariance recursion run for one sample
     (Joseph forms, and the same checks for a variance lost to round-off or an overflow), then
-    the means."""
+    the means. A time-varying model's step k is read as ``xhat.varying`` reads it."""
     obs = ~np.isnan(y)
-    cov = covariance_sequence(model, P, obs[None], 1, first=k)
-    innovation = y - model.C @ x - model.D @ u
+    if model.time_varying:
+        view = _StepView(*(_at_step(X, k) for X in (model.A, model.C, model.Qx, model.Ry,
+                                                      model.Sxy)), model.n, model.p)
+        cov = covariance_sequence(view, P, obs[None], 1, first=k)  # type: ignore[arg-type]
+        A, B, C, D = (_at_step(X, k)[0] for X in (model.A, model.B, model.C, model.D))
+    else:
+        cov = covariance_sequence(model, P, obs[None], 1, first=k)
+        A, B, C, D = model.A, model.B, model.C, model.D
+    innovation = y - C @ x - D @ u
     e = np.where(obs, innovation, 0.0)
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
         x_filtered = x + cov.M[0] @ e
-        x_next = model.A @ x + model.B @ u + cov.G[0] @ e
+        x_next = A @ x + B @ u + cov.G[0] @ e
         nis = float(e @ cov.W[0] @ e) if obs.any() else np.nan
     for what, value in (("state estimate", x_next), ("filtered state estimate", x_filtered)):
         if not all_finite(value):
