@@ -107,6 +107,9 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
     Arguments that do not depend on the data (the model, ``P0``, ``method``, shared NumPy
     inputs ...) are checked now, by running ``func`` on one series of zeros; the data are
     checked as each chunk runs, so an error in them surfaces when the result is computed.
+    Per-series models are checked now for their type, dimensions and count, and the probe
+    runs one of them (one that needs inputs, if any does); what only another model could
+    refuse (a time-varying one of another length, say) surfaces when its chunk runs.
 
     Examples
     --------
