@@ -209,3 +209,20 @@ def test_a_steady_arrival_is_refused_for_a_time_varying_model():
     with pytest.raises(xhat.ShapeError, match=rf"arrival: 'steady' .* time-varying model "
                                               rf"\({N} steps"):
         xhat.MovingHorizonEstimator(model, 4, x0=X0, P0=P0, arrival="steady")
+
+
+@pytest.mark.parametrize("varying", [False, True])
+def test_a_kalman_arrival_that_loses_definiteness_is_a_numerical_error(varying):
+    # a huge prior and an exact sensor (as tests/test_robustness.py's filter): the arrival
+    # covariance's step stops before writing P(2|1), which must not be read
+    A, C = np.array([[1.0, 1.0], [0.0, 1.0]]), np.array([[1.0, 0.0]])
+    model = xhat.LinearModel(np.stack([A] * 8) if varying else A, None, C,
+                             Q=np.zeros((2, 2)), R=1e-12)
+    y = np.arange(8.0)
+    mhe = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e12 * np.eye(2))
+    with pytest.raises(xhat.NumericalError, match=r"arrival covariance's recursion lost "
+                                                  r"definiteness at sample 1.*'fixed'"):
+        mhe.run(y)
+    fixed = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e12 * np.eye(2),
+                                        arrival="fixed").run(y)
+    assert np.all(np.isfinite(fixed.means))

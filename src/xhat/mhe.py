@@ -38,6 +38,13 @@ grows from the first sample, holds a missing measurement, or the arrival weight 
 assembled and solved afresh in its block-tridiagonal form, in O(L n^3) for L samples (with
 singular noise, its banded KKT system by a sparse LU, also linear in L).
 
+A time-varying model (some matrix per step, ``model.time_varying``) has sample k, counted from
+the estimator's start, use its step k; the stream ends at its ``steps``. No two of its windows
+share their matrices, so each is assembled from its own steps' blocks and solved afresh as above
+(:mod:`xhat._mhe_varying`), never by a map, in O(L n^3); ``"kalman"`` runs the time-varying
+filter's covariance step by step, and ``"steady"``, which has no meaning without a steady state,
+is refused.
+
 Memory is linear in the horizon: the buffers grow with the samples actually received, the
 unconstrained map comes from block-tridiagonal solves (one ``n x L (p + m)`` matrix is kept), and
 only the full window's map is kept. A horizon whose buffers could not fit in this machine's memory
@@ -162,7 +169,9 @@ class MovingHorizonEstimator:
     model : LinearModel
         The window cost weighs the joint noise by ``[[Qx, Sxy], [Sxy', Ry]]^-1``; a singular
         one (noise through G, q < n) confines each step's noise to its own space, as
-        :func:`~xhat.batch_estimate` does (see the module documentation).
+        :func:`~xhat.batch_estimate` does (see the module documentation). A time-varying
+        model's step k serves sample k: it takes at most ``model.steps`` samples, and
+        :meth:`run` records of exactly that many.
     horizon : int
         Window length ``Nw >= 1``; before ``Nw`` samples have arrived the window grows from
         the first sample. Memory grows with the samples received, up to a size linear in
@@ -185,7 +194,8 @@ class MovingHorizonEstimator:
     ShapeError
         A wrong argument: ``horizon`` not an integer >= 1, or so long that the estimator's
         buffers (linear in it) would not fit in this machine's memory (the message gives the
-        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type.
+        size); ``x0``, ``P0`` or ``constraints`` of the wrong shape or type;
+        ``arrival="steady"`` for a time-varying model.
     DataError
         ``x0`` or ``P0`` with non-finite values or numbers too large for a float.
     NotDetectableError
@@ -293,7 +303,8 @@ class MovingHorizonEstimator:
         Raises
         ------
         ShapeError
-            ``y_k`` or ``u_k`` of the wrong size or not real numbers; ``u_k`` missing.
+            ``y_k`` or ``u_k`` of the wrong size or not real numbers; ``u_k`` missing; a
+            sample past a time-varying model's steps.
         DataError
             An infinite ``y_k`` (use NaN for a missing value), a non-finite ``u_k``, a number
             too large for a float.
@@ -395,7 +406,8 @@ class MovingHorizonEstimator:
         Raises
         ------
         ShapeError, DataError, InfeasibleError, NumericalError, SolverError
-            As :meth:`update`; also for a batch without any series or samples. A window that
+            As :meth:`update`; also for a batch without any series or samples, or a record
+            whose length is not a time-varying model's steps. A window that
             fails stops the run (the message names the sample).
 
         Examples
