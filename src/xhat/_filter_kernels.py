@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from . import _steady_tail
 from ._kernels import (
     as_steps,
     kernel_jit,
@@ -383,18 +384,30 @@ def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, 
     ``y`` (S, N, p), ``u`` (S or 1, N, m), ``x0`` (S or 1, n); outputs ``xp`` (S, N+1, n),
     ``xf`` (S, N, n) when ``keep_filtered``, ``innov`` (S, N, p) (or (S, 0, p) to skip),
     ``loglik`` (S,). Step k uses the gains of step ``min(k, K - 1)``; NaN in y is missing.
-    A, B, C and D are constant (2-D) or per step (``as_steps``).
+    A, B, C and D are constant (2-D) or per step (``as_steps``). A long converged tail of a
+    small model runs in ``_steady_tail``'s kernel compiled for its sizes (the same bits).
     """
+    nser, N, p = y.shape
+    start = max(K - 1, 0)
+    tail = A.ndim == 2 and B.ndim == 2 and C.ndim == 2 and D.ndim == 2 and start < N and \
+        _steady_tail.use_tail(A.shape[0], p, B.shape[1], nser * (N - start))
     means_pass_steps(as_steps(A), as_steps(B), as_steps(C), as_steps(D), G, M, W, logdet, K,
-                     y, u, x0, xp, xf, innov, loglik, keep_filtered)
+                     y, u, x0, xp, xf, innov, loglik, keep_filtered, start if tail else N)
+    if tail:
+        j = K - 1
+        _steady_tail.steady_tail(A, B, C, D, G[j], M[j], W[j], logdet[j], y, u, xp, xf, innov,
+                                 loglik, start, keep_filtered)
 
 
 @_jit
 def means_pass_steps(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik,
-                     keep_filtered):
+                     keep_filtered, stop=-1):
     """``means_pass`` with step k's matrices, each (N or 1, ., .), and the gains of step
-    ``min(k, K - 1)``."""
+    ``min(k, K - 1)``; only steps before ``stop`` when it is given (``xp[:, stop]`` then
+    holds the next prediction and ``loglik`` the sum so far)."""
     nser, N, p = y.shape
+    if stop >= 0:
+        N = stop
     n = xp.shape[2]
     m = u.shape[2]
     keep_innov = innov.shape[1] > 0
