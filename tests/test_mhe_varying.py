@@ -188,6 +188,7 @@ def test_a_stream_past_the_model_steps_is_refused_and_changes_nothing():
                                                   rf"model's {N} steps"):
             mhe.update(y[0], u[0])
     assert mhe.last_active is False
+    assert len(mhe._problem.blocks) <= 4  # the step blocks kept: the window's, not the model's
     np.testing.assert_array_equal(last, mhe.run(y, u).means[-1])
 
 

@@ -9,12 +9,13 @@ own steps' blocks and solved afresh, as a time-invariant window outside the fast
 a step's noise covariance or the arrival covariance is singular, and with constraints the same
 scaled window QP (DAQP while small, the sparse solvers past that). That is O(L n^3) for a window
 of L samples, linear in the horizon. The blocks of one step and observation pattern are
-computed once and kept, since each step serves up to ``horizon`` windows and every series of a
-:meth:`~xhat.MovingHorizonEstimator.run`.
+computed once and kept while the window holds that step (each step serves up to ``horizon``
+windows): memory stays linear in the horizon, not in the model's steps.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,9 +72,10 @@ def steps(model: LinearModel, first: int, count: int | None = None) -> Steps:
 class VaryingProblem:
     """What every window of one estimator of a time-varying model shares: the model, the
     constraints (None, or not empty), their layout (:func:`xhat._mhe_window.constraint_layout`),
-    the bytes a dense window QP may take, and the step blocks computed so far, by step and
-    observation pattern. ``singular`` is False: whether a window carries equalities is decided
-    per step (a time-varying noise covariance may be singular at some steps only)."""
+    the bytes a dense window QP may take, and the step blocks of the current window, by step
+    and observation pattern, oldest first. ``singular`` is False: whether a window carries
+    equalities is decided per step (a time-varying noise covariance may be singular at some
+    steps only)."""
 
     model: LinearModel
     n: int
@@ -84,7 +86,7 @@ class VaryingProblem:
     rows_per_sample: int
     dense_budget: int
     singular: bool = False
-    blocks: dict = field(default_factory=dict, repr=False)
+    blocks: OrderedDict = field(default_factory=OrderedDict, repr=False)
 
     def step_blocks(self, k: int, observed: np.ndarray) -> dict[str, np.ndarray]:
         """The normal-equation blocks of step k with outputs ``observed`` (p,) bool, and its
@@ -94,6 +96,14 @@ class VaryingProblem:
         if got is None:
             got = self.blocks[key] = _step_weights(steps(self.model, k), observed)
         return got
+
+    def forget(self, first: int, last: int) -> None:
+        """Drop the oldest blocks outside steps ``first .. last`` (the window's): those of
+        steps no later window reads, or of an earlier series of the same run, so that what is
+        kept stays within the horizon however long the model."""
+        blocks = self.blocks
+        while blocks and not first <= next(iter(blocks))[0] <= last:
+            blocks.popitem(last=False)
 
 
 def varying_problem(model: LinearModel, constraints: Constraints | None) -> VaryingProblem:
@@ -156,6 +166,7 @@ def solve_varying_window(w: VaryingProblem, window: np.ndarray, s: int, xbar: np
     y_w = np.ascontiguousarray(window[:, :p])
     u_w = np.ascontiguousarray(window[:, p:])
     observed = ~np.isnan(y_w)
+    w.forget(s, s + L - 1)
     blocks = [w.step_blocks(s + j, observed[j]) for j in range(L)]
     stack = {key: np.ascontiguousarray(np.array([b[key] for b in blocks])) for key in _KEYS}
     Pinv, Ea = weight
