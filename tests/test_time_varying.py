@@ -425,8 +425,7 @@ def test_estimators_without_a_steady_state_refuse_a_time_varying_model():
     with pytest.raises(xhat.ShapeError, match=r"models\[1\]: robust_gain"):
         xhat.robust_gain([xhat.tank(), xhat.LinearModel(np.full((3, 1, 1), 0.9), 1.0, 0.1,
                                                         Q=0.1, R=0.1)])
-    with pytest.raises(xhat.ShapeError, match=r"moving horizon estimator \(for now\)"):
-        xhat.MovingHorizonEstimator(model, 5, x0=X0, P0=P0)
+    # (the moving horizon estimator takes it: tests/test_mhe_varying.py)
     with pytest.raises(xhat.ShapeError, match="batch_problem needs a time-invariant"):
         xhat.batch_problem(model, y, u, x0=X0, P0=P0)
     # (constrained full information takes it: tests/test_varying_constrained.py)
@@ -434,16 +433,10 @@ def test_estimators_without_a_steady_state_refuse_a_time_varying_model():
         model.to_control()
 
 
-def test_streams_forecasts_and_model_files_refuse_a_time_varying_model(tmp_path):
-    from xhat.modelfile import write_model
-
+def test_forecasts_past_a_time_varying_model_are_refused():
+    # (KalmanFilter and model files take time-varying models: tests/test_streaming_varying.py)
     model = varying_model(24)
     _, y, u = data_for(model, 25)
-    with pytest.raises(xhat.ShapeError, match=r"model: KalmanFilter \(for now"):
-        xhat.KalmanFilter(model, x0=X0, P0=P0)
     r = xhat.kalman_filter(model, y, u, x0=X0, P0=P0)
     with pytest.raises(xhat.ShapeError, match=r"model: forecast \(past the model's steps\)"):
         xhat.forecast(model, r, 3, u[:3])
-    with pytest.raises(xhat.ShapeError, match=r"model: a model file"):
-        write_model(tmp_path / "m.json", model)
-    assert not (tmp_path / "m.json").exists()
