@@ -462,7 +462,7 @@ def test_continuous_model_is_discretized(tmp_path):
          r"A: expected numbers, got a string '\"x\"' in row 0, column 1"),
         (_two_state(A="1+2j"), xhat.DataError, r"A: expected a number or a matrix.*string"),
         (_two_state(A=[[0.9, 0.1], [0.0]]), xhat.DataError, "rows of different lengths"),
-        (_two_state(A=[[[0.9]]]), xhat.ShapeError, r"per-step A, shape \(1, 1, 1\)"),
+        (_two_state(A=[[[0.9]]]), xhat.ShapeError, r"m.json: Incompatible dimensions of B"),
         (_two_state(A=[[True, 0], [0, 1]]), xhat.DataError, "got a boolean"),
         (_two_state(T=-1), xhat.DataError, "T: expected a positive sample time"),
         (_two_state(T=[1]), xhat.DataError, "T: expected a positive sample time"),
