@@ -544,6 +544,7 @@ def _announce_compiling() -> None:
         _kernels,
         _large_kernels,
         _mhe_kernels,
+        _steady_tail,
         _varying_kernels,
     )
 
@@ -560,7 +561,7 @@ def _announce_compiling() -> None:
         cache.load_overload = load_or_say  # type: ignore[method-assign]
 
     for module in (_filter_kernels, _kernels, _batch_kernels, _large_kernels, _mhe_kernels,
-                   _varying_kernels):
+                   _steady_tail, _varying_kernels):
         for value in vars(module).values():
             cache = getattr(value, "_cache", None)  # a numba dispatcher's (NullCache: no cache)
             if isinstance(cache, Cache) and id(cache) not in _WATCHED:
