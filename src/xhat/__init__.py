@@ -21,6 +21,8 @@ _WHERE = {
     "DataError": "exceptions", "InfeasibleError": "exceptions",
     "NotDetectableError": "exceptions", "NumericalError": "exceptions",
     "ShapeError": "exceptions", "SolverError": "exceptions", "XhatError": "exceptions",
+    "XhatWarning": "exceptions",
+    "NoiseFit": "fit", "fit_noise": "fit",
     "KalmanResult": "kalman", "kalman_filter": "kalman",
     "LMIDesign": "lmi", "lmi_gain": "lmi", "robust_gain": "lmi",
     "MHEResult": "mhe", "MovingHorizonEstimator": "mhe",
@@ -49,6 +51,7 @@ __all__ = [
     "LinearModel",
     "MHEResult",
     "MovingHorizonEstimator",
+    "NoiseFit",
     "NotDetectableError",
     "NumericalError",
     "ShapeError",
@@ -57,9 +60,11 @@ __all__ = [
     "SteadyState",
     "Trajectory",
     "XhatError",
+    "XhatWarning",
     "batch_estimate",
     "batch_problem",
     "diagnostics",
+    "fit_noise",
     "forecast",
     "get_workers",
     "kalman",
@@ -119,7 +124,9 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         ShapeError,
         SolverError,
         XhatError,
+        XhatWarning,
     )
+    from .fit import NoiseFit, fit_noise
     from .forecast import Forecast, forecast
     from .frames import on_grid, to_pandas
     from .kalman import KalmanResult, kalman_filter

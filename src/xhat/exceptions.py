@@ -20,6 +20,7 @@ __all__ = [
     "ShapeError",
     "SolverError",
     "XhatError",
+    "XhatWarning",
 ]
 
 
@@ -50,3 +51,8 @@ class InfeasibleError(XhatError, ValueError):
 class SolverError(XhatError, RuntimeError):
     """A solver broke down on a well-posed problem (not caused by the input: every fallback
     failed too). Infeasible problems raise :class:`InfeasibleError` instead."""
+
+
+class XhatWarning(UserWarning):
+    """A result that is returned but should not be trusted as it stands (a fit that did not
+    converge within its iterations, standard errors that do not exist)."""

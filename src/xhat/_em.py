@@ -1,0 +1,126 @@
+"""The E-step of the noise fit: smoothed second moments of the noise from the RTS smoother.
+
+The complete data are the prior state ``x[0]`` and the noise ``z[k] = [w[k]; v[k]]``
+(Shumway and Stoffer 1982; with missing measurements, 2000): with G of full column rank,
+``w[k] = G^+ (x[k+1] - A x[k] - B u[k])`` and ``v[k] = y[k] - C x[k] - D u[k] - H w[k]`` are
+linear in the pair ``(x[k], x[k+1])``, whose posterior the smoother gives (the lag-one covariance
+is ``J[k] P(k+1|N)``). A missing component of ``v[k]`` is no function of the states: given the
+rest of ``z[k]`` it is Gaussian under the current parameters, which is where it enters.
+The same statistics give the M-step (closed form) and, by Fisher's identity, the score.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .kalman import kalman_filter
+from .model import LinearModel
+from .smoother import _gains, smooth_filtered
+
+__all__ = ["Statistics", "expected_statistics", "structured"]
+
+
+@dataclass(frozen=True)
+class Statistics:
+    """What one E-step gives: the log-likelihood of the observed data, ``sum_k E[z z' | Y]``
+    over the ``steps`` noise samples, and the smoothed prior states of the series."""
+
+    log_likelihood: float
+    second_moment: np.ndarray  # (q+p, q+p)
+    steps: int
+    first_means: np.ndarray  # (S, n): x(0|N-1) of each series
+    first_covariances: np.ndarray  # (S, n, n)
+
+
+def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
+                        P0: Any) -> Statistics:
+    """The E-step over series ``y3`` (S, N, p) with inputs ``u3`` (1 or S, N, m), prior means
+    ``x0`` (1 or S, n) and the prior covariance ``P0``."""
+    S, N, p = y3.shape
+    n, q = model.n, model.q
+    shared_u = u3.shape[0] == 1
+    filt = kalman_filter(model, y3, u3[0] if shared_u else u3,
+                         x0=x0[0] if x0.shape[0] == 1 else x0, P0=P0)
+    gains: list[np.ndarray] = []
+
+    def keep(m: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        J, Ps = _gains(m, innovations, Pp, Pf)
+        gains.append(J)
+        return J, Ps
+
+    smooth = smooth_filtered(model, filt, keep)
+    xs = smooth.means.reshape(S, N + 1, n)
+    Ps = np.broadcast_to(smooth.covariances, (S, N + 1, n, n))
+    Gp = np.linalg.pinv(model.G)
+    # z = L [x[k]; x[k+1]] + c[k]
+    Lw = Gp @ np.hstack([-model.A, np.eye(n)])
+    Lv = np.hstack([-model.C, np.zeros((model.p, n))]) - model.H @ Lw
+    L = np.vstack([Lw, Lv])
+    noise = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    total = np.zeros((q + p, q + p))
+    pair = np.empty((N, 2 * n, 2 * n))
+    for s in range(S):
+        J = gains[s if len(gains) > 1 else 0]
+        us = u3[0 if shared_u else s]
+        if s == 0 or len(gains) > 1:
+            pair[:, :n, :n] = Ps[s, :-1]
+            pair[:, n:, n:] = Ps[s, 1:]
+            pair[:, :n, n:] = J @ Ps[s, 1:]
+            pair[:, n:, :n] = np.swapaxes(pair[:, :n, n:], 1, 2)
+        observed = ~np.isnan(y3[s])
+        cw = -(us @ (Gp @ model.B).T)
+        cv = np.where(observed, y3[s], 0.0) - us @ model.D.T - cw @ model.H.T
+        mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
+        patterns, which = np.unique(observed, axis=0, return_inverse=True)
+        which = which.reshape(-1)
+        for i, pattern in enumerate(patterns):
+            rows = which == i
+            total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
+                                     np.concatenate([np.ones(q, bool), pattern]))
+    loglik = float(np.sum(filt.log_likelihood))
+    return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(),
+                      np.array(Ps[:, 0]))
+
+
+def _pattern_moment(L: np.ndarray, noise: np.ndarray, pair_sum: np.ndarray, mean: np.ndarray,
+                    known: np.ndarray) -> np.ndarray:
+    """``sum E[z z']`` over the steps of one missing pattern: ``known`` marks the components of
+    z that are functions of the states and data, the others are regressed on them under the
+    current noise covariance."""
+    a = np.flatnonzero(known)
+    ma = mean[:, a]
+    Ea = L[a] @ pair_sum @ L[a].T + ma.T @ ma
+    if a.size == len(known):
+        return Ea
+    miss = np.flatnonzero(~known)
+    # Gamma = noise[m, a] noise[a, a]^+ (a singular Q gives the regression on its range)
+    Gamma = noise[np.ix_(miss, a)] @ np.linalg.pinv(noise[np.ix_(a, a)], hermitian=True)
+    T = np.zeros((len(known), a.size))
+    T[a, np.arange(a.size)] = 1.0
+    T[miss] = Gamma
+    out = T @ Ea @ T.T
+    residual = noise[np.ix_(miss, miss)] - Gamma @ noise[np.ix_(a, miss)]
+    out[np.ix_(miss, miss)] += len(mean) * residual
+    return out
+
+
+def structured(M: np.ndarray, base: np.ndarray, structure: str) -> np.ndarray:
+    """The maximizer of ``-log|X| - tr(X^-1 M)`` over the structure: M itself ("full"), its
+    diagonal ("diagonal"), or ``c base`` with ``c = tr(base^+ M) / rank(base)`` ("scalar")."""
+    M = 0.5 * (M + M.T)
+    if structure == "diagonal":
+        return np.diag(np.diag(M))
+    if structure == "scalar":
+        return scalar_multiple(M, base) * base
+    return M
+
+
+def scalar_multiple(M: np.ndarray, base: np.ndarray) -> float:
+    """``tr(base^+ M) / rank(base)``: the multiple of ``base`` nearest M in likelihood."""
+    pinv = np.linalg.pinv(base, hermitian=True)
+    rank = round(float(np.trace(pinv @ base)))
+    return float(np.trace(pinv @ M)) / max(rank, 1)

@@ -1,0 +1,347 @@
+"""The parameters of a noise fit, their score by Fisher's identity, direct maximum likelihood
+and the standard errors from the observed information.
+
+Three coordinate systems for the same parameters, block by block (Q, R, or the joint
+``[[Q, S], [S', R]]`` when S is fitted, then x0, P0):
+
+* the parameter dict: ``{"Q": (q, q), "R": (p, p), "S": (q, p), "x0": (1 or S, n),
+  "P0": (n, n)}``, what the model and the filter read;
+* natural: the free entries (upper triangle of a full covariance, the diagonal of a diagonal
+  one, the multiple c of a scalar one, every entry of S and x0), where the standard errors are;
+* unconstrained: a Cholesky factor with log diagonal, log variances, log c, in which the
+  optimizer moves and every point is a valid covariance.
+
+The score is the gradient of the EM Q-function at the current parameters (Fisher's identity),
+``dl/dSigma = -(N Sigma^-1 - Sigma^-1 M Sigma^-1) / 2`` with ``M = sum E[z z' | Y]``; no finite
+differences of the likelihood.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from ._em import Statistics, scalar_multiple
+from .exceptions import XhatError, XhatWarning
+
+__all__ = ["Blocks", "maximize", "score_matrices", "standard_errors"]
+
+
+@dataclass(frozen=True)
+class Blocks:
+    """Which parameters are free and how: ``structure`` per fitted name, the given matrices
+    (``base``, what "scalar" multiplies), the sizes q and p."""
+
+    fit: tuple[str, ...]
+    structure: dict[str, str]
+    base: dict[str, np.ndarray]
+    q: int
+    p: int
+
+    @property
+    def joint(self) -> bool:
+        return "S" in self.fit
+
+    def names(self) -> list[str]:
+        return [name for name in ("Q", "R", "S", "x0", "P0") if name in self.fit]
+
+
+def score_matrices(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray]
+                   ) -> dict[str, np.ndarray]:
+    """``dl/dX`` for every fitted X, symmetric for a covariance (``dl = tr(G dX)`` over
+    symmetric dX), by Fisher's identity from the E-step's statistics."""
+    q, N, M = blocks.q, stats.steps, stats.second_moment
+    out: dict[str, np.ndarray] = {}
+    if blocks.joint:
+        G = _gaussian_score(np.block([[params["Q"], params["S"]],
+                                      [params["S"].T, params["R"]]]), M, N)
+        out.update(Q=G[:q, :q], R=G[q:, q:], S=2.0 * G[:q, q:])
+    else:
+        if "Q" in blocks.fit:
+            out["Q"] = _gaussian_score(params["Q"], M[:q, :q], N)
+        if "R" in blocks.fit:
+            out["R"] = _gaussian_score(params["R"], M[q:, q:], N)
+    if "x0" in blocks.fit or "P0" in blocks.fit:
+        P0 = params["P0"]
+        Pinv = np.linalg.pinv(P0, hermitian=True)
+        d = stats.first_means - params["x0"]
+        if "x0" in blocks.fit:
+            out["x0"] = Pinv @ d.sum(axis=0)
+        if "P0" in blocks.fit:
+            E0 = stats.first_covariances.sum(axis=0) + d.T @ d
+            out["P0"] = -0.5 * (len(d) * Pinv - Pinv @ E0 @ Pinv)
+    return out
+
+
+def _gaussian_score(Sigma: np.ndarray, M: np.ndarray, N: int) -> np.ndarray:
+    Si = np.linalg.inv(Sigma)
+    G = -0.5 * (N * Si - Si @ M @ Si)
+    return 0.5 * (G + G.T)
+
+
+# ---- natural coordinates ------------------------------------------------------------------
+
+def _kind(blocks: Blocks, name: str) -> str:
+    return "vector" if name in ("S", "x0") else blocks.structure[name]
+
+
+def natural(blocks: Blocks, params: dict[str, np.ndarray]) -> np.ndarray:
+    parts = []
+    for name in blocks.names():
+        X, kind = params[name], _kind(blocks, name)
+        if kind == "vector":
+            parts.append(X.ravel())
+        elif kind == "full":
+            parts.append(X[np.triu_indices(len(X))])
+        elif kind == "diagonal":
+            parts.append(np.diag(X).copy())
+        else:
+            parts.append(np.array([scalar_multiple(X, blocks.base[name])]))
+    return np.concatenate(parts)
+
+
+def from_natural(blocks: Blocks, theta: np.ndarray, params: dict[str, np.ndarray]
+                 ) -> dict[str, np.ndarray]:
+    out, i = dict(params), 0
+    for name in blocks.names():
+        X, kind = params[name], _kind(blocks, name)
+        if kind == "vector":
+            out[name] = theta[i:i + X.size].reshape(X.shape)
+            i += X.size
+        elif kind == "full":
+            iu = np.triu_indices(len(X))
+            Y = np.zeros_like(X)
+            Y[iu] = theta[i:i + len(iu[0])]
+            out[name] = Y + np.triu(Y, 1).T
+            i += len(iu[0])
+        elif kind == "diagonal":
+            out[name] = np.diag(theta[i:i + len(X)])
+            i += len(X)
+        else:
+            out[name] = theta[i] * blocks.base[name]
+            i += 1
+    return out
+
+
+def natural_score(blocks: Blocks, G: dict[str, np.ndarray]) -> np.ndarray:
+    parts = []
+    for name in blocks.names():
+        X, kind = G[name], _kind(blocks, name)
+        if kind == "vector":
+            parts.append(X.ravel())
+        elif kind == "full":
+            iu = np.triu_indices(len(X))
+            parts.append(X[iu] * np.where(iu[0] == iu[1], 1.0, 2.0))
+        elif kind == "diagonal":
+            parts.append(np.diag(X).copy())
+        else:
+            parts.append(np.array([np.sum(X * blocks.base[name])]))
+    return np.concatenate(parts)
+
+
+def natural_steps(blocks: Blocks, params: dict[str, np.ndarray]) -> np.ndarray:
+    """Finite-difference steps in natural coordinates, each 1e-4 of its parameter's own scale
+    (the standard deviations an entry is made of), so that they are free of units."""
+    parts = []
+    for name in blocks.names():
+        X, kind = params[name], _kind(blocks, name)
+        if name == "x0":
+            parts.append(np.sqrt(np.diag(params["P0"])))
+        elif name == "S":
+            parts.append(np.sqrt(np.outer(np.diag(params["Q"]), np.diag(params["R"]))).ravel())
+        elif kind == "full":
+            d = np.sqrt(np.diag(X))
+            parts.append(np.outer(d, d)[np.triu_indices(len(X))])
+        elif kind == "diagonal":
+            parts.append(np.diag(X).copy())
+        else:
+            parts.append(np.array([scalar_multiple(X, blocks.base[name])]))
+    return 1e-4 * np.concatenate(parts)
+
+
+def shaped_errors(blocks: Blocks, se: np.ndarray, params: dict[str, np.ndarray]
+                  ) -> dict[str, np.ndarray]:
+    """Standard errors in natural coordinates as arrays shaped like the parameters (zero for an
+    entry held at zero by the structure; ``se(c) |base|`` for a scalar multiple)."""
+    zero = {name: np.zeros_like(params[name]) for name in blocks.names()}
+    out = from_natural(blocks, se, zero)
+    for name in blocks.names():
+        if _kind(blocks, name) == "scalar":
+            out[name] = np.abs(out[name])
+        if name == "x0":
+            out[name] = out[name].reshape(-1)
+    return out
+
+
+# ---- unconstrained coordinates ------------------------------------------------------------
+
+def _joint(params: dict[str, np.ndarray]) -> np.ndarray:
+    return np.block([[params["Q"], params["S"]], [params["S"].T, params["R"]]])
+
+
+def _matrix_blocks(blocks: Blocks) -> list[tuple[str, str]]:
+    """(name, kind) in unconstrained order: the joint "QRS" replaces Q, R and S."""
+    out = [("QRS", "full")] if blocks.joint else []
+    for name in blocks.names():
+        if blocks.joint and name in ("Q", "R", "S"):
+            continue
+        out.append((name, _kind(blocks, name)))
+    return out
+
+
+def unconstrained(blocks: Blocks, params: dict[str, np.ndarray]) -> np.ndarray:
+    parts = []
+    for name, kind in _matrix_blocks(blocks):
+        X = _joint(params) if name == "QRS" else params[name]
+        if kind == "vector":
+            parts.append(X.ravel())
+        elif kind == "full":
+            L = np.linalg.cholesky(X)
+            il = np.tril_indices(len(X))
+            L[np.diag_indices(len(X))] = np.log(np.diag(L))
+            parts.append(L[il])
+        elif kind == "diagonal":
+            parts.append(np.log(np.diag(X)))
+        else:
+            parts.append(np.array([np.log(scalar_multiple(X, blocks.base[name]))]))
+    return np.concatenate(parts)
+
+
+def from_unconstrained(blocks: Blocks, phi: np.ndarray, params: dict[str, np.ndarray]
+                       ) -> dict[str, np.ndarray]:
+    out, i, q = dict(params), 0, blocks.q
+    for name, kind in _matrix_blocks(blocks):
+        X = _joint(params) if name == "QRS" else params[name]
+        if kind == "vector":
+            out[name] = phi[i:i + X.size].reshape(X.shape)
+            i += X.size
+            continue
+        if kind == "full":
+            il = np.tril_indices(len(X))
+            L = np.zeros_like(X)
+            L[il] = phi[i:i + len(il[0])]
+            L[np.diag_indices(len(X))] = np.exp(np.diag(L))
+            Y = L @ L.T
+            i += len(il[0])
+        elif kind == "diagonal":
+            Y = np.diag(np.exp(phi[i:i + len(X)]))
+            i += len(X)
+        else:
+            Y = np.exp(phi[i]) * blocks.base[name]
+            i += 1
+        if name == "QRS":
+            out.update(Q=Y[:q, :q], R=Y[q:, q:], S=Y[:q, q:])
+        else:
+            out[name] = Y
+    return out
+
+
+def unconstrained_score(blocks: Blocks, G: dict[str, np.ndarray],
+                        params: dict[str, np.ndarray]) -> np.ndarray:
+    parts = []
+    for name, kind in _matrix_blocks(blocks):
+        if name == "QRS":
+            X = _joint(params)
+            Gx = np.block([[G["Q"], 0.5 * G["S"]], [0.5 * G["S"].T, G["R"]]])
+        else:
+            X, Gx = params[name], G[name]
+        if kind == "vector":
+            parts.append(Gx.ravel())
+        elif kind == "full":
+            L = np.linalg.cholesky(X)
+            dL = 2.0 * Gx @ L  # dl = tr(Gx dX), dX = dL L' + L dL'
+            dL[np.diag_indices(len(X))] *= np.diag(L)
+            parts.append(dL[np.tril_indices(len(X))])
+        elif kind == "diagonal":
+            parts.append(np.diag(Gx) * np.diag(X))
+        else:
+            parts.append(np.array([np.sum(Gx * X)]))
+    return np.concatenate(parts)
+
+
+# ---- the optimizer and the information ----------------------------------------------------
+
+Evaluate = Callable[[dict[str, np.ndarray]], Statistics]
+
+
+@dataclass(frozen=True)
+class Optimum:
+    params: dict[str, np.ndarray]
+    stats: Statistics
+    history: list[float]
+    converged: bool
+    iterations: int
+
+
+def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], *,
+             iterations: int, tol: float, scale: float) -> Optimum:
+    """Maximize the exact log-likelihood by L-BFGS-B in unconstrained coordinates with the
+    Fisher-identity gradient. ``scale`` (the number of observed scalars) makes the stopping
+    rules relative: the objective is ``-l / scale``, whose natural size is one."""
+    cache: dict[bytes, tuple[dict[str, np.ndarray], Statistics]] = {}
+
+    def objective(phi: np.ndarray) -> tuple[float, np.ndarray]:
+        try:
+            trial = from_unconstrained(blocks, phi, params)
+            stats = evaluate(trial)
+        except (XhatError, np.linalg.LinAlgError, FloatingPointError):
+            return np.inf, np.zeros_like(phi)  # outside the valid models: the search backs off
+        cache[phi.tobytes()] = (trial, stats)
+        g = unconstrained_score(blocks, score_matrices(blocks, stats, trial), trial)
+        return -stats.log_likelihood / scale, -g / scale
+
+    phi0 = unconstrained(blocks, params)
+    f0, _ = objective(phi0)
+    history = [-f0 * scale]
+
+    def record(phi: np.ndarray) -> None:
+        hit = cache.get(phi.tobytes())
+        if hit is not None:
+            history.append(hit[1].log_likelihood)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # exp overflow in a trial step: inf
+        res = scipy.optimize.minimize(
+            objective, phi0, jac=True, method="L-BFGS-B", callback=record,
+            options=dict(maxiter=iterations, ftol=tol, gtol=tol, maxcor=20))
+    phi = np.asarray(res.x, float)
+    if phi.tobytes() not in cache:
+        objective(phi)
+    best, stats = cache[phi.tobytes()]
+    converged = bool(res.success) and res.nit < iterations
+    return Optimum(best, stats, history, converged, int(res.nit))
+
+
+def standard_errors(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray]
+                    ) -> dict[str, np.ndarray]:
+    """Standard errors from the observed information, the Hessian of ``-l`` in natural
+    coordinates: central differences of the analytic score (a Jacobian of the Fisher-identity
+    gradient, not second differences of the likelihood)."""
+    theta = natural(blocks, params)
+    h = natural_steps(blocks, params)
+    k = theta.size
+    hess = np.empty((k, k))
+    for i in range(k):
+        cols = []
+        for sign in (1.0, -1.0):
+            t = theta.copy()
+            t[i] += sign * h[i]
+            trial = from_natural(blocks, t, params)
+            cols.append(natural_score(blocks, score_matrices(blocks, evaluate(trial), trial)))
+        hess[:, i] = (cols[0] - cols[1]) / (2.0 * h[i])
+    info = -0.5 * (hess + hess.T)
+    try:
+        np.linalg.cholesky(info)
+        cov = np.linalg.inv(info)
+        se = np.sqrt(np.diag(cov))
+    except np.linalg.LinAlgError:
+        warnings.warn("fit_noise: the observed information at the optimum is not positive "
+                      "definite (a parameter is not identifiable from these data, or the "
+                      "optimum lies on the boundary); the standard errors are NaN",
+                      XhatWarning, stacklevel=4)
+        se = np.full(k, np.nan)
+    return shaped_errors(blocks, se, params)
