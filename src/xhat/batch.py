@@ -324,7 +324,7 @@ def batch_estimate(
     y: Any,
     u: Any = None,
     *,
-    x0: Any,
+    x0: Any = None,
     P0: Any,
     constraints: Constraints | None = None,
     inputs: str = "complete",
@@ -358,6 +358,8 @@ def batch_estimate(
         (P0 = 0 for a known initial state, or a prior that pins some directions) confines
         ``xhat[0] - x0`` to its range, weighed there by a generalized inverse (equalities, as
         for singular noise); unconstrained, the RTS recursion solves that problem exactly.
+        Or ``"diffuse"`` (exact diffuse initialization; x0 may be omitted), ``"stationary"``
+        (the Lyapunov solution of a stable model) or :class:`xhat.priors.Diffuse`.
     constraints : Constraints, optional
         Bounds on states and noises, ``G x <= h``; the sparse QP is solved exactly (active
         bounds met bitwise), with Clarabel and OSQP to find the active set when needed.
@@ -389,6 +391,11 @@ def batch_estimate(
                               constraints=constraints, inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
+
+    x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
+    if diffuse is not None:
+        return with_labels(priors.batch_estimate(model, y, u, x0, diffuse, constraints), labels)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 

@@ -160,7 +160,8 @@ def psd_factor(M: np.ndarray) -> np.ndarray:
 
 
 def kalman_filter(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "standard",
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any = None, P0: Any,
+    method: str = "standard",
     store: str = "all", inputs: str = "complete", series: str | None = None,
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
@@ -192,8 +193,10 @@ def kalman_filter(
         nonzero.
     x0 : (n,) or (..., n) array_like
         Prior mean of ``x[0]``, shared or per series.
-    P0 : (n, n) array_like
+    P0 : (n, n) array_like or str
         Prior covariance of ``x[0]``, positive semi-definite.
+        Or ``"diffuse"`` (exact diffuse initialization; x0 may be omitted), ``"stationary"``
+        (the Lyapunov solution of a stable model) or :class:`xhat.priors.Diffuse`.
     method : {"standard", "square_root"}
         "standard" updates the covariance in Joseph form. "square_root" propagates a factor
         ``P^1/2`` by QR (the array algorithm), so the covariance is never formed by subtraction
@@ -235,6 +238,11 @@ def kalman_filter(
                               method=method, store=store, inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
+
+    x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
+    if diffuse is not None:
+        return with_labels(priors.kalman_filter(model, y, u, x0, diffuse, method, store), labels)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 

@@ -70,7 +70,8 @@ class SmootherResult:
 
 
 def rts_smoother(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, inputs: str = "complete",
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any = None, P0: Any,
+    inputs: str = "complete",
     series: str | None = None,
 ) -> SmootherResult:
     """Smooth a record with the Rauch-Tung-Striebel recursion.
@@ -88,8 +89,10 @@ def rts_smoother(
     u : (N, m) or (..., N, m) array_like, optional
     x0 : (n,) or (..., n) array_like
         Prior mean of ``x[0]``.
-    P0 : (n, n) array_like
+    P0 : (n, n) array_like or str
         Prior covariance of ``x[0]``.
+        Or ``"diffuse"`` (exact diffuse initialization; x0 may be omitted), ``"stationary"``
+        (the Lyapunov solution of a stable model) or :class:`xhat.priors.Diffuse`.
     inputs : {"complete", "hold"}
         Missing inputs: an error, or the last value held; as in :func:`xhat.kalman_filter`.
     series : {"rows", "columns"}, optional
@@ -117,6 +120,11 @@ def rts_smoother(
                               inputs=inputs)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
+    from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
+
+    x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
+    if diffuse is not None:
+        return with_labels(priors.rts_smoother(model, y, u, x0, diffuse), labels)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 

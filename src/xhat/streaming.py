@@ -137,12 +137,19 @@ class KalmanFilter:
     (True, 0)
     """
 
-    def __init__(self, model: LinearModel, *, x0: Any, P0: Any,
+    def __init__(self, model: LinearModel, *, x0: Any = None, P0: Any,
                  inputs: str = "complete") -> None:
         check_model(model)
         self._model = model
         self._hold = as_input_policy(inputs) == "hold"
         self._u: np.ndarray | None = None  # the last input given, for inputs="hold"
+        from .priors import resolve_prior
+
+        x0, P0, diffuse = resolve_prior(model, x0, P0)
+        if diffuse is not None:
+            raise ShapeError("P0: a diffuse prior is not available for the streaming filter "
+                             "yet; run xhat.kalman_filter(..., P0='diffuse') over the first "
+                             "samples and start KalmanFilter from its last prediction")
         self._x = _frozen(as_state(x0, "x0", model.n))
         self._P = _frozen(as_covariance(P0, "P0", model.n))
         self._step: _Step | None = None
