@@ -18,7 +18,7 @@ bounds from the spread between runs.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -76,6 +76,9 @@ class ConsistencyTest:
         The count is binomial when the statistics are independent (lags of a white sequence,
         independent components); per-time statistics from the same runs are correlated in time,
         which makes the decision somewhat stricter than ``confidence`` says.
+    rejected : int
+        How many innovation entries (sample components) were left out because an outlier gate
+        rejected them (``rejected=`` of :func:`nis` and :func:`whiteness`); 0 otherwise.
     """
 
     name: str
@@ -88,6 +91,7 @@ class ConsistencyTest:
     outside: int
     allowed: int
     passed: bool
+    rejected: int = 0
 
 
 def nees(
@@ -156,6 +160,7 @@ def nis(
     axis: int | tuple[int, ...] | None = 0,
     method: str = "exact",
     confidence: float = 0.95,
+    rejected: Any = None,
 ) -> ConsistencyTest:
     """Normalized innovation squared, averaged over runs and/or time.
 
@@ -179,6 +184,10 @@ def nis(
         As for :func:`nees`.
     confidence : float
         In (0, 1).
+    rejected : bool array_like, optional
+        A gated filter's ``result.rejected`` (shaped like ``innovations``): the measurements
+        its gate rejected were not used, so they are no observed innovations and are left out
+        as missing; the result's ``rejected`` says how many were.
 
     Returns
     -------
@@ -195,8 +204,9 @@ def nis(
     >>> t.dof, round(t.lower, 3), round(t.upper, 3), bool(t.passed)
     (100, 0.673, 1.402, True)
     """
+    innovations, count = _without_rejected(innovations, rejected)
     z, _ = _whiten(innovations, innovation_covariances, "innovations", "innovation_covariances")
-    return _quadratic_test("NIS", z, "innovations", axis, method, confidence)
+    return _counted(_quadratic_test("NIS", z, "innovations", axis, method, confidence), count)
 
 
 def whiteness(
@@ -205,6 +215,7 @@ def whiteness(
     *,
     lags: int = 20,
     confidence: float = 0.95,
+    rejected: Any = None,
 ) -> ConsistencyTest:
     """Normalized autocorrelation of the innovations at lags 1..``lags``, per component.
 
@@ -235,6 +246,9 @@ def whiteness(
         Largest lag, from 1 up to ``N - 1``.
     confidence : float
         In (0, 1).
+    rejected : bool array_like, optional
+        A gated filter's ``result.rejected``: those entries are left out as missing, as for
+        :func:`nis`.
 
     Returns
     -------
@@ -252,6 +266,7 @@ def whiteness(
     ((10, 2), 0.0874, True)
     """
     confidence = as_probability(confidence, "confidence")
+    innovations, count = _without_rejected(innovations, rejected)
     if innovation_covariances is None:
         e = as_real_array(innovations, "innovations", allow_nan=True)
         if e.ndim == 1:
@@ -296,8 +311,8 @@ def whiteness(
         raise DataError(f"innovations: component {c} is zero (or missing) throughout, so its "
                         "whiteness cannot be tested; leave it out")
     z = float(norm.isf(0.5 * (1.0 - confidence)))
-    return _result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs, confidence,
-                   ok)
+    return _counted(_result("whiteness", rho, -z * sd, z * sd, np.zeros((lags, p)), pairs,
+                            confidence, ok), count)
 
 
 def coverage(
@@ -384,6 +399,31 @@ def coverage(
 
 
 # -- internals ---------------------------------------------------------------------------------
+
+
+def _without_rejected(innovations: Any, rejected: Any) -> tuple[Any, int]:
+    """``innovations`` with the entries a gate rejected set to NaN (missing), and how many
+    observed entries that left out; unchanged (and 0) without ``rejected``."""
+    if rejected is None:
+        return innovations, 0
+    e = as_real_array(innovations, "innovations", allow_nan=True)
+    mask = np.asarray(rejected)
+    if mask.dtype != bool:
+        raise ShapeError(f"rejected: expected a boolean array (a gated filter's "
+                         f"result.rejected), got {describe(rejected)}")
+    if mask.shape != e.shape:
+        if mask.size != e.size or mask.squeeze().shape != e.squeeze().shape:
+            raise ShapeError(f"Incompatible dimensions of rejected: expected {e.shape} (the "
+                             f"shape of innovations) but found {mask.shape}")
+        mask = mask.reshape(e.shape)
+    left_out = mask & ~np.isnan(e)
+    return np.where(mask, np.nan, e), int(left_out.sum())
+
+
+def _counted(test: ConsistencyTest, rejected: int) -> ConsistencyTest:
+    """``test`` saying how many entries a gate rejected."""
+    return replace(test, rejected=rejected) if rejected else test
+
 
 
 def _whiten(values: Any, covariances: Any, vname: str, cname: str) -> tuple[np.ndarray, int]:

@@ -57,8 +57,15 @@ class KalmanResult:
         Log density of the observed measurements under the model (one per series in a
         batch).
 
+    rejected : (..., N, p) bool array or None
+        With a gate (``gate=level``): the measurements the gate rejected, which the filter
+        then treated as missing (False where accepted or missing; see :mod:`xhat.gating`).
+        None without a gate.
+
     Covariance, gain and innovation fields are None when the filter ran with
-    ``store="means"``.
+    ``store="means"``. With a gate each series has its own covariances, its gains are zero
+    for the rejected measurements, and ``innovations`` keeps a rejected measurement's
+    innovation (what the gate refused).
     """
 
     predicted_means: np.ndarray
@@ -70,6 +77,7 @@ class KalmanResult:
     innovation_covariances: np.ndarray | None
     log_likelihood: float | np.ndarray
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
+    rejected: np.ndarray | None = None
 
     def interval(
         self, level: float = 0.95, which: str = "predicted"
@@ -163,6 +171,7 @@ def kalman_filter(
     model: LinearModel, y: Any, u: Any = None, *, x0: Any = None, P0: Any,
     method: str = "standard",
     store: str = "all", inputs: str = "complete", series: str | None = None,
+    gate: float | None = None, gate_by: str = "sample",
 ) -> KalmanResult:
     """Run the time-varying Kalman filter over a record (lab section 4).
 
@@ -214,6 +223,14 @@ def kalman_filter(
         whose columns are the series (two column levels: series, output), "rows" for a
         MultiIndex ``(series, time)`` on the rows (read as a batch without it too). Never
         guessed from the shape; the result's ``to_pandas`` labels the series as given.
+    gate : float, optional
+        A level in (0, 1), say 0.999: a measurement whose innovation is beyond the chi-square
+        quantile of ``level`` is treated as missing and reported in ``result.rejected``
+        (:mod:`xhat.gating`). None (the default): no gate, and nothing changes.
+    gate_by : {"sample", "component"}
+        What the gate tests: each sample's normalized innovation squared over its observed
+        components against ``chi2.ppf(level, #observed)``, or each component's
+        ``e_r^2 / S_rr`` against ``chi2.ppf(level, 1)``.
 
     Returns
     -------
@@ -232,10 +249,12 @@ def kalman_filter(
     from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
     if _dask.is_dask(y, u, x0):
         return _dask.run(kalman_filter, model, y, u, x0=x0, P0=P0, method=method,
-                         store=store, inputs=inputs, series=series)
+                         store=store, inputs=inputs, series=series, gate=gate,
+                         gate_by=gate_by)
     if per_series.is_sequence_of_models(model):
         return per_series.run(kalman_filter, model, y, u, x0=x0, P0=P0, series=series,
-                              method=method, store=store, inputs=inputs)
+                              method=method, store=store, inputs=inputs, gate=gate,
+                              gate_by=gate_by)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
@@ -243,6 +262,13 @@ def kalman_filter(
     x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
     if diffuse is not None:
         return with_labels(priors.kalman_filter(model, y, u, x0, diffuse, method, store), labels)
+    if gate is not None or gate_by != "sample":  # the data decide what is used (xhat.gating)
+        from . import gating
+
+        checked = gating.as_gate(gate, gate_by, model.p)
+        if checked is not None:
+            return with_labels(gating.gated_filter(model, y, u, x0, P0, checked, method,
+                                                   store), labels)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 

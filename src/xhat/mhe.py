@@ -99,6 +99,7 @@ from ._validate import (
 )
 from .constraints import Constraints
 from .exceptions import DataError, ShapeError
+from .gating import StreamGate, as_gate
 from .model import LinearModel
 from .varying import _check_length
 
@@ -137,11 +138,15 @@ class MHEResult:
         sample k (a prediction, like the lab's ``x(k+1|k)``).
     active : (N,) bool array
         Whether a constraint was active in the window QP at that step.
+    rejected : (N, p) bool array or None
+        With a gate: the measurements it rejected, missing in every window (False where
+        accepted or missing); None without one.
     """
 
     means: np.ndarray
     active: np.ndarray
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
+    rejected: np.ndarray | None = None
 
     def to_pandas(self, *, which: str | None = None, index: Any = None,
                   names: list[str] | tuple[str, ...] | None = None,
@@ -188,6 +193,15 @@ class MovingHorizonEstimator:
     inputs : {"complete", "hold"}
         What a missing (NaN) input means, in :meth:`update` and :meth:`run`: an error
         ("complete"), or the last value given for it, held as a zero-order hold would ("hold").
+    gate : float, optional
+        An outlier gate (:mod:`xhat.gating`), a level in (0, 1): a measurement whose
+        innovation against the estimator's prediction (with the Kalman predictor covariance of
+        the measurements accepted so far, ``C P C' + R``) is beyond the chi-square quantile of
+        ``level`` is treated as missing in every window; :attr:`last_rejected` (and
+        :meth:`run`'s ``rejected``) say which. Unconstrained with ``arrival="kalman"`` the
+        estimator is then the gated Kalman filter.
+    gate_by : {"sample", "component"}
+        What the gate tests, as in :func:`xhat.kalman_filter`.
 
     Raises
     ------
@@ -222,12 +236,14 @@ class MovingHorizonEstimator:
 
     # settings shared (read-only) by the fresh estimators of :meth:`run`
     _SHARED = ("model", "arrival", "constraints", "_n", "_p", "_m", "_x0", "_P0", "_problem",
-               "_arrival_cost", "_hold")
+               "_arrival_cost", "_hold", "_gate")
 
     def __init__(self, model: LinearModel, horizon: int, *, x0: Any, P0: Any,
                  arrival: str = "kalman", constraints: Constraints | None = None,
-                 inputs: str = "complete") -> None:
+                 inputs: str = "complete", gate: float | None = None,
+                 gate_by: str = "sample") -> None:
         check_model(model)
+        self._gate = as_gate(gate, gate_by, model.p)
         horizon = as_positive_int(horizon, "horizon")
         self._hold = as_input_policy(inputs) == "hold"
         self.model = model
@@ -273,6 +289,9 @@ class MovingHorizonEstimator:
         self._u_buf = np.empty(m)
         self._u_zero = np.zeros(m)
         self.last_active = False
+        self._screen = None if self._gate is None else StreamGate(self.model, self._P0,
+                                                                  self._gate)
+        self.last_rejected = np.zeros(p, dtype=bool)  # the last sample's, by the gate
 
     def _fresh(self, horizon: int, full: FullWindow) -> MovingHorizonEstimator:
         """A new stream with these settings (nothing validated or computed again)."""
@@ -347,6 +366,18 @@ class MovingHorizonEstimator:
         else:
             u = read_sample(u_k, self._m, "u_k", self._u_buf)
         t = self._count  # index of this sample
+        screen = self._screen
+        if screen is None or (self._steps is not None and t >= self._steps):
+            return self._estimate(y, u, t)
+        # the gate: a measurement beyond it is missing, decided before the window sees it
+        y, rejected, P = screen.test(y, u, self._pred[t % (self.horizon + 1)], t)
+        est = self._estimate(y, u, t)
+        screen.commit(P)
+        self.last_rejected = rejected
+        return est
+
+    def _estimate(self, y: np.ndarray, u: np.ndarray, t: int) -> np.ndarray:
+        """:meth:`update` of sample t, read (and past the gate)."""
         fast = self._fast
         if fast is None:
             return self._general(y, u, t, -1)
@@ -429,6 +460,7 @@ class MovingHorizonEstimator:
         full = FullWindow(self._problem, horizon)  # the series share its map and rows
         means = np.empty((nser, N + 1, n))
         active = np.zeros((nser, N), dtype=bool)
+        rejected = np.zeros((nser, N, self._p), dtype=bool)
         for i in range(nser):
             fresh = self._fresh(horizon, full)
             ui = u3[i if len(u3) > 1 else 0]
@@ -436,7 +468,10 @@ class MovingHorizonEstimator:
             for k in range(N):
                 means[i, k + 1] = fresh.update(y3[i, k], ui[k])
                 active[i, k] = fresh.last_active
-        return MHEResult(means.reshape(*batch, N + 1, n), active.reshape(*batch, N), labels)
+                rejected[i, k] = fresh.last_rejected
+        return MHEResult(means.reshape(*batch, N + 1, n), active.reshape(*batch, N), labels,
+                         None if self._gate is None else
+                         rejected.reshape(*batch, N, self._p))
 
     # ------------------------------------------------------------------------ internals
     def _general(self, y: np.ndarray, u: np.ndarray, t: int, status: int) -> np.ndarray:

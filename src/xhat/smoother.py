@@ -72,7 +72,7 @@ class SmootherResult:
 def rts_smoother(
     model: LinearModel, y: Any, u: Any = None, *, x0: Any = None, P0: Any,
     inputs: str = "complete",
-    series: str | None = None,
+    series: str | None = None, gate: float | None = None, gate_by: str = "sample",
 ) -> SmootherResult:
     """Smooth a record with the Rauch-Tung-Striebel recursion.
 
@@ -97,6 +97,11 @@ def rts_smoother(
         Missing inputs: an error, or the last value held; as in :func:`xhat.kalman_filter`.
     series : {"rows", "columns"}, optional
         The axis of a pandas ``y`` that holds the series; as in :func:`xhat.kalman_filter`.
+    gate : float, optional
+        An outlier gate in the forward filter (:mod:`xhat.gating`): a measurement it rejects
+        is missing for the smoother too; ``result.filter.rejected`` says which.
+    gate_by : {"sample", "component"}
+        As in :func:`xhat.kalman_filter`.
 
     Returns
     -------
@@ -114,10 +119,10 @@ def rts_smoother(
     from . import _dask  # imports no Dask: a Dask array does (see _dask.is_dask)
     if _dask.is_dask(y, u, x0):
         return _dask.run(rts_smoother, model, y, u, x0=x0, P0=P0, inputs=inputs,
-                         series=series)
+                         series=series, gate=gate, gate_by=gate_by)
     if per_series.is_sequence_of_models(model):
         return per_series.run(rts_smoother, model, y, u, x0=x0, P0=P0, series=series,
-                              inputs=inputs)
+                              inputs=inputs, gate=gate, gate_by=gate_by)
     y, u, labels = take_data(model, y, u, series)
     u = held_inputs(u, inputs, model.m)
     from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
@@ -125,6 +130,10 @@ def rts_smoother(
     x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
     if diffuse is not None:
         return with_labels(priors.rts_smoother(model, y, u, x0, diffuse), labels)
+    if gate is not None or gate_by != "sample":  # the data decide what is used (xhat.gating)
+        from . import gating
+
+        return with_labels(gating.gated_smoother(model, y, u, x0, P0, gate, gate_by), labels)
     if model.time_varying:  # no steady state: every step's own matrices (xhat.varying)
         from . import varying
 
@@ -152,19 +161,22 @@ def smooth_filtered(model: LinearModel, filt: KalmanResult, gains: Any) -> Smoot
 
     xp, xf = series(filt.predicted_means), series(filt.filtered_means)
     xs = np.empty((flat, N + 1, n))
+    # a measurement the gate rejected is missing for the smoother: the gains read the gaps
+    innovations = filt.innovations if filt.rejected is None else \
+        np.where(filt.rejected, np.nan, filt.innovations)
     Pp, Pf = filt.predicted_covariances, filt.filtered_covariances
     shared = not batch or Pp.strides[0] == 0  # one covariance sequence for every series
     if shared:
         # the gains need no data: once for the batch, then every series in one pass
         first = (0,) * len(batch)
-        J, Ps = gains(model, series(filt.innovations)[0], Pp[first], Pf[first])
+        J, Ps = gains(model, series(innovations)[0], Pp[first], Pf[first])
         parallel.run_blocks(lambda b: _kernels.rts_means(J, xp[b], xf[b], xs[b]),
                             parallel.blocks(flat, N), (xs,) if n > 1 else ())
         Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
     else:  # series with different gaps have different covariances
         Ps_all = np.empty((flat, N + 1, n, n))
         for i in range(flat):
-            J, Ps_all[i] = gains(model, series(filt.innovations)[i], series(Pp)[i],
+            J, Ps_all[i] = gains(model, series(innovations)[i], series(Pp)[i],
                                  series(Pf)[i])
             _kernels.rts_means(J, xp[i:i + 1], xf[i:i + 1], xs[i:i + 1])
         Ps_out = Ps_all.reshape(*batch, N + 1, n, n)
