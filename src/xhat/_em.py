@@ -75,15 +75,27 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
         cw = -(us @ (Gp @ model.B).T)
         cv = np.where(observed, y3[s], 0.0) - us @ model.D.T - cw @ model.H.T
         mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
-        patterns, which = np.unique(observed, axis=0, return_inverse=True)
-        which = which.reshape(-1)
-        for i, pattern in enumerate(patterns):
-            rows = which == i
+        if observed.all():
+            total += _pattern_moment(L, noise, pair.sum(axis=0), mean, np.ones(q + p, bool))
+            continue
+        for rows, pattern in _patterns(observed):
             total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
                                      np.concatenate([np.ones(q, bool), pattern]))
     loglik = float(np.sum(filt.log_likelihood))
     return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(),
                       np.array(Ps[:, 0]))
+
+
+def _patterns(observed: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The steps (a mask) of each distinct pattern of observed components, with the pattern."""
+    p = observed.shape[1]
+    if p < 63:  # a pattern is a bit field: an integer sort, not a sort of rows
+        codes = observed.astype(np.int64) @ (np.int64(1) << np.arange(p, dtype=np.int64))
+        _, first, which = np.unique(codes, return_index=True, return_inverse=True)
+        return [(which == i, observed[f]) for i, f in enumerate(first)]
+    patterns, which = np.unique(observed, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    return [(which == i, pattern) for i, pattern in enumerate(patterns)]
 
 
 def _pattern_moment(L: np.ndarray, noise: np.ndarray, pair_sum: np.ndarray, mean: np.ndarray,

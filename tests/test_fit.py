@@ -1,0 +1,252 @@
+"""fit_noise: EM and maximum likelihood of Q, R, S, x0 and P0 from simulated records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.stats
+
+import xhat
+from xhat import _mle
+from xhat._em import expected_statistics
+from xhat.fit import fit_noise
+
+SCALAR = xhat.LinearModel(0.9, None, 1.0, Q=0.5, R=1.0)
+TWO = xhat.LinearModel([[0.9, 0.2], [0.0, 0.7]], None, [[1.0, 0.0], [0.5, 1.0]],
+                       Q=[[0.2, 0.05], [0.05, 0.1]], R=[[0.3, 0.1], [0.1, 0.2]])
+# one noise input through G and H, correlated with v: S is identifiable (3 noise numbers, 3 in
+# the innovation model)
+NOISY = xhat.LinearModel([[0.8, 0.3], [0.0, 0.6]], [[1.0], [0.5]], [[1.0, 0.4]], [[0.2]],
+                         Q=0.4, R=0.5, S=0.25, G=[[1.0], [0.6]], H=[[0.3]])
+
+
+def _record(model, N, seed, x0=None):
+    x0 = np.zeros(model.n) if x0 is None else x0
+    u = N if model.m == 0 else np.sin(0.05 * np.arange(N))[:, None]
+    data = xhat.simulate(model, u, x0, seed=seed)
+    return data.y, (None if model.m == 0 else data.u)
+
+
+def _within(fit, truth, names, k=4.0):
+    for name in names:
+        err = np.abs(getattr(fit.model, name) - getattr(truth, name))
+        se = fit.standard_errors[name]
+        assert np.all(err <= k * se + 1e-12), (name, err, se)
+
+
+def _non_decreasing(history):
+    steps = np.diff(history)
+    # round-off of a log-likelihood summed over N terms
+    assert np.all(steps >= -1e-11 * np.abs(history[1:])), steps.min()
+
+
+def test_scalar_em_and_mle_find_the_truth_and_agree():
+    y, _ = _record(SCALAR, 10_000, 3)
+    start = SCALAR.replace(Q=1.0, R=0.2)
+    em = fit_noise(start, y, x0=0.0, P0=1.0, method="em", tol=1e-12, iterations=2000)
+    mle = fit_noise(start, y, x0=0.0, P0=1.0, method="mle", tol=1e-12)
+    assert em.converged and mle.converged and em.method == "em" and mle.method == "mle"
+    _within(em, SCALAR, "QR")
+    _within(mle, SCALAR, "QR")
+    _non_decreasing(em.history)
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-6)
+    for name in "QR":
+        diff = np.abs(getattr(em.model, name) - getattr(mle.model, name))
+        assert np.all(diff <= mle.standard_errors[name] / 100)
+        np.testing.assert_allclose(em.standard_errors[name], mle.standard_errors[name],
+                                   rtol=1e-2)
+    # the reported log-likelihood is kalman_filter's at the fitted model
+    ll = xhat.kalman_filter(mle.model, y, x0=0.0, P0=1.0).log_likelihood
+    assert mle.log_likelihood == pytest.approx(ll, rel=1e-12)
+    assert "NoiseFit(method='em'" in repr(em)
+
+
+def test_two_state_two_output_full_covariances():
+    y, _ = _record(TWO, 10_000, 4)
+    start = TWO.replace(Q=0.5 * np.eye(2), R=np.eye(2))
+    mle = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="mle", tol=1e-12)
+    em = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="em", tol=1e-11,
+                   iterations=1000, standard_errors=False)
+    assert mle.converged and em.converged and em.standard_errors is None
+    _within(mle, TWO, "QR")
+    _non_decreasing(em.history)
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-6)
+    assert mle.model.A is start.A or np.array_equal(mle.model.A, start.A)  # A unchanged
+
+
+def test_a_long_record_fits_fast_and_tight():
+    y, _ = _record(SCALAR, 100_000, 5)
+    fit = fit_noise(SCALAR.replace(Q=2.0, R=0.3), y, x0=0.0, P0=1.0, method="mle")
+    _within(fit, SCALAR, "QR")
+    assert fit.standard_errors["R"][0, 0] < 0.01  # ~1/sqrt(N) of the variance
+
+
+def test_em_monotone_with_inputs_feedthrough_noise_inputs_and_s():
+    y, u = _record(NOISY, 4000, 6)
+    y = y.copy()
+    y[np.random.default_rng(0).random(len(y)) < 0.2] = np.nan
+    start = NOISY.replace(Q=1.0, R=1.0, S=0.0)
+    kw = dict(x0=np.zeros(2), P0=np.eye(2), fit=("Q", "R", "S"))
+    mle = fit_noise(start, y, u, method="mle", tol=1e-12, **kw)
+    assert mle.converged
+    _within(mle, NOISY, "QRS")
+    # S is weakly identified through the one output: EM crawls along the ridge, every step
+    # up; not converged within its iterations, it says so
+    with pytest.warns(xhat.XhatWarning, match="did not converge within 100 iterations"):
+        em = fit_noise(start, y, u, tol=1e-12, iterations=100, standard_errors=False, **kw)
+    assert not em.converged and em.iterations == 100 and len(em.history) == 101
+    _non_decreasing(em.history)
+    assert em.history[-1] > em.history[0] and em.log_likelihood <= mle.log_likelihood
+    # the MLE optimum is EM's fixed point: it stays there, with the same standard errors
+    at = fit_noise(mle.model, y, u, tol=1e-12, **kw)
+    assert at.converged and at.iterations <= 2
+    assert at.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-6)
+    for name in "QRS":
+        assert np.all(np.abs(getattr(at.model, name) - getattr(mle.model, name))
+                      <= mle.standard_errors[name] / 100)
+        np.testing.assert_allclose(at.standard_errors[name], mle.standard_errors[name],
+                                   rtol=1e-3)
+    assert at.model.G.shape == (2, 1) and np.array_equal(at.model.H, NOISY.H)
+
+
+def _loglik(model, y, u, x0, P0):
+    return float(np.sum(xhat.kalman_filter(model, y, u, x0=x0, P0=P0).log_likelihood))
+
+
+@pytest.mark.parametrize("case", ["two", "noisy"])
+def test_the_score_is_the_gradient_of_the_exact_log_likelihood(case):
+    """The check, not the method: the Fisher-identity score against central differences of
+    kalman_filter's log-likelihood, with inputs, D, G, H, S, gaps, x0 and P0."""
+    if case == "two":
+        model, fit = TWO, ("Q", "R", "x0", "P0")
+        structure = {"Q": "full", "R": "diagonal", "P0": "full"}
+    else:
+        model, fit, structure = NOISY, ("Q", "R", "S", "x0"), "full"
+    y, u = _record(model, 300, 7)
+    y = y.copy()
+    y[::7, 0] = np.nan
+    y3 = y.reshape(1, *y.shape)
+    u3 = np.zeros((1, len(y), 0)) if u is None else u.reshape(1, *u.shape)
+    P0 = np.array([[0.7, 0.1], [0.1, 0.4]])
+    start = model.replace(Q=1.3 * model.Q, R=0.8 * model.R)
+    blocks = _mle.Blocks(fit, {k: v for k, v in
+                               (structure if isinstance(structure, dict) else
+                                dict.fromkeys(("Q", "R", "P0"), structure)).items()
+                               if k in fit}, dict(Q=start.Q, R=start.R, P0=P0), model.q,
+                         model.p)
+    params = dict(Q=np.array(start.Q), R=np.diag(np.diag(start.R)) if case == "two"
+                  else np.array(start.R), S=np.array(start.S),
+                  x0=np.array([[0.3, -0.2]]), P0=P0)
+
+    def loglik(theta):
+        p = _mle.from_natural(blocks, theta, params)
+        m = start.replace(**{k: p[k] for k in ("Q", "R", "S") if k in fit})
+        return _loglik(m, y, u, p["x0"][0], p["P0"])
+
+    theta = _mle.natural(blocks, params)
+    m = start.replace(**{k: params[k] for k in ("Q", "R", "S") if k in fit})
+    stats = expected_statistics(m, y3, u3, params["x0"], params["P0"])
+    score = _mle.natural_score(blocks, _mle.score_matrices(blocks, stats, params))
+    h = 1e-5 * np.maximum(np.abs(theta), 0.1)
+    fd = np.array([(loglik(theta + h[i] * e) - loglik(theta - h[i] * e)) / (2 * h[i])
+                   for i, e in enumerate(np.eye(len(theta)))])
+    np.testing.assert_allclose(score, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_structures_diagonal_and_scalar():
+    y, _ = _record(TWO, 5000, 8)
+    start = TWO.replace(Q=[[0.3, 0.0], [0.0, 0.2]], R=[[0.4, 0.1], [0.1, 0.3]])
+    diag = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="mle",
+                     structure={"Q": "diagonal", "R": "scalar"}, tol=1e-12)
+    em = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="em", tol=1e-12,
+                   iterations=3000, structure={"Q": "diagonal", "R": "scalar"})
+    for fit in (diag, em):
+        assert fit.model.Q[0, 1] == 0 and fit.model.Q[1, 0] == 0
+        c = fit.model.R[0, 0] / start.R[0, 0]
+        np.testing.assert_allclose(fit.model.R, c * start.R, rtol=1e-12)
+    _non_decreasing(em.history)
+    assert em.log_likelihood == pytest.approx(diag.log_likelihood, rel=1e-6)
+    for name in "QR":
+        assert np.all(np.abs(em.model.__getattribute__(name) - diag.model.__getattribute__(name))
+                      <= diag.standard_errors[name] / 100 + 1e-15)
+    # the SE of a scalar multiple is shaped like R: se(c) |R_given|
+    se = diag.standard_errors["R"]
+    np.testing.assert_allclose(se / se[0, 0], start.R / start.R[0, 0])
+    assert diag.standard_errors["Q"][0, 1] == 0
+    # the truth's diagonal is within the SEs (the diagonal model is a misfit of Q's
+    # correlation 0.05/sqrt(0.02): only a loose check)
+    assert np.all(np.abs(np.diag(diag.model.Q) - np.diag(TWO.Q)) < 6 * np.diag(
+        diag.standard_errors["Q"]))
+
+
+def test_missing_data():
+    y, _ = _record(TWO, 8000, 9)
+    y = y.copy()
+    rng = np.random.default_rng(1)
+    y[rng.random(y.shape) < 0.25] = np.nan
+    y[100:110] = np.nan  # whole samples missing too
+    start = TWO.replace(Q=0.5 * np.eye(2), R=np.eye(2))
+    mle = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="mle", tol=1e-12)
+    em = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="em", tol=1e-10,
+                   iterations=2000, standard_errors=False)
+    _within(mle, TWO, "QR")
+    _non_decreasing(em.history)
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-6)
+
+
+def test_x0_and_p0_pooled_over_series():
+    truth_x0, truth_P0 = np.array([2.0, -1.0]), np.array([[1.0, 0.3], [0.3, 0.5]])
+    rng = np.random.default_rng(2)
+    starts = rng.multivariate_normal(truth_x0, truth_P0, size=200)
+    y = np.stack([_record(TWO, 15, 100 + s, x0=starts[s])[0] for s in range(200)])
+    start = dict(x0=np.zeros(2), P0=np.eye(2))
+    em = fit_noise(TWO, y, fit=("x0", "P0"), pooled=True, tol=1e-12, iterations=3000, **start)
+    mle = fit_noise(TWO, y, fit=("x0", "P0"), pooled=True, method="mle", tol=1e-12, **start)
+    _non_decreasing(em.history)
+    assert em.x0.shape == (2,) and em.P0.shape == (2, 2)
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-6)
+    assert np.all(np.abs(mle.x0 - truth_x0) <= 4 * mle.standard_errors["x0"])
+    assert np.all(np.abs(mle.P0 - truth_P0) <= 4 * mle.standard_errors["P0"])
+    assert np.all(np.abs(em.x0 - mle.x0) <= mle.standard_errors["x0"] / 100)
+
+
+def test_pooled_identical_copies_and_per_series():
+    y, _ = _record(SCALAR, 3000, 10)
+    z, _ = _record(SCALAR, 3000, 11)
+    start = SCALAR.replace(Q=1.0, R=0.5)
+    kw = dict(x0=0.0, P0=1.0, method="mle", tol=1e-12)
+    one = fit_noise(start, y, **kw)
+    twice = fit_noise(start, np.stack([y, y]), pooled=True, **kw)
+    np.testing.assert_allclose(twice.model.Q, one.model.Q, rtol=1e-5)
+    np.testing.assert_allclose(twice.model.R, one.model.R, rtol=1e-5)
+    assert twice.log_likelihood == pytest.approx(2 * one.log_likelihood, rel=1e-10)
+    np.testing.assert_allclose(twice.standard_errors["Q"], one.standard_errors["Q"] / np.sqrt(2),
+                               rtol=1e-3)
+    each = fit_noise(start, np.stack([y, z]), **kw)
+    other = fit_noise(start, z, **kw)
+    assert isinstance(each.model, list) and len(each.model) == 2
+    np.testing.assert_allclose(each.model[0].Q, one.model.Q, rtol=1e-12)
+    np.testing.assert_allclose(each.model[1].R, other.model.R, rtol=1e-12)
+    assert each.standard_errors["Q"].shape == (2, 1, 1) and each.converged.all()
+    np.testing.assert_allclose(each.log_likelihood, [one.log_likelihood, other.log_likelihood])
+    assert "series=2" in repr(each)
+
+
+def test_standard_error_coverage_monte_carlo():
+    """40 records of 400 samples: the 95% intervals cover the truth in at least as many runs as
+    a binomial(40, 0.95) count exceeds with probability 0.999, and the SEs are not inflated
+    (their mean matches the spread of the estimates)."""
+    runs, hits = 40, {"Q": 0, "R": 0}
+    estimates, errors = [], []
+    for seed in range(runs):
+        y, _ = _record(SCALAR, 400, 1000 + seed)
+        fit = fit_noise(SCALAR, y, x0=0.0, P0=1.0, method="mle", tol=1e-10)
+        for name in hits:
+            err = abs(getattr(fit.model, name)[0, 0] - getattr(SCALAR, name)[0, 0])
+            hits[name] += err <= 1.96 * fit.standard_errors[name][0, 0]
+        estimates.append(fit.model.R[0, 0])
+        errors.append(fit.standard_errors["R"][0, 0])
+    least = scipy.stats.binom.ppf(0.001, runs, 0.95)
+    assert min(hits.values()) >= least, (hits, least)
+    # the sample SD of 40 estimates is within ~+-35% of the true SD with probability > 0.999
+    assert 0.65 < np.std(estimates, ddof=1) / np.mean(errors) < 1.35
