@@ -48,7 +48,7 @@ def _model_2x2():
 
 def test_gated_filter_is_the_filter_with_the_outliers_missing():
     model = _model_2x2()
-    data, y, u = record(model, 300, seed=3)
+    _, y, u = record(model, 300, seed=3)
     where = np.zeros(y.shape, dtype=bool)
     where[[20, 95, 96, 210], :] = True
     y_out, _, ref = _plant(model, y, u, np.zeros(2), np.eye(2), where)
@@ -80,7 +80,7 @@ def test_gated_tank_and_missing_data():
 
 def test_gate_by_component_rejects_only_the_bad_component():
     model = _model_2x2()
-    data, y, u = record(model, 300, seed=5)
+    _, y, u = record(model, 300, seed=5)
     where = np.zeros(y.shape, dtype=bool)
     where[[30, 31], 0] = True
     where[[100, 250], 1] = True
@@ -135,14 +135,13 @@ def test_batches_and_per_series_models():
     model = _model_2x2()
     ys, wheres, refs = [], [], []
     for i, rows in enumerate(([10, 11], [150], [])):
-        data, y, u = record(model, 200, seed=20 + i)
+        _, y, u = record(model, 200, seed=20 + i)
         where = np.zeros(y.shape, dtype=bool)
         where[rows] = True
         y_out, _, ref = _plant(model, y, u, np.zeros(2), np.eye(2), where)
         ys.append(y_out)
         wheres.append(where)
         refs.append(ref)
-    u = record(model, 200, seed=20)[2]  # shared input... per series below
     us = np.stack([record(model, 200, seed=20 + i)[2] for i in range(3)])
     y3 = np.stack(ys)
     r = xhat.kalman_filter(model, y3, us, x0=np.zeros(2), P0=np.eye(2), gate=LEVEL)
@@ -161,7 +160,6 @@ def test_batches_and_per_series_models():
     fleet = xhat.kalman_filter([model] * 3, y3, us, x0=np.zeros(2), P0=np.eye(2), gate=LEVEL)
     np.testing.assert_array_equal(fleet.rejected, r.rejected)
     np.testing.assert_array_equal(fleet.predicted_means, r.predicted_means)
-    assert u is not None
 
 
 def test_store_means_and_no_gate():
@@ -189,7 +187,7 @@ def test_store_means_and_no_gate():
 
 def test_smoother_gates_in_its_forward_filter():
     model = _model_2x2()
-    data, y, u = record(model, 200, seed=9)
+    _, y, u = record(model, 200, seed=9)
     where = np.zeros(y.shape, dtype=bool)
     where[[60, 61, 140]] = True
     y_out, masked, _ = _plant(model, y, u, np.zeros(2), np.eye(2), where)
@@ -231,7 +229,7 @@ def test_mhe_with_a_gate_is_the_gated_filter_unconstrained():
 
 def test_mhe_gate_two_outputs_by_component():
     model = _model_2x2()
-    data, y, u = record(model, 80, seed=12)
+    _, y, u = record(model, 80, seed=12)
     where = np.zeros(y.shape, dtype=bool)
     where[[10, 50], [0, 1]] = True
     y_out, _, _ = _plant(model, y, u, np.zeros(2), np.eye(2), where)
@@ -322,3 +320,17 @@ def test_showcase_fitted_R_is_right_with_the_gate_and_wrong_without():
     r = xhat.kalman_filter(xhat.tank(R=float(np.exp(gated))), y_out, data.u, x0=10.0,
                            P0=0.2, gate=0.9999)
     assert r.rejected[where].all()
+
+
+def test_gate_with_priors():
+    model = xhat.tank()
+    data = xhat.simulate(model, np.ones(50), 10.0, seed=1)
+    with pytest.raises(xhat.ShapeError, match="diffuse"):
+        xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0="diffuse", gate=0.999)
+    with pytest.raises(xhat.ShapeError, match="diffuse"):
+        xhat.rts_smoother(model, data.y, data.u, x0=10.0, P0="diffuse", gate=0.999)
+    # a stationary prior is a proper one: gated as any P0
+    r = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0="stationary", gate=0.999)
+    P = xhat.priors.resolve_prior(model, 10.0, "stationary", data.y, data.u)[1]
+    ref = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=P, gate=0.999)
+    np.testing.assert_array_equal(r.predicted_means, ref.predicted_means)

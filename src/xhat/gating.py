@@ -44,7 +44,8 @@ from ._validate import as_batch, as_batch_state, as_choice, as_covariance, as_pr
 from .exceptions import NumericalError, ShapeError
 from .model import LinearModel
 
-__all__ = ["GATE_BY", "Gate", "StreamGate", "as_gate", "gated_filter", "gated_smoother"]
+__all__ = ["GATE_BY", "Gate", "StreamGate", "as_gate", "diffuse_refused", "gated_filter",
+           "gated_smoother"]
 
 GATE_BY = ("sample", "component")
 
@@ -90,6 +91,21 @@ def as_gate(gate: Any, gate_by: Any, p: int) -> Gate | None:
     # from the tail, 1 - level, so that a level next to 1 keeps its digits
     thresholds = np.concatenate([[np.inf], chi2.isf(1.0 - level, np.arange(1, p + 1))])
     return Gate(level, by, np.ascontiguousarray(thresholds, dtype=np.float64))
+
+
+def diffuse_refused() -> ShapeError:
+    """The error of a gate asked for together with a diffuse prior: the diffuse filter's
+    first steps have no finite innovation covariance to size a gate by.
+
+    Examples
+    --------
+    >>> "diffuse" in str(diffuse_refused())
+    True
+    """
+    return ShapeError("gate: an outlier gate does not run with a diffuse prior (P0='diffuse' "
+                      "or xhat.priors.Diffuse): its first innovations have no finite "
+                      "covariance to size the gate by; give a proper P0 (or "
+                      "P0='stationary'), or leave the gate out")
 
 
 def _matrices(model: LinearModel) -> tuple[np.ndarray, ...]:

@@ -260,6 +260,10 @@ def kalman_filter(
     from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
 
     x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
+    if diffuse is not None and gate is not None:
+        from .gating import diffuse_refused
+
+        raise diffuse_refused()
     if diffuse is not None:
         return with_labels(priors.kalman_filter(model, y, u, x0, diffuse, method, store), labels)
     if gate is not None or gate_by != "sample":  # the data decide what is used (xhat.gating)

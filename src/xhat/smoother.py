@@ -128,6 +128,10 @@ def rts_smoother(
     from . import priors  # P0="diffuse", "stationary" or priors.Diffuse
 
     x0, P0, diffuse = priors.resolve_prior(model, x0, P0, y, u)
+    if diffuse is not None and gate is not None:
+        from .gating import diffuse_refused
+
+        raise diffuse_refused()
     if diffuse is not None:
         return with_labels(priors.rts_smoother(model, y, u, x0, diffuse), labels)
     if gate is not None or gate_by != "sample":  # the data decide what is used (xhat.gating)
