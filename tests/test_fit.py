@@ -250,3 +250,65 @@ def test_standard_error_coverage_monte_carlo():
     assert min(hits.values()) >= least, (hits, least)
     # the sample SD of 40 estimates is within ~+-35% of the true SD with probability > 0.999
     assert 0.65 < np.std(estimates, ddof=1) / np.mean(errors) < 1.35
+
+
+@pytest.mark.parametrize(("kwargs", "error", "match"), [
+    (dict(fit=("Q", "T")), xhat.ShapeError, r"fit: .*unknown: \['T'\]"),
+    (dict(fit=()), xhat.ShapeError, "fit: expected a non-empty subset"),
+    (dict(structure="banded"), xhat.ShapeError, "structure: expected one of"),
+    (dict(structure={"A": "full"}), xhat.ShapeError, "structure: expected keys"),
+    (dict(method="sgd"), xhat.ShapeError, "method: expected one of"),
+    (dict(fit=("Q", "R", "S")), xhat.ShapeError,
+     r"fit: 3 noise parameters \(Q, R, S\) are not identifiable.*innovation model"),
+    (dict(fit=("S",)), xhat.ShapeError, "S is fitted jointly with Q and R"),
+    (dict(fit=("P0",)), xhat.ShapeError, "P0: not identifiable from one series"),
+    (dict(iterations=0), xhat.ShapeError, "iterations"),
+    (dict(tol=0.0), xhat.ShapeError, "tol: expected a number in"),
+])
+def test_bad_requests_are_refused_by_name(kwargs, error, match):
+    y, _ = _record(SCALAR, 200, 12)
+    with pytest.raises(error, match=match):
+        fit_noise(SCALAR, y, **{"x0": 0.0, "P0": 1.0, **kwargs})
+
+
+def test_a_record_too_short_for_the_parameters():
+    y, _ = _record(TWO, 3, 13)  # 6 observed scalars, Q and R full: 6 parameters
+    with pytest.raises(xhat.DataError, match=r"y: too short a record.*6 free parameters.*only 6"):
+        fit_noise(TWO, y, x0=np.zeros(2), P0=np.eye(2))
+    y = np.full((40, 1), np.nan)
+    y[:2] = 1.0
+    with pytest.raises(xhat.DataError, match="only 2 observed"):
+        fit_noise(SCALAR, y, x0=0.0, P0=1.0)
+
+
+def test_parameters_that_are_not_identifiable_are_named():
+    hidden = xhat.LinearModel([[0.9, 0.0], [0.0, 0.5]], None, [[1.0, 0.0]],
+                              Q=np.eye(2), R=1.0)
+    y, _ = _record(hidden, 300, 14)
+    with pytest.raises(xhat.ShapeError, match="Q: not identifiable: the outputs never see "
+                                              "noise input w2"):
+        fit_noise(hidden, y, x0=np.zeros(2), P0=np.eye(2), structure="diagonal")
+    with pytest.raises(xhat.ShapeError, match=r"x0: not identifiable.*state x2"):
+        fit_noise(hidden, y, x0=np.zeros(2), P0=np.eye(2), fit=("x0",))
+    twins = xhat.LinearModel([[0.9, 0.1], [0.0, 0.5]], None, [[1.0, 1.0]], Q=np.eye(2),
+                             R=1.0, G=[[1.0, 2.0], [1.0, 2.0]])
+    with pytest.raises(xhat.ShapeError, match=r"G: Q is not identifiable.*full column rank"):
+        fit_noise(twins, y, x0=np.zeros(2), P0=np.eye(2), fit=("Q",))
+    with pytest.raises(xhat.ShapeError, match="Q: a fitted covariance must start positive"):
+        fit_noise(SCALAR.replace(Q=0.0), y[:, :1], x0=0.0, P0=1.0)
+    correlated = SCALAR.replace(S=0.2)
+    with pytest.raises(xhat.ShapeError, match="nonzero S held fixed"):
+        fit_noise(correlated, y[:, :1], x0=0.0, P0=1.0)
+
+
+def test_non_convergence_is_a_warning_and_a_flag_never_a_silent_guess():
+    y, _ = _record(SCALAR, 500, 15)
+    for method in ("em", "mle"):
+        with pytest.warns(xhat.XhatWarning, match=f"{method} did not converge within 2 "):
+            fit = fit_noise(SCALAR.replace(Q=5.0, R=0.05), y, x0=0.0, P0=1.0, method=method,
+                            iterations=2, tol=1e-14, standard_errors=False)
+        assert fit.converged is False and fit.iterations == 2
+    with pytest.warns(xhat.XhatWarning, match=r"for series \[0, 1\]"):
+        fits = fit_noise(SCALAR.replace(Q=5.0, R=0.05), np.stack([y, y]), x0=0.0, P0=1.0,
+                         iterations=2, tol=1e-14, standard_errors=False)
+    assert not fits.converged.any()
