@@ -37,12 +37,12 @@ import scipy.linalg
 
 from ._validate import (
     all_finite,
+    as_batch_record,
+    as_batch_state,
     as_choice,
     as_covariance,
     as_matrix,
-    as_outputs,
     as_positive_int,
-    as_record,
     check_model,
     describe,
     held_inputs,
@@ -67,6 +67,10 @@ DIFFUSE_DECAY = 1e-8
 # mean that some combination of the parameters leaves every autocovariance unchanged. The matrix
 # is built exactly (Lyapunov solves, accurate to ~1e-14), so this only has to clear round-off.
 RANK_RTOL = 1e-9
+# An eigenvalue of a fitted covariance (in the problem's scaled units) below this fraction of
+# the largest, after the semidefinite program, is the boundary the interior-point solver stops
+# short of (its tolerances are ~1e-8): it is set to zero.
+SNAP_RTOL = 1e-6
 # Entries of a singular vector above this fraction of its largest one name the parameters that
 # cannot be told apart.
 NAMED_RTOL = 0.1
@@ -96,7 +100,7 @@ class ALSFit:
         the residual is dimensionless and the fit does not depend on the outputs' units.
     autocovariances : (L, p, p) array
         The sample autocovariances of the innovations, ``[j] = sum_k eps[k+j] eps[k]' / (N-j)``
-        over the samples after the burn-in.
+        over the samples after the burn-in (pooled over the series of a batch).
     solver : str
         ``"lstsq"`` when the unconstrained least-squares solution is already positive
         semi-definite (then it is the constrained optimum), else the cvxpy solver that solved
@@ -199,12 +203,14 @@ def als_fit(
     model : LinearModel
         Time-invariant; its A, B, C, D, G and H are known, its Q, R, S are the start (they
         choose the default gain) and the values of the matrices not fitted.
-    y : (N, p) array_like
-        One complete record (no NaN).
-    u : (N, m) array_like, optional
-        Inputs; required when B or D is nonzero.
-    x0 : (n,) array_like
-        The filter's initial state.
+    y : (N, p) or (..., N, p) array_like
+        A complete record (no NaN). A batch of records of the same model is pooled: the lag
+        products of every series are summed, for one fit from all of them (fit the series one
+        at a time for one model each).
+    u : (N, m) or (..., N, m) array_like, optional
+        Inputs, shared or per series; required when B or D is nonzero.
+    x0 : (n,) or (..., n) array_like
+        The filter's initial state, shared or per series.
     P0 : (n, n) array_like, "stationary" or "diffuse"
         Covariance of the error of ``x0``; it decides the burn-in: the first samples, for as
         long as ``||C Abar^k P0 Abar^k' C'||`` exceeds ``1e-3`` of the innovation covariance,
@@ -260,10 +266,10 @@ def als_fit(
     fitted = _as_fit(fit)
     structures = _as_structures(structure, fitted)
     L = _gain(model, gain)
-    y2, u2 = _record(model, y, u, inputs)
-    xs0 = _initial_state(x0, model.n)
+    y3, u3, batch = _record(model, y, u, inputs)
+    xs0 = as_batch_state(x0, "x0", model.n, batch)
     P0m = _prior(model, P0)
-    N = y2.shape[0]
+    N = y3.shape[1]
     params = _parameters(model, fitted, structures)
 
     Abar = model.A - L @ model.C
@@ -272,7 +278,7 @@ def als_fit(
     least = -(-len(params) // model.p**2)  # lags whose equations can hold the parameters
     L_lags = _lags(lags, decay, model.n, least, available)
 
-    eps = _innovations(model, L, y2, u2, xs0)[burn:]
+    eps = _innovations(model, L, y3, u3, xs0)[:, burn:]
     sample = _sample_autocovariances(eps, L_lags)
     var = np.diag(sample[0]).copy()
     if not (var > 0).all():
@@ -340,29 +346,22 @@ def _gain(model: LinearModel, gain: Any) -> np.ndarray:
     return L
 
 
-def _record(model: LinearModel, y: Any, u: Any, inputs: Any) -> tuple[np.ndarray, np.ndarray]:
+def _record(model: LinearModel, y: Any, u: Any, inputs: Any
+            ) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """``y`` (S, N, p), ``u`` (1 or S, N, m) and the batch shape; a gap is refused."""
     from .frames import take_data
 
     y, u, _ = take_data(model, y, u)
     u = held_inputs(u, inputs, model.m)
-    arr = as_outputs(y, model.p)
-    if arr.ndim > 2:
-        raise ShapeError(f"y: expected one record of shape (N, {model.p}), got a batch of shape "
-                         f"{arr.shape}; fit each series alone, or use xhat.fit_noise")
-    y2, u2 = as_record(arr, u, model.p, model.m, required=model.inputs_required)
-    if not all_finite(y2):
-        k, i = (int(v) for v in np.argwhere(np.isnan(y2))[0])
-        raise DataError(f"y: missing measurement (NaN) at sample {k} (output {i}); ALS needs a "
-                        "complete record (the stationary autocovariances of a fixed-gain "
-                        "filter's innovations do not hold across a gap): use "
-                        "xhat.fit_noise(method='em') for records with gaps")
-    return y2, u2
-
-
-def _initial_state(x0: Any, n: int) -> np.ndarray:
-    from ._validate import as_state
-
-    return as_state(x0, "x0", n).reshape(1, n)
+    y3, u3, batch = as_batch_record(y, u, model.p, model.m, required=model.inputs_required)
+    if not all_finite(y3):
+        where = np.argwhere(np.isnan(y3))[0]
+        series = f" of series {int(where[0])}" if batch else ""
+        raise DataError(f"y: missing measurement (NaN) at sample {int(where[1])} (output "
+                        f"{int(where[2])}){series}; ALS needs a complete record (the stationary "
+                        "autocovariances of a fixed-gain filter's innovations do not hold across "
+                        "a gap): use xhat.fit_noise(method='em') for records with gaps")
+    return y3, u3, batch
 
 
 def _prior(model: LinearModel, P0: Any) -> np.ndarray | None:
@@ -536,26 +535,30 @@ def _lyapunov(Abar: np.ndarray, drive: np.ndarray) -> np.ndarray:
 
 def _innovations(model: LinearModel, L: np.ndarray, y: np.ndarray, u: np.ndarray,
                  x0: np.ndarray) -> np.ndarray:
-    """``eps[k] = y[k] - C xe[k] - D u[k]`` of the fixed-gain predictor, in one compiled pass."""
+    """``eps[k] = y[k] - C xe[k] - D u[k]`` of the fixed-gain predictor, (S, N, p), in one
+    compiled pass over every series."""
     from .steady import estimator_from_gain
 
     Qx, Ry, Sxy = (M[None] for M in (model.Qx, model.Ry, model.Sxy))
     P = _lyapunov(model.A - L @ model.C, Qx - L @ np.swapaxes(Sxy, 1, 2)
                   - Sxy @ L.T[None] + L @ Ry @ L.T)[0]
     est = estimator_from_gain(model, L, P, "predicted")
-    out = est.simulate(u if model.m else None, y, x0[0])
-    return y - out[:, :model.p]
+    out = est.simulate(u[0] if len(u) == 1 else u, y, x0[0] if len(x0) == 1 else x0)
+    return y - out[..., :model.p]
 
 
 def _sample_autocovariances(eps: np.ndarray, lags: int) -> np.ndarray:
-    """``[j] = sum_k eps[k+j] eps[k]' / (N - j)`` for ``j < lags``, by FFT: O(N log N)."""
-    N, p = eps.shape
+    """``[j] = sum_k eps[k+j] eps[k]' / (N - j)`` for ``j < lags``, by FFT: O(N log N). A
+    batch (S, N, p) is pooled: the lag products of every series summed, over ``S (N - j)``."""
+    eps3 = eps.reshape(-1, *eps.shape[-2:])
+    S, N, p = eps3.shape
     size = scipy.fft.next_fast_len(N + lags, real=True)  # no wrap-around for lags < size - N
-    F = scipy.fft.rfft(eps, n=size, axis=0)
+    F = scipy.fft.rfft(eps3, n=size, axis=1)
     out = np.empty((lags, p, p))
     for b in range(p):  # one output at a time keeps the memory at one record's
-        out[:, :, b] = scipy.fft.irfft(F * np.conj(F[:, b:b + 1]), n=size, axis=0)[:lags]
-    out /= (N - np.arange(lags))[:, None, None]
+        corr = scipy.fft.irfft(F * np.conj(F[:, :, b:b + 1]), n=size, axis=1)[:, :lags]
+        out[:, :, b] = corr.sum(axis=0)
+    out /= (S * (N - np.arange(lags)))[:, None, None]
     out[0] = 0.5 * (out[0] + out[0].T)
     return out
 
@@ -655,11 +658,16 @@ def _scales(model: LinearModel, fitted: tuple[str, ...], L: np.ndarray, lags: in
     return np.sqrt(size)
 
 
-def _lowest(base: np.ndarray, units: list[np.ndarray], theta: np.ndarray, t: np.ndarray
-            ) -> float:
+def _scaled(base: np.ndarray, units: list[np.ndarray], theta: np.ndarray, t: np.ndarray
+            ) -> np.ndarray:
     J = base + sum((th * U for th, U in zip(theta, units, strict=True)),
                    np.zeros_like(base))
-    return float(np.linalg.eigvalsh(J * np.outer(t, t))[0])
+    return J * np.outer(t, t)
+
+
+def _lowest(base: np.ndarray, units: list[np.ndarray], theta: np.ndarray, t: np.ndarray
+            ) -> float:
+    return float(np.linalg.eigvalsh(_scaled(base, units, theta, t))[0])
 
 
 def _semidefinite(Rfac: np.ndarray, rhs: np.ndarray, base: np.ndarray,
@@ -691,9 +699,12 @@ def _feasible(theta: np.ndarray, model: LinearModel, fitted: tuple[str, ...],
               params: list[_Param], base: np.ndarray, units: list[np.ndarray], t: np.ndarray
               ) -> np.ndarray:
     """The solver's point made exactly positive semi-definite: the structures' own projections
-    first, then, if a coupling S still leaves it outside, the last feasible point on the
-    segment to the model's own matrices (which are PSD, so the segment starts inside)."""
+    first (eigenvalues, in the scaled units, below ``SNAP_RTOL`` of the largest are the
+    interior-point solver's rendering of a zero on the boundary, and become zero), then, if a
+    coupling S still leaves it outside, the last feasible point on the segment to the model's
+    own matrices (which are PSD, so the segment starts inside)."""
     theta = theta.copy()
+    top = float(np.linalg.norm(_scaled(base, units, theta, t), 2))
     for name in ("Q", "R"):
         idx = [i for i, par in enumerate(params) if par.matrix == name]
         if not idx:
@@ -702,11 +713,13 @@ def _feasible(theta: np.ndarray, model: LinearModel, fitted: tuple[str, ...],
         off = 0 if name == "Q" else model.q
         tt = t[off:off + n0]
         if len(idx) == 1 and params[idx[0]].label.startswith("the scale"):
-            theta[idx[0]] = max(theta[idx[0]], 0.0)
+            size = theta[idx[0]] * float(np.linalg.norm(params[idx[0]].unit * np.outer(tt, tt)))
+            theta[idx[0]] = theta[idx[0]] if size > SNAP_RTOL * top else 0.0
             continue
         block = sum((theta[i] * params[i].unit for i in idx), np.zeros((n0, n0)))
         w, V = np.linalg.eigh(block * np.outer(tt, tt))
-        clipped = (V * np.clip(w, 0.0, None)) @ V.T / np.outer(tt, tt)
+        w = np.where(w > SNAP_RTOL * top, w, 0.0)
+        clipped = (V * w) @ V.T / np.outer(tt, tt)
         for i in idx:
             a, c = np.argwhere(params[i].unit)[0]
             theta[i] = clipped[a, c]
@@ -746,7 +759,8 @@ def _result(model: LinearModel, fitted: tuple[str, ...], params: list[_Param],
     except XhatError as exc:
         raise DataError(f"y: the covariances that best explain the innovations do not make a "
                         f"valid model ({exc}); the record says the measurement noise is "
-                        f"negligible: hold R fixed, or fit a 'scalar' R. Fitted: "
+                        f"negligible next to the process noise: hold R fixed at the sensor's known "
+                        f"variance (fit=('Q',)). Fitted: "
                         f"{_summary(changes)}") from None
     for arr in (sample, L):
         arr.setflags(write=False)
