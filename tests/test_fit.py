@@ -312,3 +312,14 @@ def test_non_convergence_is_a_warning_and_a_flag_never_a_silent_guess():
         fits = fit_noise(SCALAR.replace(Q=5.0, R=0.05), np.stack([y, y]), x0=0.0, P0=1.0,
                          iterations=2, tol=1e-14, standard_errors=False)
     assert not fits.converged.any()
+
+
+def test_als_is_dispatched_and_wrapped():
+    y, _ = _record(SCALAR, 5000, 16)
+    fit = fit_noise(SCALAR.replace(Q=1.0, R=0.5), y, x0=0.0, P0=1.0, method="als")
+    assert fit.method == "als" and fit.standard_errors is None
+    assert abs(fit.model.Q[0, 0] - 0.5) < 0.2 and abs(fit.model.R[0, 0] - 1.0) < 0.2
+    assert fit.log_likelihood == pytest.approx(
+        xhat.kalman_filter(fit.model, y, x0=0.0, P0=1.0).log_likelihood, rel=1e-12)
+    each = fit_noise(SCALAR, np.stack([y, y]), x0=0.0, P0=1.0, method="als")
+    assert len(each.model) == 2

@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from ._em import Statistics, expected_statistics, structured
+from ._fit_checks import check_fit
 from ._mle import Blocks, maximize, standard_errors
 from ._validate import as_batch as _as_batch
 from ._validate import as_batch_state, as_choice, as_covariance, as_positive_int, held_inputs
-from .exceptions import DataError, ShapeError, XhatWarning
+from .exceptions import NumericalError, ShapeError, XhatError, XhatWarning
 from .frames import take_data
 from .model import LinearModel
 
@@ -174,8 +175,8 @@ def fit_noise(
     x0s = as_batch_state(x0, "x0", model.n, batch)
     P0m = as_covariance(P0, "P0", model.n)
     if method == "als":
-        return _als(model, y3, u3, x0s, P0m, names, structures, batch)
-    _check_fit(model, names, structures, P0m, y3, pooled, bool(batch))
+        return _als(model, y3, u3, x0s, P0m, names, structures, batch, pooled)
+    check_fit(model, names, structures, P0m, y3, pooled, bool(batch))
     blocks = Blocks(names, structures, dict(Q=model.Q, R=model.R, P0=P0m), model.q, model.p)
     if pooled or not batch:
         one = _fit(model, blocks, y3, u3, x0s, P0m, method, iterations, float(tol),
@@ -232,105 +233,6 @@ def _structures(structure: Any, names: tuple[str, ...]) -> dict[str, str]:
     return given
 
 
-def _check_fit(model: LinearModel, names: tuple[str, ...], structures: dict[str, str],
-               P0: np.ndarray, y3: np.ndarray, pooled: bool, batched: bool) -> None:
-    """Refuse what cannot be estimated, naming the parameter and the reason."""
-    n, p, q = model.n, model.p, model.q
-    if "S" in names:
-        if not {"Q", "R"} <= set(names):
-            raise ShapeError(f"fit: S is fitted jointly with Q and R (the covariance of "
-                             f"[w; v]); got fit={list(names)!r}: add Q and R")
-        if any(structures[k] != "full" for k in ("Q", "R")):
-            raise ShapeError(f"structure: with S fitted, Q and R must be 'full' (the joint "
-                             f"covariance has no closed-form constrained update); got "
-                             f"{structures!r}")
-    elif np.any(model.S) and ({"Q", "R"} & set(names)):
-        raise ShapeError("fit: the model has a nonzero S held fixed, with which Q and R have "
-                         "no closed-form update; fit S too (fit=('Q', 'R', 'S')) or give S=0")
-    for name, M in (("Q", model.Q), ("R", model.R), ("P0", P0)):
-        if name in names and np.linalg.eigvalsh(M)[0] <= 1e-12 * np.abs(M).max():
-            raise ShapeError(f"{name}: a fitted covariance must start positive definite (EM "
-                             f"and the Cholesky parametrization cannot leave a zero variance); "
-                             f"got eigenvalues {np.linalg.eigvalsh(M).tolist()}")
-    if "x0" in names and np.linalg.eigvalsh(P0)[0] <= 1e-12 * np.abs(P0).max():
-        raise ShapeError("P0: fitting x0 needs a positive definite P0 (its prior density "
-                         f"enters the fit); got eigenvalues {np.linalg.eigvalsh(P0).tolist()}")
-    if {"Q", "S"} & set(names) and model.has_noise_inputs:
-        sv = np.linalg.svd(model.G, compute_uv=False)
-        if sv[-1] <= 1e-10 * sv[0] or q > n:
-            raise ShapeError(f"G: Q is not identifiable when the noise inputs G ({n} x {q}) "
-                             f"lack full column rank (singular values {sv.tolist()}): two "
-                             "noise inputs enter the state the same way; merge them")
-    obs = _observability(model)
-    if "Q" in names:
-        seen = np.vstack([model.H, obs @ model.G])
-        _require_seen(seen, structures["Q"], "Q", "noise input", [f"w{i + 1}" for i in range(q)])
-    if "x0" in names:
-        _require_seen(obs, "full", "x0", "state", list(model.state_names))
-    count = {"Q": _count(q, structures.get("Q")), "R": _count(p, structures.get("R")),
-             "S": q * p}
-    noise = sum(count[k] for k in ("Q", "R", "S") if k in names)
-    innovation = n * p + p * (p + 1) // 2
-    if noise > innovation:
-        which = ", ".join(k for k in "QRS" if k in names)
-        raise ShapeError(f"fit: {noise} noise parameters ({which}) are not identifiable: the "
-                         f"output spectrum determines only the "
-                         f"{innovation} numbers of the innovation model (the gain K, {n} x {p}, "
-                         f"and the innovation covariance, {p} x {p}); fit fewer (e.g. without S, "
-                         "or a diagonal or scalar structure)")
-    if "P0" in names:
-        need = n + 1 if "x0" in names else n
-        if not (pooled and batched and len(y3) >= need):
-            source = "separate series" if batched else "one series"
-            raise ShapeError(f"P0: not identifiable from {source} (one draw of x[0] "
-                             f"each); fit it pooled over at least {need} "
-                             f"series (pooled=True), got {len(y3)} series, pooled={pooled}")
-    total = (noise + (n if "x0" in names else 0)
-             + (_count(n, structures.get("P0")) if "P0" in names else 0))
-    observed = np.sum(~np.isnan(y3), axis=(1, 2))
-    least = int(observed.sum()) if pooled else int(observed.min())
-    if least <= total:
-        raise DataError(f"y: too short a record for the requested parameters: {total} free "
-                        f"parameters ({', '.join(names)}) but only {least} observed "
-                        f"measurements{'' if pooled or len(y3) == 1 else ' in a series'}; "
-                        "give a longer record or fit fewer parameters")
-
-
-def _count(size: int, structure: str | None) -> int:
-    return {"full": size * (size + 1) // 2, "diagonal": size, "scalar": 1}.get(structure or "",
-                                                                               0)
-
-
-def _observability(model: LinearModel) -> np.ndarray:
-    """``[C; C A; ..; C A^(n-1)]`` with each block row scaled to its own size, so that a fast
-    or slow mode does not decide the rank by its units."""
-    rows, M = [], model.C.copy()
-    for _ in range(model.n):
-        size = np.abs(M).max()
-        rows.append(M / size if size > 0 else M)
-        M = M @ model.A
-    return np.vstack(rows)
-
-
-def _require_seen(seen: np.ndarray, structure: str, name: str, what: str,
-                  labels: list[str]) -> None:
-    """Each column of ``seen`` (the map from a parameter's direction to the outputs) must be
-    visible; for a full or scalar structure also every combination (rank)."""
-    size = np.abs(seen).max() if seen.size else 0.0
-    dead = [labels[i] for i in range(seen.shape[1])
-            if not np.abs(seen[:, i]).max() > 1e-10 * size]
-    if dead:
-        raise ShapeError(f"{name}: not identifiable: the outputs never see {what}"
-                         f"{'s' if len(dead) > 1 else ''} {', '.join(dead)} (unobservable); "
-                         f"hold {name} fixed or change the model")
-    if structure == "full":
-        sv = np.linalg.svd(seen, compute_uv=False)
-        if sv[-1] <= 1e-10 * sv[0]:
-            raise ShapeError(f"{name}: not identifiable: a combination of the {what}s "
-                             f"{', '.join(labels)} never reaches the outputs (unobservable); "
-                             f"fit a diagonal {name} or hold it fixed")
-
-
 def _params(model: LinearModel, x0: np.ndarray, P0: np.ndarray) -> dict[str, np.ndarray]:
     return dict(Q=np.array(model.Q), R=np.array(model.R), S=np.array(model.S),
                 x0=np.array(x0), P0=np.array(P0))
@@ -352,6 +254,21 @@ def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0:
         return expected_statistics(_model(model, params, names), y3, u3, params["x0"],
                                    params["P0"])
 
+    try:
+        return _fit_core(model, blocks, y3, u3, x0, P0, method, iterations, tol, errors,
+                         shared_x0, observed, evaluate)
+    except np.linalg.LinAlgError as exc:
+        if isinstance(exc, XhatError):
+            raise
+        raise NumericalError(f"fit_noise: the {method} fit broke down numerically ({exc}): a "
+                             "fitted covariance became singular; fit fewer parameters or a "
+                             "diagonal structure") from None
+
+
+def _fit_core(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray,
+              x0: np.ndarray, P0: np.ndarray, method: str, iterations: int, tol: float,
+              errors: bool, shared_x0: bool, observed: int, evaluate: Any) -> NoiseFit:
+    names = blocks.fit
     params = _params(model, x0, P0)
     if method == "em":
         params, stats, history, converged, done = _em(blocks, evaluate, params, iterations,
@@ -418,18 +335,22 @@ def _stacked(fits: list[NoiseFit], method: str) -> NoiseFit:
 
 
 def _als(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray, P0: np.ndarray,
-         names: tuple[str, ...], structures: dict[str, str], batch: tuple[int, ...]
-         ) -> NoiseFit:
-    """Autocovariance least squares by :func:`xhat.als.als_fit`, wrapped as a NoiseFit."""
-    from .als import als_fit  # type: ignore[import-not-found,unused-ignore]
-
-    y = y3 if batch else y3[0]
-    u = u3 if len(u3) > 1 else u3[0]
-    x = x0 if len(x0) > 1 else x0[0]
-    out = als_fit(model, y, u, x0=x, P0=P0, fit=names, structure=structures)
-    fitted = out[0] if isinstance(out, tuple) else getattr(out, "model", out)
+         names: tuple[str, ...], structures: dict[str, str], batch: tuple[int, ...],
+         pooled: bool) -> NoiseFit:
+    """Autocovariance least squares by :func:`xhat.als.als_fit`, wrapped as a NoiseFit (one
+    call per series unless pooled; no standard errors)."""
+    from .als import als_fit
     from .kalman import kalman_filter
 
-    loglik = kalman_filter(fitted, y, u, x0=x, P0=P0).log_likelihood
-    loglik = float(np.sum(loglik))
-    return NoiseFit(fitted, loglik, np.array([loglik]), True, 1, "als", None, x, P0)
+    def one(y: np.ndarray, u: np.ndarray, x: np.ndarray) -> NoiseFit:
+        u = u if len(u) > 1 else u[0]
+        x = x if len(x) > 1 else x[0]
+        y = y if len(y) > 1 else y[0]
+        fitted = als_fit(model, y, u, x0=x, P0=P0, fit=names, structure=structures).model
+        loglik = float(np.sum(kalman_filter(fitted, y, u, x0=x, P0=P0).log_likelihood))
+        return NoiseFit(fitted, loglik, np.array([loglik]), True, 1, "als", None, x, P0)
+
+    if pooled or not batch:
+        return one(y3, u3, x0)
+    return _stacked([one(y3[s:s + 1], u3[min(s, len(u3) - 1):][:1],
+                         x0[min(s, len(x0) - 1):][:1]) for s in range(len(y3))], "als")
