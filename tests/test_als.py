@@ -387,3 +387,12 @@ def test_more_refusals():
         als_fit(TWO_OUT, np.ones((5000, 2)), x0=np.zeros(2), P0=np.eye(2), lags=1)
     with pytest.raises(xhat.ShapeError, match="lags: expected an integer"):
         innovation_autocovariances(SCALAR, 0)
+
+
+def test_the_module_is_an_attribute_of_the_package():
+    import subprocess
+    import sys
+
+    code = "import xhat\nprint(xhat.als.als_fit.__name__)\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "als_fit"

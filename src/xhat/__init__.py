@@ -36,7 +36,7 @@ _WHERE = {
     "Estimator": "steady", "SteadyState": "steady", "kalman": "steady",
     "steady_state": "steady", "steady_state_filter": "steady",
 }
-_MODULES = {"diagnostics", "priors"}
+_MODULES = {"als", "diagnostics", "priors"}
 
 __all__ = [
     "BatchResult",
