@@ -334,3 +334,17 @@ def test_gate_with_priors():
     P = xhat.priors.resolve_prior(model, 10.0, "stationary", data.y, data.u)[1]
     ref = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=P, gate=0.999)
     np.testing.assert_array_equal(r.predicted_means, ref.predicted_means)
+
+
+def test_dask_batch_is_the_in_memory_gated_run():
+    da = pytest.importorskip("dask.array")
+    model = xhat.tank()
+    y = np.stack([xhat.simulate(model, np.ones(200), 10.0, seed=s).y for s in range(4)])
+    y[1, 50] += 5.0
+    y[3, 120] += 5.0
+    ref = xhat.kalman_filter(model, y, np.ones(200), x0=10.0, P0=0.2, gate=LEVEL)
+    r = xhat.kalman_filter(model, da.from_array(y, chunks=(2, 200, 1)), np.ones(200),
+                           x0=10.0, P0=0.2, gate=LEVEL)
+    np.testing.assert_array_equal(r.rejected.compute(), ref.rejected)
+    np.testing.assert_array_equal(r.predicted_means.compute(), ref.predicted_means)
+    assert ref.rejected.sum() == 2 and ref.rejected[1, 50, 0] and ref.rejected[3, 120, 0]
