@@ -167,6 +167,34 @@ def test_result_fields():
     np.testing.assert_array_equal(f.model.A, TWO_OUT.A)
 
 
+def rescaled(model, tx, ty):
+    Ti = np.linalg.inv(tx)
+    return xhat.LinearModel(tx @ model.A @ Ti, None, ty @ model.C @ Ti, Q=tx @ model.Q @ tx,
+                            R=ty @ model.R @ ty)
+
+
+def test_the_fit_is_the_same_in_any_units():
+    tx, ty = np.diag([1e3, 1e-2]), np.diag([1e-4, 1e5])
+    Ti, Tyi = np.linalg.inv(tx), np.linalg.inv(ty)
+    data = xhat.simulate(TWO_OUT, 3000, np.zeros(2), seed=3)
+    guess = TWO_OUT.replace(Q=0.04 * np.eye(2), R=np.eye(2))
+    for structure in ("full", "diagonal"):
+        a = als_fit(guess, data.y, x0=np.zeros(2), P0=np.eye(2), structure=structure)
+        b = als_fit(rescaled(guess, tx, ty), data.y @ ty, x0=np.zeros(2), P0=tx @ tx,
+                    structure=structure)
+        assert (a.lags, a.burn_in) == (b.lags, b.burn_in)
+        np.testing.assert_allclose(Ti @ b.Q @ Ti, a.Q, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Tyi @ b.R @ Tyi, a.R, rtol=1e-9, atol=1e-12)
+    # with the constraint active, to the semidefinite solver's accuracy
+    truth = xhat.LinearModel(0.9, None, 1.0, Q=0.0, R=1.0)
+    y = xhat.simulate(truth, 3000, 0.0, seed=3).y
+    a = als_fit(truth.replace(Q=0.3), y, x0=0.0, P0=1.0, gain=0.5, lags=12)
+    b = als_fit(rescaled(truth.replace(Q=0.3), np.array([[1e3]]), np.array([[1e-4]])), y * 1e-4,
+                x0=0.0, P0=1e6, gain=0.5 * 1e7, lags=12)
+    assert a.solver != "lstsq" and b.solver != "lstsq" and a.Q[0, 0] == b.Q[0, 0] == 0
+    np.testing.assert_allclose(b.R / 1e-8, a.R, rtol=1e-6)
+
+
 def test_default_lags_follow_the_filters_decay():
     data = xhat.simulate(SCALAR, np.zeros(20_000), 0.0, seed=1)
     L = np.array([[0.9 - 0.5]])  # A - L C = 0.5: 0.5^k <= 1e-3 first at k = 10

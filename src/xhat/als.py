@@ -54,14 +54,15 @@ from .varying import refuse_time_varying
 
 __all__ = ["ALSFit", "als_fit", "innovation_autocovariances"]
 
-# Default lags: until the closed-loop error has decayed to this fraction of its start
-# (||Abar^k|| <= LAG_DECAY); the autocovariances beyond carry almost nothing of Q and R.
+# Default lags: until the closed-loop error, as the whitened innovations see it, has decayed to
+# this fraction of its start; the autocovariances beyond carry almost nothing of Q and R.
 LAG_DECAY = 1e-3
-# Burn-in: the samples dropped at the start, while the prior's error still dominates, are those
-# where ||C Abar^k P0 Abar^k' C'|| exceeds this fraction of the innovation covariance.
+# Burn-in: the samples dropped at the start, while the prior's error still matters, are those
+# where ||Re^-1/2 C Abar^k P0 Abar^k' C' Re^-1/2|| (the prior's part of the whitened
+# innovations' covariance) exceeds this.
 BURN_RTOL = 1e-3
 # With a diffuse prior the size of the initial error is unknown: drop samples until the
-# closed-loop error is reduced by this factor (about sqrt(eps)).
+# closed-loop error (as for the lags) is reduced by this factor (about sqrt(eps)).
 DIFFUSE_DECAY = 1e-8
 # Singular values of the (column-normalized) ALS matrix below this fraction of the largest one
 # mean that some combination of the parameters leaves every autocovariance unchanged. The matrix
@@ -213,9 +214,11 @@ def als_fit(
         The filter's initial state, shared or per series.
     P0 : (n, n) array_like, "stationary" or "diffuse"
         Covariance of the error of ``x0``; it decides the burn-in: the first samples, for as
-        long as ``||C Abar^k P0 Abar^k' C'||`` exceeds ``1e-3`` of the innovation covariance,
-        are dropped. "stationary" is the state's stationary covariance (A stable);
-        "diffuse" drops samples until ``||Abar^k||`` has fallen to ``1e-8``.
+        long as ``||Re^-1/2 C Abar^k P0 Abar^k' C' Re^-1/2||`` exceeds ``1e-3`` (the prior's
+        part of the whitened innovations, ``Re`` the innovation covariance the model
+        predicts), are dropped. "stationary" is the state's stationary covariance (A stable);
+        "diffuse" drops samples until the closed-loop error (as for ``lags``) has fallen to
+        ``1e-8`` of its start.
     fit : sequence of {"Q", "R", "S"}
         The matrices estimated; the others keep the model's values.
     structure : {"full", "diagonal", "scalar"} or dict
@@ -224,9 +227,11 @@ def als_fit(
         rectangular S the entries ``(i, i)``), or a non-negative multiple of the model's
         matrix.
     lags : int, optional
-        Number of lags L. By default the smallest k with ``||Abar^k||_2 <= 1e-3`` (the
-        closed-loop error decayed to 1e-3 of its start), at least ``n + 1`` and at least what
-        the number of parameters needs, and at most a quarter of the samples after the burn-in.
+        Number of lags L. By default the smallest k >= 1 with
+        ``||Re^-1/2 C Abar^k P^1/2|| <= 1e-3 ||Re^-1/2 C P^1/2||`` (``P`` the filter's
+        stationary error covariance: the closed-loop error, as the whitened innovations see it,
+        decayed to 1e-3 of its start, in any units), at least ``n + 1`` and at least what the
+        number of parameters needs, and at most a quarter of the samples after the burn-in.
     gain : (n, p) array_like, optional
         The predictor gain L (the estimator matrix is ``A - L C``, as :func:`xhat.steady_state`
         returns it), which must make ``A - L C`` stable.
@@ -381,22 +386,31 @@ def _prior(model: LinearModel, P0: Any) -> np.ndarray | None:
 
 def _horizons(model: LinearModel, L: np.ndarray, Abar: np.ndarray, P0: np.ndarray | None,
               N: int) -> tuple[int, int]:
-    """The lag horizon (``||Abar^k|| <= LAG_DECAY``) and the burn-in, in samples."""
+    """The lag horizon and the burn-in, in samples, both judged on the whitened innovations
+    ``Re^-1/2 eps`` so that neither depends on the units of the states or the outputs: the lags
+    until the stationary error's part of them, ``Re^-1/2 C Abar^k P^1/2``, has decayed to
+    ``LAG_DECAY`` of its start, and the burn-in until the prior's, ``Re^-1/2 C Abar^k P0^1/2``,
+    has a squared norm below ``BURN_RTOL`` (a diffuse prior: until the stationary part has
+    decayed to ``DIFFUSE_DECAY``)."""
     Qx, Ry, Sxy = (M[None] for M in (model.Qx, model.Ry, model.Sxy))
-    Re = _autocovariances(model.A, model.C, L, Qx, Ry, Sxy, 1)[0, 0]
-    scale = float(np.linalg.norm(Re, 2))
+    P = _lyapunov(Abar, Qx - L @ np.swapaxes(Sxy, 1, 2) - Sxy @ L.T[None] + L @ Ry @ L.T)[0]
+    Re = model.C @ P @ model.C.T + model.Ry
+    Re = 0.5 * (Re + Re.T)
+    white = scipy.linalg.solve_triangular(np.linalg.cholesky(Re), model.C, lower=True)
+    Pf = _factor(P)
+    start = float(np.linalg.norm(white @ Pf, 2))
     F = None if P0 is None else _factor(P0)
     power = np.eye(model.n)
     decay = burn = None
     for k in range(N + 1):
-        size = float(np.linalg.norm(power, 2))
-        if decay is None and size <= LAG_DECAY and k >= 1:
+        size = float(np.linalg.norm(white @ power @ Pf, 2))
+        if decay is None and k >= 1 and size <= LAG_DECAY * start:
             decay = k
         if burn is None:
             if F is None:
-                done = size <= DIFFUSE_DECAY
+                done = size <= DIFFUSE_DECAY * start
             else:
-                done = float(np.linalg.norm(model.C @ power @ F, 2)) ** 2 <= BURN_RTOL * scale
+                done = float(np.linalg.norm(white @ power @ F, 2)) ** 2 <= BURN_RTOL
             if done:
                 burn = k
         if decay is not None and burn is not None:
@@ -653,9 +667,9 @@ def _scales(model: LinearModel, fitted: tuple[str, ...], L: np.ndarray, lags: in
     dS = np.zeros((q + p, q, p))
     size = np.linalg.norm((_map(model, L, (dQ, dR, dS), lags) * weight)
                           .reshape(q + p, -1), axis=1)
-    top = float(np.max(size))
-    size = np.where(size > RANK_RTOL * top, size, top if top > 0 else 1.0)
-    return np.sqrt(size)
+    # a component the outputs never see keeps the unit scale (compared with nothing else: the
+    # components' sizes are in different units)
+    return np.sqrt(np.where(size > 0, size, 1.0))
 
 
 def _scaled(base: np.ndarray, units: list[np.ndarray], theta: np.ndarray, t: np.ndarray
