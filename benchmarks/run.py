@@ -42,6 +42,7 @@ FULL = dict(
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=1000, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=5,
     dask_S=2000, dask_N=1000, dask_reps=5,
+    fit_N=5000, fit_em_iterations=20, fit_reps=3,
 )
 QUICK = dict(
     reps=3, reps_slow=1, reps_fast=7,
@@ -56,10 +57,11 @@ QUICK = dict(
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=200, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=30, mhe_scale_osqp=150, cores_S=2000, cores_N=1000, cores_reps=2,
     dask_S=2000, dask_N=1000, dask_reps=2,
+    fit_N=2000, fit_em_iterations=10, fit_reps=1,
 )
 CASES = ("scalar", "multi", "batch", "mhe", "mhe_constrained", "many", "memory", "compile",
          "scale_kf", "scale_dynamax", "scale_single", "scale_mhe", "scale_cold", "scale_cores",
-         "dask")
+         "dask", "fit_em", "fit_mle")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")  # peers' deprecation chatter would bury the table
     import bench_batch
     import bench_dask
+    import bench_fit
     import bench_kalman
     import bench_mhe
     import bench_process
@@ -112,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         "scale_cold": lambda: bench_scale.cold_case(cfg),
         "scale_cores": lambda: bench_scale.cores_case(cfg),
         "dask": lambda: bench_dask.dask_case(cfg),
+        "fit_em": lambda: bench_fit.em_case(cfg),
+        "fit_mle": lambda: bench_fit.mle_case(cfg),
     }
     for name in cases:
         t0 = time.perf_counter()

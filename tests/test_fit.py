@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -323,3 +325,31 @@ def test_als_is_dispatched_and_wrapped():
         xhat.kalman_filter(fit.model, y, x0=0.0, P0=1.0).log_likelihood, rel=1e-12)
     each = fit_noise(SCALAR, np.stack([y, y]), x0=0.0, P0=1.0, method="als")
     assert len(each.model) == 2
+
+
+def test_em_iterates_equal_pykalman_em():
+    """The same algorithm from the same start: pykalman's ``em`` over the transition and
+    observation covariances gives the same iterates (the classic update over the N - 1
+    transitions the record sees)."""
+    import pykalman
+
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    C = np.array([[1.0, 0.0], [0.5, 1.0]])
+    truth = xhat.LinearModel(A, None, C, Q=[[0.3, 0.05], [0.05, 0.2]],
+                             R=[[0.5, 0.1], [0.1, 0.4]])
+    start = xhat.LinearModel(A, None, C, Q=np.eye(2), R=0.1 * np.eye(2))
+    y = xhat.simulate(truth, 300, np.zeros(2), seed=71).y
+    x0, P0 = np.zeros(2), np.eye(2)
+    for iterations in (1, 4):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", xhat.XhatWarning)  # not converged: on purpose
+            ours = xhat.fit_noise(start, y, x0=x0, P0=P0, method="em", iterations=iterations,
+                                  tol=1e-300, standard_errors=False)
+        theirs = pykalman.KalmanFilter(
+            transition_matrices=A, observation_matrices=C, transition_covariance=start.Q,
+            observation_covariance=start.R, initial_state_mean=x0,
+            initial_state_covariance=P0,
+            em_vars=["transition_covariance", "observation_covariance"]).em(
+                y, n_iter=iterations)
+        np.testing.assert_allclose(ours.model.Q, theirs.transition_covariance, rtol=1e-10)
+        np.testing.assert_allclose(ours.model.R, theirs.observation_covariance, rtol=1e-10)

@@ -95,7 +95,7 @@ def test_large_kappa_converges_to_the_diffuse_answer() -> None:
 
 
 def _statsmodels_llt(y: np.ndarray):
-    sm = pytest.importorskip("statsmodels.api")
+    import statsmodels.api as sm
     mod = sm.tsa.UnobservedComponents(y[:, 0], "local linear trend")
     mod.ssm.initialize_diffuse()
     with warnings.catch_warnings():

@@ -33,6 +33,9 @@ class Statistics:
     steps: int
     first_means: np.ndarray  # (S, n): x(0|N-1) of each series
     first_covariances: np.ndarray  # (S, n, n)
+    # series whose last state noise w[N-1] the data say nothing about (S = 0 and H = 0): its
+    # posterior is its prior N(0, Q) exactly, in ``second_moment`` once per such series
+    free_last: int = 0
 
 
 def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
@@ -82,8 +85,9 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
             total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
                                      np.concatenate([np.ones(q, bool), pattern]))
     loglik = float(np.sum(filt.log_likelihood))
+    free = S if not (np.any(model.S) or np.any(model.H)) else 0
     return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(),
-                      np.array(Ps[:, 0]))
+                      np.array(Ps[:, 0]), free)
 
 
 def _patterns(observed: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

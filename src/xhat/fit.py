@@ -309,7 +309,12 @@ def _m_step(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray]
     if "S" in names:
         new.update(Q=M[:q, :q], R=M[q:, q:], S=M[:q, q:])
     else:
-        for name, part in (("Q", M[:q, :q]), ("R", M[q:, q:])):
+        # The classic update over the N - 1 transitions the record sees (Shumway-Stoffer;
+        # pykalman's): a last state noise the data say nothing about adds exactly the current
+        # Q to the sum, which leaves the fixed points alone but drags every iterate back by 1/N.
+        free = stats.free_last
+        Mw = (stats.second_moment[:q, :q] - free * params["Q"]) / (stats.steps - free)
+        for name, part in (("Q", Mw), ("R", M[q:, q:])):
             if name in names:
                 new[name] = structured(part, blocks.base[name], blocks.structure[name])
     if "x0" in names:
