@@ -198,6 +198,9 @@ def _parser() -> _Parser:
                           "the last value given for that input, and with --time-column a "
                           "missing time stamp the inputs of the line before it (a zero-order "
                           "hold); a missing input in the first sample is an error")
+    from . import _cli_fit
+
+    _cli_fit.add_parser(sub, _positive_int, _probability)
     return parser
 
 
@@ -569,10 +572,17 @@ def _announce_compiling() -> None:
                 watch(cache)
 
 
+def _fit(args: argparse.Namespace) -> None:
+    from . import _cli_fit
+
+    _cli_fit.run(args)
+
+
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
     "lab": _lab,
     "simulate": _simulate,
     "estimate": _estimate,
+    "fit": _fit,
 }
 
 
