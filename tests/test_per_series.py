@@ -103,3 +103,17 @@ def test_a_batch_of_any_shape_refuses_the_wrong_count_or_prior(fleet):
         xhat.kalman_filter(models[:3], y4, u, x0=np.zeros(3), P0=np.eye(3))
     with pytest.raises(xhat.ShapeError, match=r"x0: expected \(3,\) shared or \(2, 2, 3\)"):
         xhat.kalman_filter(models, y4, u, x0=np.zeros((4, 3)), P0=np.eye(3))
+
+
+@pytest.mark.parametrize("P0", ["stationary", "diffuse"])
+def test_a_prior_by_name_is_resolved_per_model(P0):
+    fleet = [xhat.tank(), xhat.tank().replace(R=[[0.2]])]
+    y = np.random.default_rng(0).standard_normal((2, 20, 1)) + 2.0
+    u = np.ones(20)
+    for estimate in (xhat.kalman_filter, xhat.rts_smoother):
+        both = estimate(fleet, y, u, P0=P0)
+        for i, m in enumerate(fleet):
+            alone = estimate(m, y[i], u, P0=P0)
+            ours = both.means[i] if hasattr(both, "means") else both.predicted_means[i]
+            theirs = alone.means if hasattr(alone, "means") else alone.predicted_means
+            np.testing.assert_array_equal(ours, theirs)

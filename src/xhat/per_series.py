@@ -113,9 +113,15 @@ def checked(models: Sequence[Any]) -> tuple[LinearModel, ...]:
 def _per_series(value: Any, name: str, shape: tuple[int, ...], batch: tuple[int, ...]
                 ) -> list[Any]:
     """``value`` shared (``shape``, or a scalar for a one-state model) or one per series
-    (``batch`` in front), as one value per series in row-major order."""
-    arr = as_real_array(value, name)
+    (``batch`` in front), as one value per series in row-major order. None and a prior given
+    by name (``P0="diffuse"``, ``"stationary"``, a ``priors.Diffuse``) are shared as they are:
+    each series' estimator resolves them against its own model."""
+    from .priors import Diffuse
+
     S = int(np.prod(batch, dtype=int))
+    if value is None or isinstance(value, str | Diffuse):
+        return [value] * S
+    arr = as_real_array(value, name)
     if arr.ndim > len(shape):
         if arr.shape != (*batch, *shape):
             raise ShapeError(f"{name}: expected {shape} shared or {(*batch, *shape)} one per "
