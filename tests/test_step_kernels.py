@@ -103,3 +103,31 @@ def test_the_time_varying_module_keeps_no_copy_of_the_recursions():
     for name in ("covariance_pass", "covariance_pass_large", "means_pass", "rts_covariances",
                  "sqrt_kalman_loop"):
         assert not hasattr(_varying_kernels, name), name
+
+
+def test_rts_converged_stretches_are_copies_of_the_full_step():
+    """A constant model's RTS pass copies a converged step instead of recomputing it: the
+    same bits as the per-step route (which never takes the shortcut), with S, a gap early
+    (the shortcut resumes after it) and a gap late."""
+    import xhat
+
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    C = np.array([[1.0, 0.0], [0.5, 1.0]])
+    m = xhat.LinearModel(A, None, C, Q=[[0.3, 0.05], [0.05, 0.2]], R=[[0.5, 0.1], [0.1, 0.4]],
+                         S=[[0.05, 0.0], [0.0, 0.02]])
+    y = xhat.simulate(m, 600, np.zeros(2), seed=1).y
+    y[40, 0] = np.nan
+    y[590, 1] = np.nan
+    f = xhat.kalman_filter(m, y, x0=np.zeros(2), P0=np.eye(2))
+    Pp, Pf = f.predicted_covariances, f.filtered_covariances
+    N = len(y)
+    out = []
+    for per_step in (False, True):
+        mats = [np.ascontiguousarray(np.broadcast_to(X, (N, *X.shape))) if per_step else X[None]
+                for X in (m.A, m.C, m.Ry, m.Sxy)]
+        J, Ps = np.empty((N, 2, 2)), np.empty((N + 1, 2, 2))
+        assert _kernels.rts_covariances_steps(*mats, y, Pp, Pf, J, Ps, 1e-12) == -1
+        out.append((J, Ps))
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    # the shortcut did have converged stretches to copy
+    assert sum(np.array_equal(Pf[k], Pf[k + 1]) for k in range(N - 1)) > N // 2

@@ -430,7 +430,18 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     cross = np.empty((n, n))
     Pinv = np.empty((n, n))
     dP = np.empty((n, n))
+    constant = A.shape[0] == 1 and C.shape[0] == 1 and R.shape[0] == 1 and S.shape[0] == 1
     for k in range(N - 1, -1, -1):
+        # A converged stretch (constant model, the same covariances and missing pattern as the
+        # step after): the same inputs give the same bits, so the step is a copy
+        if constant and k + 2 <= N - 1 and _same(Pf[k], Pf[k + 1]) and \
+                _same(Pp[k + 1], Pp[k + 2]) and _same_pattern(y, k):
+            Jk[k] = Jk[k + 1]
+            if _same(Ps[k + 1], Ps[k + 2]):
+                Ps[k] = Ps[k + 1]
+                continue
+            _smoothed_step(Jk[k], Pf[k], Pp[k + 1], Ps[k + 1], dP, cross, Ps[k])
+            continue
         # step k's matrices by index, a constant one at 0: no view (and no reference
         # count) per matrix and step
         kA = k if A.shape[0] > 1 else 0
@@ -491,20 +502,46 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                 for a in range(n):
                     s += cross[i, a] * Pinv[a, j]
                 J[i, j] = s
-        for i in range(n):
-            for j in range(n):
-                dP[i, j] = Ps[k + 1, i, j] - Pp[k + 1, i, j]
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for a in range(n):
-                    for b in range(n):
-                        s += J[i, a] * dP[a, b] * J[j, b]
-                cross[i, j] = Pf[k, i, j] + s
-        for i in range(n):
-            for j in range(n):
-                Ps[k, i, j] = 0.5 * (cross[i, j] + cross[j, i])
+        _smoothed_step(J, Pf[k], Pp[k + 1], Ps[k + 1], dP, cross, Ps[k])
     return -1
+
+
+@_jit
+def _smoothed_step(J, Pf, Pp_next, Ps_next, dP, work, out):
+    """``out = sym(Pf + J (Ps_next - Pp_next) J')``; dP and work are (n, n) scratch."""
+    n = Pf.shape[0]
+    for i in range(n):
+        for j in range(n):
+            dP[i, j] = Ps_next[i, j] - Pp_next[i, j]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(n):
+                for b in range(n):
+                    s += J[i, a] * dP[a, b] * J[j, b]
+            work[i, j] = Pf[i, j] + s
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (work[i, j] + work[j, i])
+
+
+@_jit
+def _same(X, Y):
+    """Whether two matrices are equal bit for bit (NaN never is)."""
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            if X[i, j] != Y[i, j]:
+                return False
+    return True
+
+
+@_jit
+def _same_pattern(y, k):
+    """Whether samples k and k + 1 of ``y`` (N, p) miss the same components."""
+    for r in range(y.shape[1]):
+        if math.isnan(y[k, r]) != math.isnan(y[k + 1, r]):
+            return False
+    return True
 
 
 @_jit
