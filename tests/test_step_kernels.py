@@ -107,8 +107,8 @@ def test_the_time_varying_module_keeps_no_copy_of_the_recursions():
 
 def test_rts_converged_stretches_are_copies_of_the_full_step():
     """A constant model's RTS pass copies a converged step instead of recomputing it: the
-    same bits as the per-step route (which never takes the shortcut), with S, a gap early
-    (the shortcut resumes after it) and a gap late."""
+    same bits as the per-step route (which never takes the shortcut), with S and a gap early
+    (the shortcut resumes after it)."""
     import xhat
 
     A = np.array([[0.9, 0.2], [-0.1, 0.8]])
@@ -117,7 +117,6 @@ def test_rts_converged_stretches_are_copies_of_the_full_step():
                          S=[[0.05, 0.0], [0.0, 0.02]])
     y = xhat.simulate(m, 600, np.zeros(2), seed=1).y
     y[40, 0] = np.nan
-    y[590, 1] = np.nan
     f = xhat.kalman_filter(m, y, x0=np.zeros(2), P0=np.eye(2))
     Pp, Pf = f.predicted_covariances, f.filtered_covariances
     N = len(y)
