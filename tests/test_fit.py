@@ -353,3 +353,229 @@ def test_em_iterates_equal_pykalman_em():
                 y, n_iter=iterations)
         np.testing.assert_allclose(ours.model.Q, theirs.transition_covariance, rtol=1e-10)
         np.testing.assert_allclose(ours.model.R, theirs.observation_covariance, rtol=1e-10)
+
+
+# ---- priors (diffuse, stationary) and the outlier gate (issue 11) -------------------------
+
+NILE = np.loadtxt(__import__("pathlib").Path(__file__).parent / "data" / "nile.csv",
+                  delimiter=",", skiprows=1)[:, 1]
+# a local linear trend: level and slope both non-stationary, two noises
+TREND = xhat.LinearModel([[1.0, 1.0], [0.0, 1.0]], None, [[1.0, 0.0]],
+                         Q=[[0.5, 0.0], [0.0, 0.05]], R=2.0)
+
+
+def _dense_check_problem(P0inv):
+    from xhat import batch
+
+    model = TWO.replace(B=np.zeros((2, 0)))
+    y, _ = _record(TWO, 6, 21)
+    y = y.copy()
+    y[2, 1] = np.nan
+    y3 = y[None]
+    x0 = np.array([[0.2, -0.1]])
+    b, Mk = batch._unconstrained(model, y3, np.zeros((1, 6, 0)), x0, P0inv, mk=True)
+    form = batch.information_form(model, y, np.zeros((6, 0)), x0[0], P0inv)
+    dense = np.linalg.inv(batch.block_tridiagonal_matrix(form.Hd, form.Hs).toarray())
+    n = model.n
+    lag = np.array([dense[k * n:(k + 1) * n, (k + 1) * n:(k + 2) * n] for k in range(6)])
+    return model, y3, x0, b, Mk, lag
+
+
+def test_lag_one_covariance_is_minus_mk_transpose_times_the_next_covariance():
+    """Cov(x[k], x[k+1] | Y) = -Mk[k]' P(k+1|N) from the block LDL' factor: against a dense
+    inverse of the full-information Hessian (with a gap) and, for a proper prior, against the
+    RTS smoother's J[k] P(k+1|N); with a zero prior weight (diffuse) against the dense
+    inverse."""
+    P0 = np.array([[0.7, 0.1], [0.1, 0.4]])
+    model, y3, x0, b, Mk, lag = _dense_check_problem(np.linalg.inv(P0))
+    ours = -np.swapaxes(Mk, 1, 2) @ b.covariances[1:]
+    np.testing.assert_allclose(ours, lag, rtol=1e-10, atol=1e-13)
+    from xhat._em import _smoothed_posterior
+
+    _, _, _, rts, _ = _smoothed_posterior(model, y3, np.zeros((1, 6, 0)), x0, P0, None)
+    np.testing.assert_allclose(ours, rts[0], rtol=1e-9, atol=1e-12)
+    _, _, _, b, Mk, lag = _dense_check_problem(np.zeros((2, 2)))
+    np.testing.assert_allclose(-np.swapaxes(Mk, 1, 2) @ b.covariances[1:], lag, rtol=1e-10,
+                               atol=1e-12)
+
+
+def test_nile_diffuse_fit_reproduces_durbin_and_koopman():
+    """D&K (2012, sections 2.10 and 7.2) print sigma2_eps = 15099 and sigma2_eta = 1469.1 for
+    the Nile local level model under a diffuse prior. The exact maximizer of the diffuse
+    log-likelihood is (15098.52, 1469.176): statsmodels' UnobservedComponents("local level",
+    use_exact_diffuse=True) finds the same point and log-likelihood (-633.46456363625). R
+    rounds to D&K's 15099; Q is within one unit of their last printed digit (1469.1 is the
+    best on their grid of printed digits with R = 15099, tests/test_priors.py)."""
+    start = xhat.LinearModel(1.0, None, 1.0, Q=1000.0, R=10000.0)
+    mle = fit_noise(start, NILE, P0="diffuse", method="mle", tol=1e-12)
+    em = fit_noise(start, NILE, P0="diffuse", method="em", tol=1e-14, iterations=2000)
+    dk = xhat.kalman_filter(start.replace(Q=1469.1, R=15099.0), NILE, P0="diffuse")
+    for fit in (mle, em):
+        R, Q = float(fit.model.R[0, 0]), float(fit.model.Q[0, 0])
+        assert fit.converged and fit.P0 == "diffuse"
+        assert abs(R - 15099.0) < 0.5 and abs(Q - 1469.1) < 0.1, (R, Q)
+        assert abs(R - 15098.52) < 0.1 and abs(Q - 1469.176) < 0.05, (R, Q)  # the exact point
+        ll = xhat.kalman_filter(fit.model, NILE, P0=fit.P0).log_likelihood
+        assert fit.log_likelihood == pytest.approx(ll, rel=1e-12)
+        assert fit.log_likelihood == pytest.approx(-633.46456363625, rel=1e-6)
+        assert fit.log_likelihood >= dk.log_likelihood - 1e-9
+    _non_decreasing(em.history)
+    # the standard errors are the observed information's: second differences of the exact
+    # diffuse log-likelihood at the optimum give the same (statsmodels' default OPG and its
+    # "oim" differ: 2590/846 and 2580/814)
+    theta = np.array([mle.model.R[0, 0], mle.model.Q[0, 0]])
+    h = 1e-3 * theta
+    hess = np.empty((2, 2))
+
+    def ll(t):
+        m = start.replace(R=t[0], Q=t[1])
+        return xhat.kalman_filter(m, NILE, P0="diffuse").log_likelihood
+
+    for i in range(2):
+        for j in range(2):
+            ei, ej = np.eye(2)[i] * h[i], np.eye(2)[j] * h[j]
+            hess[i, j] = (ll(theta + ei + ej) - ll(theta + ei - ej) - ll(theta - ei + ej)
+                          + ll(theta - ei - ej)) / (4 * h[i] * h[j])
+    se = np.sqrt(np.diag(np.linalg.inv(-hess)))
+    np.testing.assert_allclose([mle.standard_errors["R"][0, 0], mle.standard_errors["Q"][0, 0]],
+                               se, rtol=1e-3)
+    np.testing.assert_allclose(se, [3145.5, 1280.4], rtol=1e-3)
+
+
+def test_diffuse_em_never_decreases_the_diffuse_likelihood_and_agrees_with_mle():
+    y, _ = _record(TREND, 400, 22)
+    start = TREND.replace(Q=np.diag([2.0, 0.5]), R=0.5)
+    kw = dict(P0="diffuse", structure="diagonal", tol=1e-11)
+    em = fit_noise(start, y, method="em", iterations=3000, standard_errors=False, **kw)
+    mle = fit_noise(start, y, method="mle", **kw)
+    _non_decreasing(em.history)
+    assert em.history[-1] > em.history[0] + 10
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-7)
+    # every entry of the history is the diffuse log-likelihood of an iterate: the last one
+    assert em.history[-1] == pytest.approx(
+        xhat.kalman_filter(em.model, y, P0="diffuse").log_likelihood, rel=1e-12)
+    # a partially diffuse prior: the slope known around 0 with variance 0.1
+    part = xhat.priors.Diffuse(states=[0], P_star=np.diag([0.0, 0.1]))
+    fit = fit_noise(start, y, x0=[0.0, 0.0], P0=part, method="mle", structure="diagonal")
+    assert fit.P0 is part and fit.log_likelihood == pytest.approx(
+        xhat.kalman_filter(fit.model, y, x0=[0.0, 0.0], P0=part).log_likelihood, rel=1e-12)
+
+
+def test_diffuse_prior_refusals_are_named():
+    y, _ = _record(TREND, 200, 23)
+    for names in (("Q", "R", "x0"), ("Q", "R", "P0")):
+        with pytest.raises(xhat.ShapeError, match="nothing to fit"):
+            fit_noise(TREND, np.stack([y] * 4), P0="diffuse", fit=names, pooled=True,
+                      structure="diagonal")
+    with pytest.raises(xhat.ShapeError, match="diffuse"):
+        fit_noise(TREND, y, P0="diffuse", gate=0.999, structure="diagonal")
+    blind = xhat.LinearModel(np.eye(2), None, [[1.0, 0.0]], Q=np.eye(2), R=1.0)
+    with pytest.raises(xhat.DataError, match="does not determine x"):
+        fit_noise(blind, y, P0="diffuse", fit=("R",))
+    with pytest.raises(xhat.ShapeError, match="P0 is not fitted with P0='stationary'"):
+        fit_noise(SCALAR, np.stack([y] * 4), P0="stationary", fit=("Q", "R", "P0"),
+                  pooled=True)
+    with pytest.raises(xhat.ShapeError, match="gate: method='als'"):
+        fit_noise(SCALAR, y, x0=0.0, P0=1.0, method="als", gate=0.999)
+
+
+def test_stationary_score_is_the_gradient_through_the_lyapunov_equation():
+    """With P0 = A P0 A' + G Q G', the MLE score (adjoint Lyapunov term included) against
+    central differences of kalman_filter(P0="stationary")'s log-likelihood; with G (q < n)."""
+    model = xhat.LinearModel([[0.8, 0.3], [-0.2, 0.6]], None, [[1.0, 0.5]], Q=[[0.4]],
+                             R=0.3, G=[[1.0], [0.7]])
+    y, _ = _record(model, 60, 24)
+    y3, u3 = y[None], np.zeros((1, 60, 0))
+    blocks = _mle.Blocks(("Q", "R"), {"Q": "full", "R": "full"},
+                         dict(Q=model.Q, R=model.R, P0=np.eye(2)), 1, 1, (model.A, model.G))
+    params = blocks.prior(dict(Q=np.array([[0.6]]), R=np.array([[0.2]]), S=np.zeros((1, 1)),
+                               x0=np.zeros((1, 2)), P0=np.eye(2)))
+    np.testing.assert_allclose(params["P0"], xhat.priors.stationary_covariance(
+        model.replace(Q=0.6)), rtol=1e-12)
+
+    def loglik(theta):
+        m = model.replace(Q=theta[0], R=theta[1])
+        return xhat.kalman_filter(m, y, x0=np.zeros(2), P0="stationary").log_likelihood
+
+    m = model.replace(Q=0.6, R=0.2)
+    stats = expected_statistics(m, y3, u3, params["x0"], params["P0"])
+    score = _mle.natural_score(blocks, _mle.score_matrices(blocks, stats, params))
+    theta, h = np.array([0.6, 0.2]), 1e-6
+    fd = [(loglik(theta + h * e) - loglik(theta - h * e)) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(score, fd, rtol=1e-6)
+    # without the Lyapunov term the score is visibly wrong on a record this short
+    plain = _mle.Blocks(("Q", "R"), blocks.structure, blocks.base, 1, 1)
+    wrong = _mle.natural_score(plain, _mle.score_matrices(plain, stats, params))
+    assert abs(wrong[0] - fd[0]) > 1e-3 * abs(fd[0])
+
+
+def test_stationary_em_is_monotone_and_agrees_with_mle():
+    """EM under a stationary prior: the M-step maximizes the Q-function with the prior term
+    numerically (a generalized EM step), so the likelihood never decreases; at the end EM
+    and MLE agree and P0 is the stationary covariance of the fitted model."""
+    truth = xhat.LinearModel(0.8, None, 1.0, Q=0.5, R=1.0)
+    y, _ = _record(truth, 200, 25)
+    start = truth.replace(Q=1.5, R=0.3)
+    kw = dict(P0="stationary", tol=1e-12)
+    em = fit_noise(start, y, method="em", iterations=3000, standard_errors=False, **kw)
+    mle = fit_noise(start, y, method="mle", **kw)
+    _non_decreasing(em.history)
+    assert em.converged and mle.converged
+    assert em.log_likelihood == pytest.approx(mle.log_likelihood, rel=1e-9)
+    assert abs(em.model.Q[0, 0] - mle.model.Q[0, 0]) < mle.standard_errors["Q"][0, 0] / 100
+    for fit in (em, mle):
+        np.testing.assert_allclose(fit.P0, xhat.priors.stationary_covariance(fit.model),
+                                   rtol=1e-10)
+        assert fit.log_likelihood == pytest.approx(xhat.kalman_filter(
+            fit.model, y, P0="stationary").log_likelihood, rel=1e-12)
+    # the prior matters on this record: the fit with the prior held at the start's is another
+    fixed = fit_noise(start, y, x0=0.0, P0=xhat.priors.stationary_covariance(start),
+                      method="mle", tol=1e-12)
+    assert abs(fixed.log_likelihood - mle.log_likelihood) > 1e-6
+
+
+def _outliers(seed=31, N=2000, count=6):
+    y, _ = _record(SCALAR, N, seed)
+    y = y.copy()
+    rng = np.random.default_rng(seed)
+    where = rng.choice(np.arange(50, N), count, replace=False)
+    sd = np.sqrt(SCALAR.Q[0, 0] / (1 - 0.81) + SCALAR.R[0, 0])  # of y itself
+    y[where, 0] += 20 * sd * rng.choice([-1.0, 1.0], count)
+    return y, where
+
+
+def test_the_gate_makes_the_fit_robust_to_planted_outliers():
+    """The issue's showcase: six 20-sigma outliers in 2000 samples make R many standard
+    errors too large; with gate=0.999 R is within a few standard errors of the truth (EM and
+    MLE), and ``rejected`` holds the planted ones (and a handful of false alarms)."""
+    y, where = _outliers()
+    start = SCALAR.replace(Q=1.0, R=0.3)
+    for method in ("em", "mle"):
+        plain = fit_noise(start, y, x0=0.0, P0=1.0, method=method)
+        assert plain.rejected is None
+        err = plain.model.R[0, 0] - SCALAR.R[0, 0]
+        assert err > 10 * plain.standard_errors["R"][0, 0], (err, plain.standard_errors)
+        gated = fit_noise(start, y, x0=0.0, P0=1.0, method=method, gate=0.999)
+        _within(gated, SCALAR, "QR", k=3.0)
+        assert gated.rejected.shape == y.shape and gated.rejected.dtype == bool
+        assert gated.rejected[where, 0].all() and gated.rejected.sum() <= len(where) + 10
+        # the reported log-likelihood is the gated filter's at the fitted model
+        r = xhat.kalman_filter(gated.model, y, x0=0.0, P0=1.0, gate=0.999)
+        assert gated.log_likelihood == pytest.approx(r.log_likelihood, rel=1e-10)
+        np.testing.assert_array_equal(gated.rejected, r.rejected)
+
+
+def test_the_gate_per_component_and_per_series():
+    y, _ = _record(TWO, 1500, 32)
+    y = y.copy()
+    y[[100, 700], 1] += 30.0
+    start = TWO.replace(Q=0.5 * np.eye(2), R=np.eye(2))
+    fit = fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), method="mle", gate=0.9999,
+                    gate_by="component", standard_errors=False)
+    assert fit.rejected[[100, 700], 1].all() and not fit.rejected[[100, 700], 0].any()
+    each = fit_noise(start, np.stack([y, y]), x0=np.zeros(2), P0=np.eye(2), method="mle",
+                     gate=0.9999, standard_errors=False)
+    assert each.rejected.shape == (2, *y.shape)
+    np.testing.assert_array_equal(each.rejected[0], each.rejected[1])
+    with pytest.raises(xhat.ShapeError, match="gate_by"):
+        fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), gate=0.99, gate_by="sensor")

@@ -16,8 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from .exceptions import ShapeError
 from .kalman import kalman_filter
 from .model import LinearModel
+from .priors import DiffusePrior
 from .smoother import _gains, smooth_filtered
 
 __all__ = ["Statistics", "expected_statistics", "structured"]
@@ -36,17 +38,73 @@ class Statistics:
     # series whose last state noise w[N-1] the data say nothing about (S = 0 and H = 0): its
     # posterior is its prior N(0, Q) exactly, in ``second_moment`` once per such series
     free_last: int = 0
+    # (S, N, p) bool: the measurements an outlier gate rejected (missing for the statistics)
+    rejected: np.ndarray | None = None
 
 
 def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
-                        P0: Any) -> Statistics:
+                        P0: Any, *, diffuse: DiffusePrior | None = None,
+                        gate: tuple[float, str] | None = None) -> Statistics:
     """The E-step over series ``y3`` (S, N, p) with inputs ``u3`` (1 or S, N, m), prior means
-    ``x0`` (1 or S, n) and the prior covariance ``P0``."""
+    ``x0`` (1 or S, n) and the prior covariance ``P0``.
+
+    With ``diffuse`` the prior is flat on its states (P0 is then its ``P_star``): the
+    log-likelihood is the diffuse one and the posterior that of the full-information problem
+    with zero prior weight there. With ``gate=(level, by)`` the filter and smoother are the
+    gated ones and a rejected measurement is a missing one here.
+    """
     S, N, p = y3.shape
     n, q = model.n, model.q
+    if diffuse is not None:
+        loglik, xs, Ps, cross = _diffuse_posterior(model, y3, u3, x0, diffuse)
+        data, rejected = y3, None
+    else:
+        loglik, xs, Ps, cross, rejected = _smoothed_posterior(model, y3, u3, x0, P0, gate)
+        data = y3 if rejected is None else np.where(rejected, np.nan, y3)
     shared_u = u3.shape[0] == 1
+    Gp = np.linalg.pinv(model.G)
+    # z = L [x[k]; x[k+1]] + c[k]
+    Lw = Gp @ np.hstack([-model.A, np.eye(n)])
+    Lv = np.hstack([-model.C, np.zeros((model.p, n))]) - model.H @ Lw
+    L = np.vstack([Lw, Lv])
+    noise = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    total = np.zeros((q + p, q + p))
+    pair = np.empty((N, 2 * n, 2 * n))
+    for s in range(S):
+        g = s if len(Ps) > 1 else 0
+        us = u3[0 if shared_u else s]
+        if s == 0 or len(Ps) > 1:
+            pair[:, :n, :n] = Ps[g, :-1]
+            pair[:, n:, n:] = Ps[g, 1:]
+            pair[:, :n, n:] = cross[g]
+            pair[:, n:, :n] = np.swapaxes(cross[g], 1, 2)
+        observed = ~np.isnan(data[s])
+        cw = -(us @ (Gp @ model.B).T)
+        cv = np.where(observed, data[s], 0.0) - us @ model.D.T - cw @ model.H.T
+        mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
+        if observed.all():
+            total += _pattern_moment(L, noise, pair.sum(axis=0), mean, np.ones(q + p, bool))
+            continue
+        for rows, pattern in _patterns(observed):
+            total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
+                                     np.concatenate([np.ones(q, bool), pattern]))
+    free = S if not (np.any(model.S) or np.any(model.H)) else 0
+    first = np.array(np.broadcast_to(Ps[:, 0], (S, n, n)))
+    return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(), first, free,
+                      rejected)
+
+
+def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
+                        P0: Any, gate: tuple[float, str] | None
+                        ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, Any]:
+    """The RTS smoother's means (S, N+1, n), covariances and lag-one covariances
+    ``J[k] P(k+1|N)`` (1 or S, ...), the log-likelihood and what a gate rejected."""
+    S, N, _ = y3.shape
+    n = model.n
+    shared_u = u3.shape[0] == 1
+    options: dict[str, Any] = {} if gate is None else dict(gate=gate[0], gate_by=gate[1])
     filt = kalman_filter(model, y3, u3[0] if shared_u else u3,
-                         x0=x0[0] if x0.shape[0] == 1 else x0, P0=P0)
+                         x0=x0[0] if x0.shape[0] == 1 else x0, P0=P0, **options)
     gains: list[np.ndarray] = []
 
     def keep(m: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.ndarray
@@ -57,37 +115,54 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
 
     smooth = smooth_filtered(model, filt, keep)
     xs = smooth.means.reshape(S, N + 1, n)
-    Ps = np.broadcast_to(smooth.covariances, (S, N + 1, n, n))
-    Gp = np.linalg.pinv(model.G)
-    # z = L [x[k]; x[k+1]] + c[k]
-    Lw = Gp @ np.hstack([-model.A, np.eye(n)])
-    Lv = np.hstack([-model.C, np.zeros((model.p, n))]) - model.H @ Lw
-    L = np.vstack([Lw, Lv])
-    noise = np.block([[model.Q, model.S], [model.S.T, model.R]])
-    total = np.zeros((q + p, q + p))
-    pair = np.empty((N, 2 * n, 2 * n))
+    if len(gains) > 1:
+        Ps = np.asarray(smooth.covariances).reshape(S, N + 1, n, n)
+    else:
+        Ps = np.asarray(smooth.covariances).reshape(-1, N + 1, n, n)[:1]
+    cross = np.stack(gains) @ Ps[:, 1:]
+    rejected = None if filt.rejected is None else np.asarray(filt.rejected).reshape(y3.shape)
+    return float(np.sum(filt.log_likelihood)), xs, Ps, cross, rejected
+
+
+def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
+                       prior: DiffusePrior
+                       ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Under a flat prior on ``prior.states``: the diffuse log-likelihood (D&K 7.4) and the
+    exact posterior, the full-information solve with zero prior weight on those states
+    (:mod:`xhat.priors`), whose block LDL' factor gives the lag-one covariances
+    ``Cov(x[k], x[k+1] | Y) = -Mk[k]' P(k+1|N)``."""
+    from . import batch as _batch
+    from .priors import _require_determined
+    from .priors import kalman_filter as diffuse_filter
+
+    S, N, _ = y3.shape
+    n = model.n
+    shared_u, shared_x = u3.shape[0] == 1, x0.shape[0] == 1
+    if not _batch._noise_definite(model):
+        raise ShapeError("P0='diffuse' in fit_noise needs a definite joint noise covariance "
+                         "[[Q, S], [S', R]] (its smoother is the full-information solve); "
+                         "noise inputs G with fewer noises than states, or an exact "
+                         "measurement, are not available with it yet: give a covariance P0")
+    _require_determined(model, y3, u3, prior)
+    filt = diffuse_filter(model, y3, u3[0] if shared_u else u3, x0[0] if shared_x else x0,
+                          prior, "standard", "means")
+    P0inv = prior.precision
+    groups: dict[bytes, list[int]] = {}
     for s in range(S):
-        J = gains[s if len(gains) > 1 else 0]
-        us = u3[0 if shared_u else s]
-        if s == 0 or len(gains) > 1:
-            pair[:, :n, :n] = Ps[s, :-1]
-            pair[:, n:, n:] = Ps[s, 1:]
-            pair[:, :n, n:] = J @ Ps[s, 1:]
-            pair[:, n:, :n] = np.swapaxes(pair[:, :n, n:], 1, 2)
-        observed = ~np.isnan(y3[s])
-        cw = -(us @ (Gp @ model.B).T)
-        cv = np.where(observed, y3[s], 0.0) - us @ model.D.T - cw @ model.H.T
-        mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
-        if observed.all():
-            total += _pattern_moment(L, noise, pair.sum(axis=0), mean, np.ones(q + p, bool))
-            continue
-        for rows, pattern in _patterns(observed):
-            total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
-                                     np.concatenate([np.ones(q, bool), pattern]))
-    loglik = float(np.sum(filt.log_likelihood))
-    free = S if not (np.any(model.S) or np.any(model.H)) else 0
-    return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(),
-                      np.array(Ps[:, 0]), free)
+        groups.setdefault(np.isnan(y3[s]).tobytes(), []).append(s)
+    xs = np.empty((S, N + 1, n))
+    many = len(groups) > 1
+    Ps = np.empty((S if many else 1, N + 1, n, n))
+    cross = np.empty((S if many else 1, N, n, n))
+    for rows in groups.values():
+        idx = np.array(rows)
+        b, Mk = _batch._unconstrained(model, y3[idx], u3 if shared_u else u3[idx],
+                                      x0 if shared_x else x0[idx], P0inv, mk=True)
+        xs[idx] = b.means
+        where = idx if many else [0]
+        Ps[where] = b.covariances
+        cross[where] = -np.swapaxes(Mk, 1, 2) @ b.covariances[1:]
+    return float(np.sum(filt.log_likelihood)), xs, Ps, cross
 
 
 def _patterns(observed: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

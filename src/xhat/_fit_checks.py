@@ -7,7 +7,34 @@ import numpy as np
 from .exceptions import DataError, ShapeError
 from .model import LinearModel
 
-__all__ = ["check_fit"]
+__all__ = ["check_fit", "check_prior"]
+
+
+def check_prior(names: tuple[str, ...], method: str, diffuse: bool, stationary: bool,
+                gated: bool, P0: object) -> None:
+    """Refuse a prior or a gate the fit cannot use, naming it."""
+    if diffuse and {"x0", "P0"} & set(names):
+        which = [k for k in ("x0", "P0") if k in names]
+        raise ShapeError(f"fit: nothing to fit in {', '.join(which)} with a diffuse prior "
+                         "(P0='diffuse' or xhat.priors.Diffuse): the prior of the diffuse "
+                         "states is flat, with no mean or covariance; fit Q, R, S only, or "
+                         "give a covariance P0")
+    if stationary and "P0" in names:
+        raise ShapeError("fit: P0 is not fitted with P0='stationary': it is the stationary "
+                         "covariance of A and Q (P0 = A P0 A' + G Q G'), which moves with Q; "
+                         "give a covariance P0 to fit it")
+    if gated and diffuse:
+        from .gating import diffuse_refused
+
+        raise diffuse_refused()
+    if method == "als":
+        if gated:
+            raise ShapeError("gate: method='als' takes no outlier gate (its autocovariances "
+                             "are those of a fixed-gain filter over the whole record); use "
+                             "method='em' or 'mle' with gate=")
+        if diffuse and not isinstance(P0, str):
+            raise ShapeError("P0: method='als' takes P0='diffuse' for a diffuse prior, not "
+                             "xhat.priors.Diffuse (a partially diffuse one)")
 
 
 def check_fit(model: LinearModel, names: tuple[str, ...], structures: dict[str, str],

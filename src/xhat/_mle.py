@@ -18,17 +18,19 @@ differences of the likelihood.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 
 from ._em import Statistics, scalar_multiple
 from .exceptions import XhatError, XhatWarning
 
-__all__ = ["Blocks", "maximize", "score_matrices", "standard_errors"]
+__all__ = ["Blocks", "maximize", "q_function", "score_matrices", "standard_errors"]
 
 
 @dataclass(frozen=True)
@@ -41,10 +43,21 @@ class Blocks:
     base: dict[str, np.ndarray]
     q: int
     p: int
+    # (A, G) of a stationary prior: P0 = A P0 A' + G Q G' moves with Q
+    lyapunov: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def joint(self) -> bool:
         return "S" in self.fit
+
+    def prior(self, params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``params`` with P0 the stationary covariance of their Q (unchanged without a
+        stationary prior)."""
+        if self.lyapunov is None:
+            return params
+        A, G = self.lyapunov
+        P = scipy.linalg.solve_discrete_lyapunov(A, G @ params["Q"] @ G.T)
+        return {**params, "P0": 0.5 * (P + P.T)}
 
     def names(self) -> list[str]:
         return [name for name in ("Q", "R", "S", "x0", "P0") if name in self.fit]
@@ -65,6 +78,11 @@ def score_matrices(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarr
             out["Q"] = _gaussian_score(params["Q"], M[:q, :q], N)
         if "R" in blocks.fit:
             out["R"] = _gaussian_score(params["R"], M[q:, q:], N)
+    if blocks.lyapunov is not None and "Q" in out:
+        # P0 = A P0 A' + G Q G': dl = tr(F dP0) = tr(G' X G dQ) with X = A' X A + F
+        A, Gn = blocks.lyapunov
+        X = scipy.linalg.solve_discrete_lyapunov(A.T, _prior_score(stats, params))
+        out["Q"] = out["Q"] + Gn.T @ (0.5 * (X + X.T)) @ Gn
     if "x0" in blocks.fit or "P0" in blocks.fit:
         P0 = params["P0"]
         Pinv = np.linalg.pinv(P0, hermitian=True)
@@ -75,6 +93,41 @@ def score_matrices(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarr
             E0 = stats.first_covariances.sum(axis=0) + d.T @ d
             out["P0"] = -0.5 * (len(d) * Pinv - Pinv @ E0 @ Pinv)
     return out
+
+
+def _prior_score(stats: Statistics, params: dict[str, np.ndarray]) -> np.ndarray:
+    """``dl/dP0`` (symmetric) by Fisher's identity."""
+    Pinv = np.linalg.pinv(params["P0"], hermitian=True)
+    d = stats.first_means - params["x0"]
+    E0 = stats.first_covariances.sum(axis=0) + d.T @ d
+    return -0.5 * (len(d) * Pinv - Pinv @ E0 @ Pinv)
+
+
+def q_function(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray]) -> float:
+    """The EM Q-function ``E[log p(x0, z | theta) | Y, theta_old]`` (the E-step's statistics,
+    ``theta = params``) up to terms free of the fitted parameters; with a stationary prior
+    its prior term, which moves with Q."""
+    q, N, M = blocks.q, stats.steps, stats.second_moment
+    total = 0.0
+
+    def gaussian(Sigma: np.ndarray, Mx: np.ndarray, count: int) -> float:
+        sign, logdet = np.linalg.slogdet(Sigma)
+        if sign <= 0:
+            return -np.inf
+        return -0.5 * (count * logdet + float(np.trace(np.linalg.solve(Sigma, Mx))))
+
+    if blocks.joint:
+        total += gaussian(_joint(params), M, N)
+    else:
+        if "Q" in blocks.fit:
+            total += gaussian(params["Q"], M[:q, :q], N)
+        if "R" in blocks.fit:
+            total += gaussian(params["R"], M[q:, q:], N)
+    if blocks.lyapunov is not None or "x0" in blocks.fit or "P0" in blocks.fit:
+        d = stats.first_means - params["x0"]
+        E0 = stats.first_covariances.sum(axis=0) + d.T @ d
+        total += gaussian(params["P0"], E0, len(d))
+    return total
 
 
 def _gaussian_score(Sigma: np.ndarray, M: np.ndarray, N: int) -> np.ndarray:
@@ -124,7 +177,7 @@ def from_natural(blocks: Blocks, theta: np.ndarray, params: dict[str, np.ndarray
         else:
             out[name] = theta[i] * blocks.base[name]
             i += 1
-    return out
+    return blocks.prior(out)
 
 
 def natural_score(blocks: Blocks, G: dict[str, np.ndarray]) -> np.ndarray:
@@ -168,7 +221,7 @@ def shaped_errors(blocks: Blocks, se: np.ndarray, params: dict[str, np.ndarray]
     """Standard errors in natural coordinates as arrays shaped like the parameters (zero for an
     entry held at zero by the structure; ``se(c) |base|`` for a scalar multiple)."""
     zero = {name: np.zeros_like(params[name]) for name in blocks.names()}
-    out = from_natural(blocks, se, zero)
+    out = from_natural(dataclasses.replace(blocks, lyapunov=None), se, zero)
     for name in blocks.names():
         if _kind(blocks, name) == "scalar":
             out[name] = np.abs(out[name])
@@ -237,7 +290,7 @@ def from_unconstrained(blocks: Blocks, phi: np.ndarray, params: dict[str, np.nda
             out.update(Q=Y[:q, :q], R=Y[q:, q:], S=Y[:q, q:])
         else:
             out[name] = Y
-    return out
+    return blocks.prior(out)
 
 
 def unconstrained_score(blocks: Blocks, G: dict[str, np.ndarray],

@@ -435,8 +435,12 @@ def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
 
 
 def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray,
-                   P0inv: np.ndarray) -> BatchResult:
-    """Series (S, N, p) sharing one observation pattern: one factorization, S solves."""
+                   P0inv: np.ndarray, mk: bool = False) -> Any:
+    """Series (S, N, p) sharing one observation pattern: one factorization, S solves.
+
+    ``mk=True`` returns ``(result, Mk)`` with the factor's ``Mk[k] = H[k+1, k] D[k]^-1``
+    (N, n, n), one per step: ``Cov(x[k], x[k+1] | y) = -Mk[k]' covariances[k+1]`` (the fit's
+    E-step under a diffuse prior)."""
     nser, N, p = y3.shape
     n = model.n
     _memory.require(8.0 * ((3 * N + 3) * n * n + nser * ((2 * N + 1) * n + N * p)), "y",
@@ -472,7 +476,8 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
-    return BatchResult(X, w, v, cost, cov, "solved")
+    result = BatchResult(X, w, v, cost, cov, "solved")
+    return (result, Mk[np.minimum(np.arange(N), Kc)]) if mk else result
 
 
 def _noise_definite(model: LinearModel) -> bool:

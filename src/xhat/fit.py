@@ -10,15 +10,26 @@ information at the optimum.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.optimize
 
 from ._em import Statistics, expected_statistics, structured
-from ._fit_checks import check_fit
-from ._mle import Blocks, maximize, standard_errors
+from ._fit_checks import check_fit, check_prior
+from ._mle import (
+    Blocks,
+    from_unconstrained,
+    maximize,
+    q_function,
+    score_matrices,
+    standard_errors,
+    unconstrained,
+    unconstrained_score,
+)
 from ._validate import as_batch as _as_batch
 from ._validate import as_batch_state, as_choice, as_covariance, as_positive_int, held_inputs
 from .exceptions import NumericalError, ShapeError, XhatError, XhatWarning
@@ -51,9 +62,15 @@ class NoiseFit:
         Name -> standard errors shaped like the parameter (stacked (S, ...) per series), from
         the observed information at the optimum; None where the method gives none.
     x0 : (n,) or (S, n) array
-        The prior mean, fitted or as given.
-    P0 : (n, n) or (S, n, n) array
-        The prior covariance, fitted or as given.
+        The prior mean, fitted or as given (zero on the diffuse states of a diffuse prior).
+    P0 : (n, n) or (S, n, n) array, or the diffuse prior as given
+        The prior covariance, fitted or as given; with ``P0="stationary"`` the stationary
+        covariance of the fitted model; with a diffuse prior the ``P0`` given ("diffuse" or
+        :class:`xhat.priors.Diffuse`). Either way ``kalman_filter(fit.model, y, x0=fit.x0,
+        P0=fit.P0)`` has the fit's log-likelihood.
+    rejected : (N, p) or (S, N, p) bool array, or None
+        With a gate: the measurements the gate rejected at the fitted model (missing for the
+        fit); None without one.
     """
 
     model: Any
@@ -64,7 +81,8 @@ class NoiseFit:
     method: str
     standard_errors: dict[str, np.ndarray] | None
     x0: np.ndarray
-    P0: np.ndarray
+    P0: Any
+    rejected: np.ndarray | None = None
 
     def __repr__(self) -> str:
         if isinstance(self.model, list):
@@ -75,10 +93,10 @@ class NoiseFit:
 
 
 def fit_noise(
-    model: LinearModel, y: Any, u: Any = None, *, x0: Any, P0: Any, method: str = "em",
+    model: LinearModel, y: Any, u: Any = None, *, x0: Any = None, P0: Any, method: str = "em",
     fit: Any = ("Q", "R"), structure: Any = "full", iterations: int = 500,
     tol: float = 1e-8, pooled: bool = False, inputs: str = "complete",
-    standard_errors: bool = True,
+    standard_errors: bool = True, gate: float | None = None, gate_by: str = "sample",
 ) -> NoiseFit:
     """Fit noise covariances (and the prior) to a record by maximum likelihood.
 
@@ -90,6 +108,21 @@ def fit_noise(
     identity from the smoother. ``method="als"`` is autocovariance least squares
     (:func:`xhat.als.als_fit`). Inputs ``B u``, ``D u``, S and missing measurements (NaN) are
     honoured; with noise inputs G, Q is the (q, q) covariance of the noise w itself.
+
+    Priors (:mod:`xhat.priors`): with ``P0="diffuse"`` (or :class:`xhat.priors.Diffuse`) both
+    methods maximize the exact diffuse log-likelihood (Durbin and Koopman 2012, eq. 7.4), EM
+    from the exact posterior under the flat prior (the full-information solve with zero prior
+    weight; the diffuse likelihood is the marginal likelihood under the flat prior up to a
+    constant, so EM still never decreases it). With ``P0="stationary"`` the prior covariance
+    is the stationary one of the current Q (``P0 = A P0 A' + G Q G'``), recomputed at every
+    step: the MLE score carries its derivative (an adjoint Lyapunov equation), and the EM
+    M-step, which has no closed form then, maximizes the EM Q-function numerically from the
+    closed-form step (a generalized EM step: the likelihood still never decreases).
+
+    With ``gate=level`` the filter and smoother of every iteration are the gated ones
+    (:mod:`xhat.gating`): a measurement they reject is missing for that iteration. The
+    rejected set can change between iterations, so EM is no longer monotone; the standard
+    errors are those of the fit with the final rejected set held missing.
 
     Parameters
     ----------
@@ -103,8 +136,11 @@ def fit_noise(
     u : (N, m) or (S, N, m) array_like, optional
     x0 : (n,) or (S, n) array_like
         Prior mean of ``x[0]``: the start when fitted, else fixed.
-    P0 : (n, n) array_like
-        Prior covariance of ``x[0]``: the start when fitted (positive definite), else fixed.
+    P0 : (n, n) array_like, "diffuse", "stationary" or xhat.priors.Diffuse
+        Prior covariance of ``x[0]``: the start when fitted (positive definite), else fixed;
+        or a prior of :mod:`xhat.priors` (x0 may then be omitted: ignored on the diffuse
+        states, the stationary mean by default), with which P0 is not fitted (nor x0 with a
+        diffuse prior).
     method : {"em", "mle", "als"}
     fit : sequence of str
         Any of "Q", "R", "S", "x0", "P0". S is fitted jointly with Q and R (the joint
@@ -126,6 +162,12 @@ def fit_noise(
         Missing inputs, as in :func:`xhat.kalman_filter`.
     standard_errors : bool
         Compute the standard errors (2 smoother passes per free parameter).
+    gate : float, optional
+        An outlier gate of this level (a probability, say 0.999) in the filter and smoother
+        of every iteration; the result's ``rejected`` says what it rejected at the end. Not
+        with a diffuse prior (no finite innovation covariance to size it by) nor with "als".
+    gate_by : {"sample", "component"}
+        As in :func:`xhat.kalman_filter`.
 
     Returns
     -------
@@ -138,7 +180,8 @@ def fit_noise(
         without full column rank, noise the outputs never see, more noise parameters than
         the innovation model has, x0 of unobservable states, P0 from one series).
     DataError
-        A record with no more observed scalars than free parameters.
+        A record with no more observed scalars than free parameters, or one that does not
+        determine ``x[0]`` under a diffuse prior.
 
     Examples
     --------
@@ -150,6 +193,10 @@ def fit_noise(
     >>> q, r = float(result.model.Q[0, 0]), float(result.model.R[0, 0])
     >>> bool(abs(q - 0.5) < 4 * result.standard_errors["Q"][0, 0]), result.converged
     (True, True)
+    >>> walk = xhat.LinearModel(1.0, None, 1.0, Q=1.0, R=1.0)  # a random walk: no stationary
+    >>> diffuse = xhat.fit_noise(walk, xhat.simulate(walk, 500, 0.0, seed=1).y, P0="diffuse")
+    >>> diffuse.P0, diffuse.converged
+    ('diffuse', True)
     """
     method = as_choice(method, "method", ("em", "mle", "als"))
     if isinstance(model, list | tuple):
@@ -172,23 +219,37 @@ def fit_noise(
     y3, u3, batch = _as_batch(model, y, u)
     if len(batch) > 1:
         raise ShapeError(f"y: expected (N, p) or (S, N, p), got shape {np.shape(y)}")
-    x0s = as_batch_state(x0, "x0", model.n, batch)
-    P0m = as_covariance(P0, "P0", model.n)
+    from . import priors
+    from .gating import as_gate
+
+    checked_gate = as_gate(gate, gate_by, model.p)
+    gate_spec = None if checked_gate is None else (checked_gate.level, checked_gate.by)
+    x0r, P0r, diffuse = priors.resolve_prior(model, x0, P0, None, u)
+    stationary = diffuse is None and isinstance(P0, str)
+    check_prior(names, method, diffuse is not None, stationary, gate_spec is not None, P0)
+    x0s = as_batch_state(x0r, "x0", model.n, batch)
+    P0m = as_covariance(P0r, "P0", model.n)
     if method == "als":
-        return _als(model, y3, u3, x0s, P0m, names, structures, batch, pooled)
+        return _als(model, y3, u3, x0s, P0 if isinstance(P0, str) else P0m, names,
+                    structures, batch, pooled)
     check_fit(model, names, structures, P0m, y3, pooled, bool(batch))
-    blocks = Blocks(names, structures, dict(Q=model.Q, R=model.R, P0=P0m), model.q, model.p)
+    lyapunov = (model.A, model.G) if stationary and "Q" in names else None
+    blocks = Blocks(names, structures, dict(Q=model.Q, R=model.R, P0=P0m), model.q, model.p,
+                    lyapunov)
+    prior = _Prior(diffuse, P0 if diffuse is not None else None, gate_spec)
     if pooled or not batch:
         one = _fit(model, blocks, y3, u3, x0s, P0m, method, iterations, float(tol),
-                   standard_errors, bool(batch) and "x0" not in names)
+                   standard_errors, bool(batch) and "x0" not in names, prior)
         if not one.converged:
             warnings.warn(f"fit_noise: {method} did not converge within {iterations} "
                           f"iterations (tol={tol}); the result is the last iterate, "
                           "converged=False", XhatWarning, stacklevel=2)
+        if one.rejected is not None and not batch:
+            one = dataclasses.replace(one, rejected=one.rejected[0])
         return one
     fits = [_fit(model, blocks, y3[s:s + 1], u3[min(s, len(u3) - 1):][:1],
                  x0s[min(s, len(x0s) - 1):][:1], P0m, method, iterations, float(tol),
-                 standard_errors, False) for s in range(len(y3))]
+                 standard_errors, False, prior) for s in range(len(y3))]
     stuck = [s for s, f in enumerate(fits) if not f.converged]
     if stuck:
         warnings.warn(f"fit_noise: {method} did not converge within {iterations} iterations "
@@ -233,6 +294,16 @@ def _structures(structure: Any, names: tuple[str, ...]) -> dict[str, str]:
     return given
 
 
+@dataclass(frozen=True, eq=False)
+class _Prior:
+    """What the E-step needs besides the parameters: a diffuse prior (and the P0 it was
+    given as, returned as the fit's P0), an outlier gate (level, by)."""
+
+    diffuse: Any
+    given: Any
+    gate: tuple[float, str] | None
+
+
 def _params(model: LinearModel, x0: np.ndarray, P0: np.ndarray) -> dict[str, np.ndarray]:
     return dict(Q=np.array(model.Q), R=np.array(model.R), S=np.array(model.S),
                 x0=np.array(x0), P0=np.array(P0))
@@ -246,17 +317,18 @@ def _model(model: LinearModel, params: dict[str, np.ndarray], names: tuple[str, 
 
 def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
          P0: np.ndarray, method: str, iterations: int, tol: float, errors: bool,
-         shared_x0: bool) -> NoiseFit:
+         shared_x0: bool, prior: _Prior) -> NoiseFit:
     names = blocks.fit
     observed = int(np.sum(~np.isnan(y3)))
 
-    def evaluate(params: dict[str, np.ndarray]) -> Statistics:
-        return expected_statistics(_model(model, params, names), y3, u3, params["x0"],
-                                   params["P0"])
+    def evaluate(params: dict[str, np.ndarray], data: np.ndarray = y3,
+                 gate: Any = prior.gate) -> Statistics:
+        return expected_statistics(_model(model, params, names), data, u3, params["x0"],
+                                   params["P0"], diffuse=prior.diffuse, gate=gate)
 
     try:
         return _fit_core(model, blocks, y3, u3, x0, P0, method, iterations, tol, errors,
-                         shared_x0, observed, evaluate)
+                         shared_x0, observed, evaluate, prior)
     except np.linalg.LinAlgError as exc:
         if isinstance(exc, XhatError):
             raise
@@ -267,23 +339,34 @@ def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0:
 
 def _fit_core(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray,
               x0: np.ndarray, P0: np.ndarray, method: str, iterations: int, tol: float,
-              errors: bool, shared_x0: bool, observed: int, evaluate: Any) -> NoiseFit:
+              errors: bool, shared_x0: bool, observed: int, evaluate: Any,
+              prior: _Prior) -> NoiseFit:
     names = blocks.fit
-    params = _params(model, x0, P0)
+    params = blocks.prior(_params(model, x0, P0))
     if method == "em":
         params, stats, history, converged, done = _em(blocks, evaluate, params, iterations,
                                                       tol, observed)
-    else:
+    elif prior.gate is None:
         best = maximize(blocks, evaluate, params, iterations=iterations, tol=tol,
                         scale=observed)
         params, stats, history = best.params, best.stats, best.history
         converged, done = best.converged, best.iterations
-    se = standard_errors(blocks, evaluate, params) if errors else None
+    else:
+        params, stats, history, converged, done = _gated_mle(blocks, evaluate, params, y3,
+                                                             iterations, tol, observed)
+    if errors and stats.rejected is not None:
+        # the information of the fit with its final rejected set held missing: the gate's
+        # decisions are no smooth function of the parameters to differentiate
+        masked = np.where(stats.rejected, np.nan, y3)
+        se = standard_errors(blocks, lambda p: evaluate(p, masked, None), params)
+    else:
+        se = standard_errors(blocks, evaluate, params) if errors else None
     x0_out = params["x0"]
     x0_out = x0_out[0] if len(x0_out) == 1 and not shared_x0 else x0_out
+    P0_out = prior.given if prior.diffuse is not None else np.array(params["P0"])
     return NoiseFit(_model(model, params, names), stats.log_likelihood,
-                    np.array(history), converged, done, method, se, x0_out,
-                    np.array(params["P0"]))
+                    np.array(history), converged, done, method, se, x0_out, P0_out,
+                    stats.rejected)
 
 
 def _em(blocks: Blocks, evaluate: Any, params: dict[str, np.ndarray], iterations: int,
@@ -297,8 +380,38 @@ def _em(blocks: Blocks, evaluate: Any, params: dict[str, np.ndarray], iterations
             return params, stats, history, True, done
         if done == iterations:
             break
-        params = _m_step(blocks, stats, params)
+        new = _m_step(blocks, stats, params)
+        params = new if blocks.lyapunov is None else _stationary_step(blocks, stats, params,
+                                                                       new)
     return params, stats, history, False, iterations
+
+
+def _gated_mle(blocks: Blocks, evaluate: Any, params: dict[str, np.ndarray], y3: np.ndarray,
+               iterations: int, tol: float, observed: int
+               ) -> tuple[dict[str, np.ndarray], Statistics, list[float], bool, int]:
+    """Maximum likelihood with a gate: the gated likelihood jumps where the gate's decisions
+    change, which a quasi-Newton search cannot cross, so the rejected set is held while the
+    smooth likelihood of the rest is maximized, then renewed by the gated filter at the
+    optimum, until it repeats: a model whose gate rejects exactly the measurements it was
+    fitted without."""
+    stats = evaluate(params)
+    history, done, converged, seen = [stats.log_likelihood], 0, False, set()
+    while done < iterations:
+        key = np.packbits(stats.rejected).tobytes()
+        if key in seen:  # the set repeats (a fixed point, or a cycle: then not converged)
+            break
+        seen.add(key)
+        masked = np.where(stats.rejected, np.nan, y3)
+        best = maximize(blocks, lambda p, m=masked: evaluate(p, m, None), params,
+                        iterations=iterations - done, tol=tol, scale=observed)
+        params, done = best.params, done + max(best.iterations, 1)
+        history += best.history[1:]
+        previous, stats = stats.rejected, evaluate(params)
+        history.append(stats.log_likelihood)
+        converged = best.converged and np.array_equal(previous, stats.rejected)
+        if converged:
+            break
+    return params, stats, history, converged, min(done, iterations)
 
 
 def _m_step(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray]
@@ -325,7 +438,44 @@ def _m_step(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray]
         new["P0"] = structured(E0, blocks.base["P0"], blocks.structure["P0"])
     for name in ("Q", "R", "P0"):
         new[name] = 0.5 * (new[name] + new[name].T)
-    return new
+    return blocks.prior(new)
+
+
+def _stationary_step(blocks: Blocks, stats: Statistics, old: dict[str, np.ndarray],
+                     params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The M-step under a stationary prior, whose covariance moves with Q: the EM Q-function
+    (prior term included) maximized over the noise parameters by L-BFGS-B with its exact
+    gradient, from the better of the closed-form step ``params`` and the previous iterate
+    ``old`` (at which ``stats`` were taken; x0 updated). Any increase of the Q-function is a
+    generalized EM step, which never decreases the likelihood; the best candidate is kept."""
+    noise = tuple(name for name in blocks.fit if name in ("Q", "R", "S"))
+    sub = dataclasses.replace(blocks, fit=noise,
+                              structure={k: v for k, v in blocks.structure.items()
+                                         if k in noise})
+    old = sub.prior({**old, "x0": params["x0"]})
+    candidates = [c for c in (params, old) if np.isfinite(q_function(sub, stats, c))]
+    start = max(candidates, key=lambda c: q_function(sub, stats, c))
+    scale = float(stats.steps)
+
+    def objective(phi: np.ndarray) -> tuple[float, np.ndarray]:
+        try:
+            trial = from_unconstrained(sub, phi, start)
+            value = q_function(sub, stats, trial)
+            if not np.isfinite(value):
+                raise np.linalg.LinAlgError("not a covariance")
+            g = unconstrained_score(sub, score_matrices(sub, stats, trial), trial)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            return np.inf, np.zeros_like(phi)
+        return -value / scale, -g / scale
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # exp overflow in a trial step: inf
+        res = scipy.optimize.minimize(objective, unconstrained(sub, start), jac=True,
+                                      method="L-BFGS-B", options=dict(maxiter=100))
+    best = from_unconstrained(sub, np.asarray(res.x, float), start)
+    if not q_function(sub, stats, best) >= q_function(sub, stats, start):
+        best = start
+    return {**params, **{k: best[k] for k in ("Q", "R", "S", "P0")}}
 
 
 def _stacked(fits: list[NoiseFit], method: str) -> NoiseFit:
@@ -333,19 +483,23 @@ def _stacked(fits: list[NoiseFit], method: str) -> NoiseFit:
     if fits[0].standard_errors is not None:
         se = {k: np.stack([f.standard_errors[k] for f in fits])  # type: ignore[index]
               for k in fits[0].standard_errors}
+    P0 = np.stack([f.P0 for f in fits]) if isinstance(fits[0].P0, np.ndarray) else fits[0].P0
+    rejected = None if fits[0].rejected is None else \
+        np.concatenate([f.rejected for f in fits])  # type: ignore[misc]
     return NoiseFit([f.model for f in fits], np.array([f.log_likelihood for f in fits]),
                     tuple(f.history for f in fits), np.array([f.converged for f in fits]),
                     np.array([f.iterations for f in fits]), method, se,
-                    np.stack([f.x0 for f in fits]), np.stack([f.P0 for f in fits]))
+                    np.stack([f.x0 for f in fits]), P0, rejected)
 
 
-def _als(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray, P0: np.ndarray,
+def _als(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray, P0: Any,
          names: tuple[str, ...], structures: dict[str, str], batch: tuple[int, ...],
          pooled: bool) -> NoiseFit:
     """Autocovariance least squares by :func:`xhat.als.als_fit`, wrapped as a NoiseFit (one
     call per series unless pooled; no standard errors)."""
     from .als import als_fit
     from .kalman import kalman_filter
+    from .priors import stationary_covariance
 
     def one(y: np.ndarray, u: np.ndarray, x: np.ndarray) -> NoiseFit:
         u = u if len(u) > 1 else u[0]
@@ -353,7 +507,8 @@ def _als(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray, P0:
         y = y if len(y) > 1 else y[0]
         fitted = als_fit(model, y, u, x0=x, P0=P0, fit=names, structure=structures).model
         loglik = float(np.sum(kalman_filter(fitted, y, u, x0=x, P0=P0).log_likelihood))
-        return NoiseFit(fitted, loglik, np.array([loglik]), True, 1, "als", None, x, P0)
+        P0_out = stationary_covariance(fitted) if P0 == "stationary" else P0
+        return NoiseFit(fitted, loglik, np.array([loglik]), True, 1, "als", None, x, P0_out)
 
     if pooled or not batch:
         return one(y3, u3, x0)
