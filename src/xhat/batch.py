@@ -79,6 +79,25 @@ class BatchResult:
         """The estimates as a pandas DataFrame indexed like the data: see
         :func:`xhat.to_pandas` (N+1 rows; bounds when unconstrained).
 
+        Parameters
+        ----------
+        which : {"estimated"}, optional
+            The one estimate a full-information result has (the default); another is an
+            error.
+        index : pandas Index, Series or DataFrame, optional
+            The time index of the data (extended by one period for the last row); by default
+            the index of the data the result was estimated from, when that was a pandas object.
+        names : sequence of n str, optional
+            Column names of the states; by default the model's ``state_names``.
+        level : float in (0, 1), optional
+            Adds the columns ``<name>_lower`` and ``<name>_upper``, two-sided bounds of that
+            coverage; unconstrained problems only (a constrained one has no covariances).
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per time, one column per state (and per bound with ``level``).
+
         Examples
         --------
         >>> import numpy as np, xhat

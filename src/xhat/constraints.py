@@ -123,7 +123,30 @@ class Constraints:
              ) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
         """The constraints as ``lower <= A_c X <= upper`` over ``X`` of length ``(N+1) n``.
 
-        ``y`` (N, p) may hold NaN: the bounds on v of a missing measurement are dropped.
+        Parameters
+        ----------
+        model : LinearModel
+            The model whose states, noises and outputs are bounded.
+        y : (N, p) array
+            The measurements; NaN is missing, and the bounds on v of a missing measurement are
+            dropped.
+        u : (N, m) array
+            The inputs (``m`` may be 0).
+
+        Returns
+        -------
+        A_c : scipy.sparse.csr_matrix
+            ``(rows, (N+1) n)``, one row per bounded quantity.
+        lower, upper : (rows,) array
+            The bounds, ``-inf`` or ``inf`` on a side that is free.
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> A_c, lower, upper = xhat.Constraints(x_min=0.0).rows(
+        ...     xhat.tank(), np.full((3, 1), 2.0), np.ones((3, 1)))
+        >>> A_c.shape, lower.tolist(), upper.tolist()
+        ((4, 4), [0.0, 0.0, 0.0, 0.0], [inf, inf, inf, inf])
         """
         n, p = model.n, model.p
         N = y.shape[0]

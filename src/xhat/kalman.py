@@ -113,6 +113,25 @@ class KalmanResult:
         """The estimates as a pandas DataFrame indexed like the data: see
         :func:`xhat.to_pandas` (which is "predicted", N+1 rows, or "filtered", N rows).
 
+        Parameters
+        ----------
+        which : {"predicted", "filtered"}, optional
+            The predictions ``x(k|k-1)`` (N+1 rows, the default) or the filtered estimates
+            ``x(k|k)`` (N rows); "delayed" and "current" are aliases.
+        index : pandas Index, Series or DataFrame, optional
+            The time index of the data (extended by one period for the last row); by default
+            the index of the data the result was estimated from, when that was a pandas object.
+        names : sequence of n str, optional
+            Column names of the states; by default the model's ``state_names``.
+        level : float in (0, 1), optional
+            Adds the columns ``<name>_lower`` and ``<name>_upper``, two-sided bounds of that
+            coverage.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per time, one column per state (and per bound with ``level``).
+
         Examples
         --------
         >>> import numpy as np, xhat

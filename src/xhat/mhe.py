@@ -154,6 +154,23 @@ class MHEResult:
         """The estimates as a pandas DataFrame indexed like the data: see
         :func:`xhat.to_pandas` (N+1 rows, no bounds).
 
+        Parameters
+        ----------
+        which : {"estimated"}, optional
+            The one estimate an MHE result has (the default); another is an error.
+        index : pandas Index, Series or DataFrame, optional
+            The time index of the data (extended by one period for the last row); by default
+            the index of the data the result was estimated from, when that was a pandas object.
+        names : sequence of n str, optional
+            Column names of the states; by default the model's ``state_names``.
+        level : float in (0, 1), optional
+            Refused: an MHE result has no covariances, so no bounds (leave it out).
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per time, one column per state (and per bound with ``level``).
+
         Examples
         --------
         >>> import numpy as np, xhat

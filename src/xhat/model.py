@@ -181,6 +181,17 @@ class LinearModel:
     def replace(self, **changes: Any) -> LinearModel:
         """A copy with some constructor arguments changed (the model itself is immutable).
 
+        Parameters
+        ----------
+        **changes
+            Arguments of :class:`LinearModel` by name (``A``, ``Q``, ``T``, ``state_names``,
+            ...), validated as by the constructor; the others keep the model's values.
+
+        Returns
+        -------
+        LinearModel
+            The new model.
+
         Examples
         --------
         >>> import xhat
@@ -333,6 +344,27 @@ class LinearModel:
         :func:`xhat.interop.from_control` for every parameter; ``T`` discretizes a continuous
         ``sys`` exactly.
 
+        Parameters
+        ----------
+        sys : control.StateSpace or scipy.signal.StateSpace
+            Discrete, or continuous together with ``T``.
+        Q : array_like
+            ``(q, q)`` covariance of the noise inputs when ``noise_inputs`` is given, else the
+            ``(n, n)`` state-noise covariance.
+        R : (p, p) array_like
+            Measurement noise covariance.
+        S : array_like, optional
+            Cross-covariance ``E[w v']`` (MATLAB's Nn); zero when omitted.
+        noise_inputs : int or sequence of int, optional
+            Indices (from 0) of the inputs of ``sys`` that are the process noise w.
+        T : float, optional
+            Sample time, for a continuous ``sys`` only (exact zero-order-hold discretization).
+
+        Returns
+        -------
+        LinearModel
+            With the known inputs as B and D, the noise inputs as G and H.
+
         Examples
         --------
         >>> import control, xhat
@@ -350,6 +382,19 @@ class LinearModel:
 
         ``noise_inputs=True`` appends the q noise inputs ``[G; H]``; see
         :func:`xhat.interop.model_to_control`.
+
+        Parameters
+        ----------
+        T : float, optional
+            Sample time of the system; the model's own ``T`` by default, True (discrete, time
+            unspecified) when it has none.
+        noise_inputs : bool, optional
+            Append the noise inputs ``[G; H]`` after the known inputs (False by default).
+
+        Returns
+        -------
+        control.StateSpace
+            The discrete system, with the model's signal names.
 
         Examples
         --------

@@ -93,6 +93,16 @@ def set_workers(count: int | None) -> int | None:
 def workers(count: int | None) -> Iterator[None]:
     """Use ``count`` threads inside a ``with`` block.
 
+    Parameters
+    ----------
+    count : int or None
+        Threads for batched work inside the block, as for :func:`xhat.set_workers` (None: the
+        default, every usable core or ``XHAT_WORKERS``); the count before is restored on exit.
+
+    Yields
+    ------
+    None
+
     Examples
     --------
     >>> import numpy as np, xhat

@@ -42,6 +42,17 @@ class SmootherResult:
     def interval(self, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Two-sided bounds ``means -+ z sqrt(diag(covariances))``, each (N+1, n).
 
+        Parameters
+        ----------
+        level : float in (0, 1), optional
+            Coverage of the bounds (0.95 by default); ``z`` is the standard normal quantile
+            of ``(1 + level) / 2``.
+
+        Returns
+        -------
+        lower, upper : (N+1, n) array
+            The bounds of every smoothed state.
+
         Examples
         --------
         >>> import numpy as np, xhat
@@ -56,6 +67,24 @@ class SmootherResult:
                   level: float | None = None) -> Any:
         """The estimates as a pandas DataFrame indexed like the data: see
         :func:`xhat.to_pandas` (N+1 rows).
+
+        Parameters
+        ----------
+        which : {"smoothed"}, optional
+            The one estimate a smoother has (the default); another is an error.
+        index : pandas Index, Series or DataFrame, optional
+            The time index of the data (extended by one period for the last row); by default
+            the index of the data the result was estimated from, when that was a pandas object.
+        names : sequence of n str, optional
+            Column names of the states; by default the model's ``state_names``.
+        level : float in (0, 1), optional
+            Adds the columns ``<name>_lower`` and ``<name>_upper``, two-sided bounds of that
+            coverage.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per time, one column per state (and per bound with ``level``).
 
         Examples
         --------

@@ -239,6 +239,16 @@ class Estimator:
         Inputs ``u[i]``, ``y[j]``; outputs ``y_est[j]``, ``x_est[i]``; see
         :func:`xhat.interop.estimator_to_control`.
 
+        Parameters
+        ----------
+        T : float, optional
+            Sample time of the system; the model's own by default, True when it has none.
+
+        Returns
+        -------
+        control.StateSpace
+            ``(A, B, C, D)`` of the estimator, with named signals.
+
         Examples
         --------
         >>> import xhat
@@ -252,6 +262,16 @@ class Estimator:
     def to_scipy(self, T: Any = None) -> Any:
         """The estimator as a discrete ``scipy.signal.StateSpace`` (``dt=T``; the model's
         sample time when omitted, or True when it has none).
+
+        Parameters
+        ----------
+        T : float, optional
+            Sample time of the system; the model's own by default, True when it has none.
+
+        Returns
+        -------
+        scipy.signal.StateSpace
+            ``(A, B, C, D)`` of the estimator, discrete.
 
         Examples
         --------
