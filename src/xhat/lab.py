@@ -388,32 +388,8 @@ def write_lab(report: LabReport, out: str | os.PathLike[str], *, plots: bool = T
     ]
     if not plots:
         return written
-    from .plot import Band, Line, Panel, save_figure  # matplotlib: only when drawing
+    from .plot import lab_figures, save_figure  # matplotlib: only when drawing
 
-    kv = float(report.model.C[0, 0])
-    by_name = {m.name: m for m in report.methods}
-    true_line = Line("true state", truth[:, 0], "tab:blue")
-    written.append(save_figure(out / "data.png", [Panel("simulated tank", [true_line])]))
-    panels = [
-        Panel(f"{m.name}: {m.description}",
-              [true_line, Line("estimate", m.means[:, 0], "tab:red"),
-               Line("y / kv", d.y[:, 0] / kv, "tab:green", ":")])
-        for m in report.methods
-    ]
-    written.append(save_figure(out / "estimates.png", panels))
-    pct = f"{100 * report.level:g} %"
-    bound_panels = [
-        Panel(f"{name}: estimate and {pct} bounds",
-              [true_line, Line("estimate", by_name[name].means[:, 0], "tab:red")],
-              [Band(f"{pct} bounds", *(b[:, 0] for b in by_name[name].bounds()), "tab:red")])
-        for name in ("kalman", "steady") if name in by_name
-    ]
-    written.append(save_figure(out / "bounds.png", bound_panels))
-    drain_lines = [Line("true volume", report.drain_truth[:, 0], "tab:blue")] + [
-        Line(m.name, m.means[:, 0], color, style)
-        for m, color, style in zip(report.drain_methods, ("tab:red", "tab:green", "tab:purple"),
-                                   ("-", "-", "--"), strict=True)
-    ]
-    written.append(save_figure(out / "drain.png",
-                               [Panel("draining tank: estimates with x >= 0", drain_lines)]))
+    for stem, fig in lab_figures(report).items():
+        written.append(save_figure(out / f"{stem}.png", fig))
     return written
