@@ -84,3 +84,62 @@ def test_a_fit_that_fails_leaves_no_output(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1 and err.startswith("xhat: error: ") and len(err.splitlines()) == 1
     assert not out.exists()
+
+
+def test_fit_gate_leaves_outliers_out_and_says_how_many(files, tmp_path, capsys):
+    model_file, _, truth = files
+    u = np.sin(np.arange(4000) / 20.0)
+    y = xhat.simulate(truth, u, np.zeros(2), seed=3).y.copy()
+    y[[500, 1500, 2500, 3500], 0] += 40.0  # ~20 sigma of y
+    data_file = write_record(tmp_path / "wild.csv", Record(u=u[:, None], y=y))
+    outs = {}
+    for gate in (None, "0.999"):
+        out = tmp_path / f"fitted-{gate}.json"
+        code = main(["fit", "--model", str(model_file), "--data", str(data_file), "--out",
+                     str(out), "--structure", "scalar"] + (["--gate", gate] if gate else []))
+        printed = capsys.readouterr().out
+        assert code == 0, printed
+        outs[gate] = (read_model(out)[0], printed)
+    plain, gated = outs[None][0], outs["0.999"][0]
+    assert "gate 0" not in outs[None][1]
+    line = next(x for x in outs["0.999"][1].splitlines() if x.startswith("gate 0.999"))
+    count = int(line.split("rejected ")[1].split(" of ")[0])
+    assert 4 <= count <= 15 and "of 4000 measurements" in line
+    ref = xhat.fit_noise(read_model(model_file)[0], y, u[:, None], x0=np.zeros(2),
+                         P0=np.eye(2), structure="scalar", gate=0.999)
+    np.testing.assert_allclose(gated.R, ref.model.R, rtol=1e-10)
+    assert abs(gated.R[0, 0] - TRUE_R) < 0.1 * TRUE_R < abs(plain.R[0, 0] - TRUE_R)
+
+
+def test_fit_prior_diffuse_and_stationary(tmp_path, capsys):
+    walk = xhat.LinearModel(1.0, None, 1.0, Q=1.0, R=1.0)  # no stationary distribution
+    y = xhat.simulate(walk.replace(Q=0.3, R=2.0), 800, 5.0, seed=4).y
+    data_file = write_record(tmp_path / "d.csv", Record(u=np.zeros((800, 0)), y=y))
+    model_file = write_model(tmp_path / "m.json", walk, x0=[123.0], P0=[[0.01]])
+    out = tmp_path / "f.json"
+    args = ["fit", "--model", str(model_file), "--data", str(data_file), "--out", str(out)]
+    assert main([*args, "--prior", "diffuse"]) == 0
+    printed = capsys.readouterr().out
+    assert "prior: diffuse" in printed
+    fitted, prior = read_model(out)
+    ref = xhat.fit_noise(walk, y, P0="diffuse")
+    np.testing.assert_allclose(fitted.Q, ref.model.Q, rtol=1e-10)
+    np.testing.assert_allclose(fitted.R, ref.model.R, rtol=1e-10)
+    assert prior["x0"].tolist() == [123.0] and prior["P0"].tolist() == [[0.01]]  # untouched
+    # the file's tight, wrong prior: a different (worse) fit
+    assert main(args) == 0
+    capsys.readouterr()
+    assert not np.allclose(read_model(out)[0].Q, ref.model.Q, rtol=1e-3)
+    # stationary: refused for the random walk (named), written for a stable model
+    assert main([*args, "--prior", "stationary"]) == 1
+    assert "stationary" in capsys.readouterr().err
+    stable = walk.replace(A=0.9)
+    ys = xhat.simulate(stable.replace(Q=0.3, R=2.0), 800, 0.0, seed=5).y
+    write_record(data_file, Record(u=np.zeros((800, 0)), y=ys))
+    model_file = write_model(tmp_path / "s.json", stable)
+    args[2] = str(model_file)
+    assert main([*args, "--prior", "stationary"]) == 0
+    assert "prior: stationary" in capsys.readouterr().out
+    fitted, prior = read_model(out)
+    np.testing.assert_allclose(prior["P0"], xhat.priors.stationary_covariance(fitted),
+                               rtol=1e-10)

@@ -17,6 +17,7 @@ from .exceptions import DataError, XhatError
 METHODS = ("em", "mle", "als")
 STRUCTURES = ("full", "diagonal", "scalar")
 FITTABLE = ("Q", "R", "S", "x0", "P0")
+PRIORS = ("file", "diffuse", "stationary")
 
 EXAMPLE = """example:
   xhat fit --model tank.json --data record.csv --method em --out fitted.json
@@ -49,6 +50,16 @@ def add_parser(sub: Any, positive_int: Any, probability: Any) -> None:
                           "matrix) for every fitted covariance")
     fit.add_argument("--iterations", type=positive_int, metavar="N",
                      help="most iterations (default: the method's own)")
+    fit.add_argument("--prior", choices=PRIORS, default="file",
+                     help="the prior of x[0]: file (default: the model file's x0 and P0), "
+                          "diffuse (uninformative; the file's x0 and P0 are not used, and "
+                          "written back as they were), or stationary (the stationary "
+                          "covariance of A and the fitted Q; the file's x0, else the "
+                          "stationary mean)")
+    fit.add_argument("--gate", type=probability, metavar="LEVEL",
+                     help="an outlier gate of this level (say 0.999) in the filter and "
+                          "smoother of the fit: a measurement beyond it is left out; the "
+                          "report says how many")
     fit.add_argument("--level", type=probability, default=0.95,
                      help="confidence of the consistency tests (default 0.95)")
     fit.add_argument("--hold-inputs", action="store_true",
@@ -77,28 +88,44 @@ def run(args: argparse.Namespace) -> None:
     if out.suffix.lower() != ".json":
         raise DataError(f"--out {args.out}: fit writes a model file; give a .json file name")
     model, prior, _ = read_model_period(args.model)
-    for key in ("x0", "P0"):
+    kind = getattr(args, "prior", "file")
+    gate = getattr(args, "gate", None)
+    for key in ("x0", "P0") if kind == "file" else ():
         if key not in prior:
             raise DataError(f"{args.model}: no key {key!r}; fit takes the prior x0 and P0 "
-                            "from the model file")
+                            "from the model file (or give --prior diffuse or stationary)")
+    x0 = None if kind == "diffuse" else prior.get("x0")
+    P0 = prior.get("P0") if kind == "file" else kind
     record = read_record(args.data, n=model.n, m=model.m, p=model.p,
                          hold_inputs=args.hold_inputs)
     u = cli._record_inputs(record, model, args.data, args.model)
     y = record.y
     try:
-        before = _verdicts(model, y, u, prior["x0"], prior["P0"], args.level)
+        before = _verdicts(model, y, u, x0, P0, args.level, gate)
         options: dict[str, Any] = dict(method=args.method, fit=names,
-                                       structure=args.structure)
+                                       structure=args.structure, gate=gate)
         if args.iterations is not None:
             options["iterations"] = args.iterations
-        result = fit_noise(model, y, u, x0=prior["x0"], P0=prior["P0"], **options)
-        after = _verdicts(result.model, y, u, result.x0, result.P0, args.level)
+        result = fit_noise(model, y, u, x0=x0, P0=P0, **options)
+        after = _verdicts(result.model, y, u, result.x0, result.P0, args.level, gate)
     except XhatError as exc:
         raise cli._blame(exc, args.model, args.data) from None
-    cli._write(out, lambda t: write_model(t, result.model, x0=result.x0, P0=result.P0))
+    if kind == "diffuse":  # the fit used no x0, P0: the file's are written back as they were
+        written = dict(x0=prior.get("x0"), P0=prior.get("P0"))
+    else:
+        written = dict(x0=result.x0, P0=result.P0)
+    cli._write(out, lambda t: write_model(t, result.model, **written))
     lines = [f"xhat: fit ({args.method}): {y.shape[0]} samples, "
              f"{'converged' if result.converged else 'NOT converged'} after "
              f"{result.iterations} iteration(s), log-likelihood {result.log_likelihood:.6g}"]
+    if kind != "file":
+        lines.append(f"prior: {kind}" + (" (the model file's x0 and P0 not used)"
+                                         if kind == "diffuse" else
+                                         " (P0 the stationary covariance of the fitted model)"))
+    if result.rejected is not None:
+        count, total = int(result.rejected.sum()), int(np.sum(~np.isnan(y)))
+        lines.append(f"gate {gate:g}: rejected {count} of {total} measurements "
+                     "(left out of the fit)")
     lines += _fitted_lines(result, names)
     lines.append(f"consistency at {args.level:g} (before -> after):")
     lines += [f"  {name}: {b} -> {a}" for (name, b), (_, a) in zip(before, after, strict=True)]
@@ -130,14 +157,21 @@ def _fitted_lines(result: Any, names: tuple[str, ...]) -> list[str]:
 
 
 def _verdicts(model: Any, y: np.ndarray, u: Any, x0: Any, P0: Any,
-              level: float) -> list[tuple[str, str]]:
+              level: float, gate: float | None = None) -> list[tuple[str, str]]:
     """(test, verdict) of the filter of ``model`` on the record: NIS per sensor, then the
-    whiteness of the whitened innovations."""
+    whiteness of the whitened innovations (the measurements a gate rejected left out, and
+    the steps of a diffuse prior whose innovation covariance is infinite)."""
     from . import diagnostics
     from .kalman import kalman_filter
 
-    r = kalman_filter(model, y, u, x0=x0, P0=P0)
-    e, S = r.innovations, r.innovation_covariances
+    r = kalman_filter(model, y, u, x0=x0, P0=P0, gate=gate)
+    e, S = np.array(r.innovations), np.array(r.innovation_covariances)
+    diffuse = ~np.isfinite(S).all(axis=(1, 2))
+    if diffuse.any():  # the diffuse steps carry no innovation to test
+        e[diffuse] = np.nan
+        S[diffuse] = np.eye(model.p)
+    if r.rejected is not None:
+        e = np.where(r.rejected, np.nan, e)
     out = []
     for j in range(model.p):
         t = diagnostics.nis(e[:, j:j + 1], S[:, j:j + 1, j:j + 1], confidence=level)
