@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from . import _display
 from ._validate import describe
 from .exceptions import InfeasibleError, NumericalError, ShapeError, SolverError
 from .model import LinearModel
@@ -28,7 +29,7 @@ from .riccati import (
 RANK_RTOL = 1e-12
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class LMIDesign:
     """An observer gain designed by a semidefinite program.
 
@@ -50,6 +51,12 @@ class LMIDesign:
     P: np.ndarray
     status: str
     report: dict[str, Any]
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
 
 

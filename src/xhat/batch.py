@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _kernels, _memory, _qp, parallel, per_series
+from . import _batch_kernels, _display, _kernels, _memory, _qp, parallel, per_series
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -41,7 +41,7 @@ from .varying import refuse_time_varying
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class BatchResult:
     """The full-information estimate.
 
@@ -72,6 +72,12 @@ class BatchResult:
     covariances: np.ndarray | None
     status: str
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def to_pandas(self, *, which: str | None = None, index: Any = None,
                   names: list[str] | tuple[str, ...] | None = None,

@@ -25,9 +25,11 @@ import numpy as np
 from scipy.stats import binom, chi2, norm
 from scipy.stats import t as student_t
 
+from . import _display
 from ._validate import (
     SYMMETRY_RTOL,
     as_choice,
+    as_estimate_kind,
     as_positive_int,
     as_probability,
     as_real_array,
@@ -35,12 +37,13 @@ from ._validate import (
 )
 from .exceptions import DataError, ShapeError
 
-__all__ = ["ConsistencyTest", "coverage", "nees", "nis", "whiteness"]
+__all__ = ["ConsistencyTest", "FilterSummary", "coverage", "nees", "nis", "summary", "whiteness"]
 
 _METHODS = ("exact", "replicates")
+_PER = ("joint", "sensor")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class ConsistencyTest:
     """A consistency statistic with its acceptance bounds.
 
@@ -93,6 +96,12 @@ class ConsistencyTest:
     passed: bool
     rejected: int = 0
 
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
+
 
 def nees(
     errors: Any,
@@ -101,6 +110,7 @@ def nees(
     axis: int | tuple[int, ...] | None = 0,
     method: str = "exact",
     confidence: float = 0.95,
+    which: str = "predicted",
 ) -> ConsistencyTest:
     """Normalized estimation error squared, averaged over runs and/or time.
 
@@ -115,13 +125,18 @@ def nees(
 
     Parameters
     ----------
-    errors : (..., n) array_like
+    errors : (..., n) array_like, or a result
         True minus estimated state, for example ``data.x - result.predicted_means`` (N+1, n), or
         a Monte Carlo stack (runs, N+1, n). With ``n = 1`` the last axis may be left out.
-    covariances : (..., n, n) array_like
+        Or the result itself (:class:`~xhat.KalmanResult`, :class:`~xhat.SmootherResult`, an
+        unconstrained :class:`~xhat.BatchResult`), with the true states in place of
+        ``covariances``: ``nees(r, truth)`` is ``nees(truth - means, covariances)`` of the
+        result's estimates (``which`` of a filter's).
+    covariances : (..., n, n) array_like, or the true states
         The filter's error covariances; their leading shape must broadcast to that of
         ``errors`` (one (N+1, n, n) stack serves all runs). Positive definite. With ``n = 1``,
-        variances of shape (...) will do.
+        variances of shape (...) will do. After a result: the true states, a
+        :class:`~xhat.Trajectory` or its ``x`` (N+1 rows, or N: the samples of the record).
     axis : int, tuple of int or None
         The leading (sample) axes of ``errors`` to average over; ``None`` averages over all. The
         default 0 gives, for (runs, time, n), one statistic per time averaged over runs, and for
@@ -134,6 +149,8 @@ def nees(
         sums, valid however the samples within a run are correlated. Use it for time-averages.
     confidence : float
         Probability, in (0, 1), that a consistent filter's statistic lands inside the bounds.
+    which : {"predicted", "filtered", "delayed", "current"}
+        With a Kalman filter's result: its ``x(k|k-1)`` or its ``x(k|k)``. Ignored otherwise.
 
     Returns
     -------
@@ -148,19 +165,31 @@ def nees(
     >>> t = nees(e, np.eye(2))                           # NEES 1 and 4: average 2.5, 4 dof
     >>> t.statistic, round(t.lower, 4), round(t.upper, 4), t.dof, t.passed
     (2.5, 0.2422, 5.5716, 4, True)
+
+    A result and the true states:
+
+    >>> import xhat
+    >>> data = xhat.simulate(xhat.tank(), np.ones(50), 10.0, seed=1)
+    >>> r = xhat.kalman_filter(xhat.tank(), data.y, data.u, x0=10.0, P0=0.2)
+    >>> nees(r, data).statistic == nees(data.x - r.predicted_means,
+    ...                                 r.predicted_covariances).statistic
+    True
     """
+    if _is_result(errors):
+        errors, covariances = estimate_errors(errors, covariances, which)
     z, _ = _whiten(errors, covariances, "errors", "covariances")
     return _quadratic_test("NEES", z, "errors", axis, method, confidence)
 
 
 def nis(
     innovations: Any,
-    innovation_covariances: Any,
+    innovation_covariances: Any = None,
     *,
     axis: int | tuple[int, ...] | None = 0,
     method: str = "exact",
     confidence: float = 0.95,
     rejected: Any = None,
+    per: str = "joint",
 ) -> ConsistencyTest:
     """Normalized innovation squared, averaged over runs and/or time.
 
@@ -173,11 +202,13 @@ def nis(
 
     Parameters
     ----------
-    innovations : (..., p) array_like
-        For example ``result.innovations`` (N, p), or a stack (runs, N, p).
+    innovations : (..., p) array_like, or a result
+        For example ``result.innovations`` (N, p), or a stack (runs, N, p). Or the result
+        itself (a :class:`~xhat.KalmanResult`, or a :class:`~xhat.SmootherResult`: its filter's),
+        which gives its innovations, their covariances and, when gated, its ``rejected``.
     innovation_covariances : (..., p, p) array_like
         ``result.innovation_covariances``; the leading shape must broadcast to that of
-        ``innovations``. Positive definite.
+        ``innovations``. Positive definite. Omitted with a result.
     axis : int, tuple of int or None
         Leading axes of ``innovations`` to average over (``None``: all). As for :func:`nees`.
     method : {"exact", "replicates"}
@@ -188,6 +219,11 @@ def nis(
         A gated filter's ``result.rejected`` (shaped like ``innovations``): the measurements
         its gate rejected were not used, so they are no observed innovations and are left out
         as missing; the result's ``rejected`` says how many were.
+    per : {"joint", "sensor"}
+        ``"joint"``: the NIS of the whole innovation vector. ``"sensor"``: one statistic per
+        output ``j``, the NIS of its innovation alone (``e_j^2 / S_jj``, chi-square with one
+        degree of freedom; independent in time under the model, so the same bounds hold); the
+        statistic then has a last axis of length p.
 
     Returns
     -------
@@ -203,8 +239,21 @@ def nis(
     >>> t = nis(r.innovations, r.innovation_covariances, confidence=0.99)
     >>> t.dof, round(t.lower, 3), round(t.upper, 3), bool(t.passed)
     (100, 0.673, 1.402, True)
+    >>> nis(r, confidence=0.99).statistic == t.statistic      # the result itself
+    True
+    >>> nis(r, per="sensor").statistic.shape                  # one per output
+    (1,)
     """
+    innovations, innovation_covariances, rejected = _innovations_of(
+        innovations, innovation_covariances, rejected)
+    per = as_choice(per, "per", _PER)
     innovations, count = _without_rejected(innovations, rejected)
+    if per == "sensor":
+        e, S = _marginals(innovations, innovation_covariances)
+        axes = _axes(axis, e.ndim - 2, "innovations")  # the sensor axis is never averaged
+        z, _ = _whiten(e, S, "innovations", "innovation_covariances")
+        return _counted(_quadratic_test("NIS", z, "innovations", axes, method, confidence),
+                        count)
     z, _ = _whiten(innovations, innovation_covariances, "innovations", "innovation_covariances")
     return _counted(_quadratic_test("NIS", z, "innovations", axis, method, confidence), count)
 
@@ -216,6 +265,7 @@ def whiteness(
     lags: int = 20,
     confidence: float = 0.95,
     rejected: Any = None,
+    per: str = "joint",
 ) -> ConsistencyTest:
     """Normalized autocorrelation of the innovations at lags 1..``lags``, per component.
 
@@ -238,8 +288,10 @@ def whiteness(
 
     Parameters
     ----------
-    innovations : (N, p), (runs, N, p) or (N,) array_like
-        Time is the second-to-last axis; all axes before it are pooled runs.
+    innovations : (N, p), (runs, N, p) or (N,) array_like, or a result
+        Time is the second-to-last axis; all axes before it are pooled runs. Or a
+        :class:`~xhat.KalmanResult` (or :class:`~xhat.SmootherResult`): its innovations, their
+        covariances and its ``rejected``.
     innovation_covariances : (..., N, p, p) array_like, optional
         Must broadcast to the samples of ``innovations``; positive definite.
     lags : int
@@ -249,6 +301,10 @@ def whiteness(
     rejected : bool array_like, optional
         A gated filter's ``result.rejected``: those entries are left out as missing, as for
         :func:`nis`.
+    per : {"joint", "sensor"}
+        With covariances: ``"joint"`` whitens each innovation vector by the Cholesky factor (as
+        above); ``"sensor"`` standardizes each output by its own variance ``S_jj``, so that
+        column ``j`` of the statistic is sensor ``j``'s own autocorrelation.
 
     Returns
     -------
@@ -265,8 +321,13 @@ def whiteness(
     >>> t.statistic.shape, round(float(t.upper[0, 0]), 4), bool(t.passed)
     ((10, 2), 0.0874, True)
     """
+    innovations, innovation_covariances, rejected = _innovations_of(
+        innovations, innovation_covariances, rejected, required=False)
+    per = as_choice(per, "per", _PER)
     confidence = as_probability(confidence, "confidence")
     innovations, count = _without_rejected(innovations, rejected)
+    if per == "sensor" and innovation_covariances is not None:
+        innovation_covariances = _diagonal(innovation_covariances)
     if innovation_covariances is None:
         e = as_real_array(innovations, "innovations", allow_nan=True)
         if e.ndim == 1:
@@ -397,6 +458,340 @@ def coverage(
     return _pooled("coverage", "truth", inside.astype(np.float64), level * counts, counts,
                    axes, method, confidence, exact, trials_as_dof=True, clip=(0.0, 1.0))
 
+
+@dataclass(frozen=True, eq=False, repr=False)
+class FilterSummary:
+    """How well a Kalman filter's run did, as :meth:`xhat.KalmanResult.summary` reports it.
+
+    Every statistic is the diagnostics functions' own: ``nis`` is ``nis(r, axis=None)``,
+    ``sensor_nis`` is ``nis(r, axis=None, per="sensor")``, ``sensor_whiteness[j]`` is
+    :func:`whiteness` of output ``j``'s innovations over its own variance. With the truth,
+    ``rmse`` is the root mean square of ``truth - means`` per state, and ``nees`` and
+    ``coverage`` are :func:`nees` and :func:`coverage` of the estimates with
+    ``method="replicates"``: the runs of a batch, or for one run its record cut into
+    ``batches`` consecutive pieces (batch means), because the errors of one run are correlated
+    in time and chi-square or binomial bounds would be far too narrow for their time-average.
+    Their statistics are the plain averages over everything (``nees(r, truth, axis=None)``).
+
+    Attributes
+    ----------
+    level : float
+        Nominal coverage of the intervals tested.
+    confidence : float
+        Confidence of every test's acceptance bounds.
+    which : str
+        The estimate judged against the truth, ``"predicted"`` or ``"filtered"``.
+    samples : int
+        N, the samples of the record (of each series).
+    states, sensors : tuple of str
+        The names of the states and outputs.
+    rmse : (n,) array or None
+        Root mean square error per state; None without the truth.
+    coverage : ConsistencyTest or None
+        Fraction of the time (and runs) each state lies inside its ``level`` interval,
+        statistic (n,).
+    nees : ConsistencyTest or None
+        Average NEES over time and runs.
+    nis : ConsistencyTest
+        Average NIS of the whole innovation vector.
+    sensor_nis : ConsistencyTest
+        Average NIS of each output's innovation alone, statistic (p,).
+    sensor_whiteness : tuple of ConsistencyTest or None
+        Whiteness of each output's innovations (None for an output with nothing to test).
+    verdicts : tuple of str
+        One sentence per test: its numbers and what they suggest.
+    """
+
+    level: float
+    confidence: float
+    which: str
+    samples: int
+    states: tuple[str, ...]
+    sensors: tuple[str, ...]
+    rmse: np.ndarray | None
+    coverage: ConsistencyTest | None
+    nees: ConsistencyTest | None
+    nis: ConsistencyTest
+    sensor_nis: ConsistencyTest
+    sensor_whiteness: tuple[ConsistencyTest | None, ...]
+    verdicts: tuple[str, ...]
+
+    @property
+    def passed(self) -> bool:
+        """Whether every test passed."""
+        tests = [self.coverage, self.nees, self.nis, self.sensor_nis, *self.sensor_whiteness]
+        return all(bool(t.passed) for t in tests if t is not None)
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
+
+
+def summary(
+    result: Any, truth: Any = None, *, level: float = 0.95, which: str = "predicted",
+    confidence: float = 0.95, batches: int = 20,
+) -> FilterSummary:
+    """RMSE, coverage and NEES against a truth, and NIS and whiteness per sensor, of a run.
+
+    Parameters
+    ----------
+    result : KalmanResult
+        A filter run with ``store="all"`` (its innovations and covariances).
+    truth : Trajectory or (..., N+1, n) array_like, optional
+        The true states (N rows will do: the samples of the record); without them only the
+        innovations are tested.
+    level : float
+        Nominal coverage of the intervals whose coverage is tested.
+    which : {"predicted", "filtered", "delayed", "current"}
+        The estimate judged against the truth.
+    confidence : float
+        Of every test's acceptance bounds.
+    batches : int
+        For one run: the consecutive pieces its record is cut into for the bounds of NEES and
+        coverage (at least 2; fewer when the record is shorter than two samples a piece).
+
+    Returns
+    -------
+    FilterSummary
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> model = xhat.tank()
+    >>> data = xhat.simulate(model, np.ones(400), 10.0, seed=4)
+    >>> r = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
+    >>> s = xhat.diagnostics.summary(r, data)
+    >>> s.rmse.shape, s.sensor_nis.statistic.shape, s.passed
+    ((1,), (1,), True)
+    """
+    if type(result).__name__ != "KalmanResult":
+        raise ShapeError(f"result: expected a KalmanResult, got {describe(result)}")
+    level = as_probability(level, "level")
+    confidence = as_probability(confidence, "confidence")
+    which = as_estimate_kind(which, "which")
+    batches = as_positive_int(batches, "batches", minimum=2)
+    joint = nis(result, axis=None, confidence=confidence)
+    e, S, rejected = _innovations_of(result, None, None)
+    sensor_nis = nis(result, axis=None, confidence=confidence, per="sensor")
+    N, p = e.shape[-2], e.shape[-1]
+    white: list[ConsistencyTest | None] = []
+    for j in range(p):
+        try:
+            white.append(whiteness(e[..., j:j + 1], S[..., j:j + 1, j:j + 1],
+                                   lags=max(1, min(20, N - 1)), confidence=confidence,
+                                   rejected=None if rejected is None else
+                                   rejected[..., j:j + 1]))
+        except (DataError, ShapeError):  # an output never observed, or a single sample
+            white.append(None)
+    n = result.filtered_means.shape[-1]
+    labels = getattr(result, "labels", None)
+    states = tuple(getattr(labels, "names", None) or (f"x{i + 1}" for i in range(n)))
+    sensors = tuple(f"y{j + 1}" for j in range(p))
+    rmse = cover = squared = None
+    if truth is not None:
+        x, means, cov = _aligned(result, truth, which)
+        err = x - means
+        known = ~np.isnan(err)
+        lead = tuple(range(err.ndim - 1))
+        count = known.sum(axis=lead)
+        with np.errstate(over="ignore"):
+            total = np.sum(np.where(known, err * err, 0.0), axis=lead)
+        rmse = np.full(n, np.nan)
+        np.sqrt(total / np.maximum(count, 1), out=rmse, where=count > 0)
+        from .kalman import confidence_bounds
+
+        lo, hi = confidence_bounds(means, cov, level)
+        xb, lob, hib, eb, covb = _replicates(batches, x, lo, hi, err, cov)
+        cover = coverage(xb, lob, hib, level=level, axis=(0, 1), method="replicates",
+                         confidence=confidence)
+        squared = nees(eb, covb, axis=(0, 1), method="replicates", confidence=confidence)
+    verdicts = _verdicts(joint, sensor_nis, white, squared, cover, states, sensors)
+    return FilterSummary(level=level, confidence=confidence, which=which, samples=int(N),
+                         states=states, sensors=sensors, rmse=rmse, coverage=cover,
+                         nees=squared, nis=joint, sensor_nis=sensor_nis,
+                         sensor_whiteness=tuple(white), verdicts=verdicts)
+
+
+def _replicates(batches: int, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, err: np.ndarray,
+                cov: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The arrays as (runs, time, ...) independent replicates: a batch's runs, or one run's
+    record cut into ``batches`` consecutive pieces, the last padded with missing samples."""
+    T, n = err.shape[-2:]
+    if err.ndim > 2:
+        shape = err.shape
+        return tuple(np.reshape(np.broadcast_to(a, s), (-1, T, *s[len(shape) - 1:]))
+                     for a, s in ((x, shape), (lo, shape), (hi, shape), (err, shape),
+                                  (cov, (*shape, n))))
+    pieces = max(2, min(batches, T // 2))
+    length = -(-T // pieces)
+    pad = pieces * length - T
+
+    def cut(a: np.ndarray, fill: np.ndarray) -> np.ndarray:
+        a = np.broadcast_to(a, (T, *a.shape[1:]))
+        full = np.concatenate([a, np.broadcast_to(fill, (pad, *a.shape[1:]))])
+        return full.reshape(pieces, length, *a.shape[1:])
+
+    gap = np.full(n, np.nan)
+    return (cut(x, gap), cut(lo, gap), cut(hi, gap), cut(err, gap), cut(cov, np.eye(n)))
+
+
+def _judged(t: ConsistencyTest, i: Any = ()) -> tuple[str, str]:
+    """``"1.02 in [0.9, 1.1]"`` for entry ``i`` of a test, and ``"ok"``, ``"high"``, ``"low"``
+    or ``"no data"``."""
+    stat, lo, hi = (float(np.asarray(v)[i]) for v in (t.statistic, t.lower, t.upper))
+    where = f"{stat:.3g} (accepted {lo:.3g} to {hi:.3g})"
+    if np.isnan(stat) or np.isnan(lo):
+        return where, "no data"
+    return where, "high" if stat > hi else "low" if stat < lo else "ok"
+
+
+def _verdicts(joint: ConsistencyTest, sensor_nis: ConsistencyTest,
+              white: list[ConsistencyTest | None], squared: ConsistencyTest | None,
+              cover: ConsistencyTest | None, states: tuple[str, ...],
+              sensors: tuple[str, ...]) -> tuple[str, ...]:
+    out = []
+    if cover is not None and squared is not None:
+        where, how = _judged(squared)
+        out.append(f"NEES {where}: " + {
+            "ok": "the errors agree with the covariances the filter claims",
+            "high": "the errors are larger than the filter claims (overconfident: Q or R too "
+                    "small, or a wrong model)",
+            "low": "the errors are smaller than the filter claims (pessimistic: Q or R too "
+                   "large)", "no data": "nothing to test"}[how])
+        for i, name in enumerate(states):
+            where, how = _judged(cover, i)
+            out.append(f"coverage of {name} {where}: " + {
+                "ok": "as claimed", "low": "the intervals are too narrow",
+                "high": "the intervals are too wide", "no data": "nothing to test"}[how])
+    where, how = _judged(joint)
+    out.append(f"NIS {where}: " + {
+        "ok": "the innovations agree with C P C' + R",
+        "high": "the innovations are larger than the filter claims (R or Q too small)",
+        "low": "the innovations are smaller than the filter claims (R or Q too large)",
+        "no data": "nothing observed"}[how])
+    for j, name in enumerate(sensors):
+        where, how = _judged(sensor_nis, j)
+        out.append(f"NIS of {name} {where}: " + {
+            "ok": "consistent", "high": f"R looks too small for {name} (or Q too small)",
+            "low": f"R looks too large for {name} (or Q too large)",
+            "no data": "never observed"}[how])
+        w = white[j]
+        if w is None:
+            out.append(f"whiteness of {name}: nothing to test")
+        else:
+            lags = int(np.size(w.statistic))
+            out.append(f"whiteness of {name}: {w.outside} of {lags} lags outside "
+                       f"({w.allowed} allowed): " + (
+                           "white" if w.passed else "correlated in time: the gain does not "
+                           "suit the data (the model, Q or R is off)"))
+    return tuple(out)
+
+
+# -- internals ---------------------------------------------------------------------------------
+
+_RESULTS = ("KalmanResult", "SmootherResult", "BatchResult")
+
+
+def _is_result(obj: Any) -> bool:
+    return type(obj).__name__ in _RESULTS and type(obj).__module__.startswith("xhat.")
+
+
+def _innovations_of(innovations: Any, covariances: Any, rejected: Any, *,
+                    required: bool = True) -> tuple[Any, Any, Any]:
+    """Innovations, covariances and rejected entries, taken from a result when given one."""
+    name = type(innovations).__name__
+    if not _is_result(innovations) or name == "BatchResult":
+        if covariances is None and required:
+            raise ShapeError("innovation_covariances: expected the innovations' covariances "
+                             "(..., p, p) (they may be omitted only with a KalmanResult), got "
+                             "None")
+        return innovations, covariances, rejected
+    result = innovations.filter if name == "SmootherResult" else innovations
+    if covariances is not None:
+        raise ShapeError(f"innovation_covariances: expected none with a {name} (its own are "
+                         f"used), got {describe(covariances)}")
+    if result.innovations is None or result.innovation_covariances is None:
+        raise ShapeError(f"innovations: the {name} kept no innovations (the filter ran with "
+                         "store='means'); run it with store='all'")
+    return (result.innovations, result.innovation_covariances,
+            result.rejected if rejected is None else rejected)
+
+
+def _marginals(innovations: Any, covariances: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Each output's innovation and variance as a one-component sample: (..., p, 1) values and
+    (..., p, 1, 1) variances, the outputs becoming a last sample axis."""
+    e = as_real_array(innovations, "innovations", allow_nan=True)
+    S = as_real_array(covariances, "innovation_covariances")
+    if S.ndim < 2:
+        S = S[..., None, None]
+    p = S.shape[-1]
+    if S.shape[-2] != p or p == 0:
+        raise ShapeError(f"Incompatible dimensions of innovation_covariances: expected "
+                         f"(..., p, p) but found {S.shape}")
+    if p == 1 and (e.ndim == 0 or e.shape[-1] != 1):
+        e = e[..., None]
+    if e.ndim < 2 or e.shape[-1] != p:
+        raise ShapeError(f"Incompatible dimensions of innovations: expected (N, {p}) or "
+                         f"(..., N, {p}) to match innovation_covariances of shape {S.shape} "
+                         f"but found {np.shape(innovations)}")
+    return e[..., None], np.diagonal(S, axis1=-2, axis2=-1)[..., None, None]
+
+
+def _diagonal(covariances: Any) -> Any:
+    """The covariances with their off-diagonal entries zeroed (each output on its own)."""
+    S = as_real_array(covariances, "innovation_covariances")
+    if S.ndim < 2 or S.shape[-2] != S.shape[-1]:
+        return S  # variances of one output, or a shape _whiten reports
+    return S * np.eye(S.shape[-1])
+
+
+def estimate_errors(result: Any, truth: Any, which: str = "predicted"
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``truth - means`` of a result's estimates, and their covariances, aligned in time."""
+    x, means, cov = _aligned(result, truth, which)
+    return x - means, cov
+
+
+def _aligned(result: Any, truth: Any, which: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The true states, the estimates and their covariances over the same samples: a truth of
+    N+1 rows against N filtered estimates loses its last, one of N rows keeps N predictions."""
+    name = type(result).__name__
+    if name == "KalmanResult":
+        means, cov = result._moments(which)
+    else:
+        means, cov = result.means, result.covariances
+        if cov is None:
+            raise ShapeError(f"errors: the {name} carries no covariances (a constrained "
+                             "estimate); NEES needs them")
+    if truth is None:
+        raise ShapeError("covariances: expected the true states after a result (a Trajectory "
+                         "or its x), got None")
+    x = truth.x if type(truth).__name__ == "Trajectory" else truth
+    x = as_real_array(x, "truth", allow_nan=True)
+    n, rows = means.shape[-1], means.shape[-2]
+    if n == 1 and x.ndim == means.ndim - 1 and x.ndim >= 1:
+        x = x[..., None]
+    if x.ndim < 2 or x.shape[-1] != n:
+        raise ShapeError(f"Incompatible dimensions of truth: expected (..., {rows}, {n}) like "
+                         f"the estimates but found {x.shape}")
+    T = x.shape[-2]
+    if T == rows + 1:
+        x = x[..., :rows, :]
+    elif T == rows - 1:
+        means, cov = means[..., :T, :], cov[..., :T, :, :]
+    elif T != rows:
+        raise ShapeError(f"Incompatible dimensions of truth: expected {rows} or {rows + 1} "
+                         f"samples (axis -2) but found {x.shape}")
+    try:
+        x = np.broadcast_to(x, np.broadcast_shapes(x.shape, means.shape))
+        if x.shape != means.shape:
+            raise ValueError
+    except ValueError:
+        raise ShapeError(f"Incompatible dimensions of truth: expected {means.shape} (the "
+                         f"estimates) but found {x.shape}") from None
+    return x, means, cov
 
 # -- internals ---------------------------------------------------------------------------------
 

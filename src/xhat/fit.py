@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
+from . import _display
 from ._em import Statistics, expected_statistics, structured
 from ._fit_checks import check_fit, check_prior
 from ._mle import (
@@ -42,7 +43,7 @@ _NAMES = ("Q", "R", "S", "x0", "P0")
 _STRUCTURES = ("full", "diagonal", "scalar")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class NoiseFit:
     """What :func:`fit_noise` returns.
 
@@ -85,11 +86,10 @@ class NoiseFit:
     rejected: np.ndarray | None = None
 
     def __repr__(self) -> str:
-        if isinstance(self.model, list):
-            return (f"NoiseFit(method={self.method!r}, series={len(self.model)}, "
-                    f"converged={int(np.sum(self.converged))}/{len(self.model)})")
-        return (f"NoiseFit(method={self.method!r}, log_likelihood={self.log_likelihood:.6g}, "
-                f"converged={self.converged}, iterations={self.iterations})")
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
 
 def fit_noise(

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _memory
+from . import _display, _memory
 from ._validate import (
     all_finite,
     as_choice,
@@ -27,7 +27,7 @@ from .varying import refuse_time_varying
 __all__ = ["Forecast", "forecast"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class Forecast:
     """The next ``steps`` states and outputs after a record of N samples.
 
@@ -55,6 +55,12 @@ class Forecast:
     outputs: np.ndarray
     output_covariances: np.ndarray | None
     level: float
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def interval(
         self, level: float | None = None, which: str = "states"

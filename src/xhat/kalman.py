@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels, _large_kernels, _memory, parallel, per_series
+from . import _display, _filter_kernels, _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import (
     all_finite,
     as_batch,
@@ -26,7 +26,7 @@ from .model import LinearModel
 __all__ = ["KalmanResult", "kalman_filter"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class KalmanResult:
     """What a Kalman filter run returns. Time-major; ``N`` samples, ``n`` states, ``p`` outputs.
 
@@ -78,6 +78,45 @@ class KalmanResult:
     log_likelihood: float | np.ndarray
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
     rejected: np.ndarray | None = None
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
+
+    def summary(self, truth: Any = None, *, level: float = 0.95, which: str = "predicted",
+                confidence: float = 0.95) -> Any:
+        """How well the run did: RMSE, coverage and NEES against a truth when given, NIS and
+        whiteness per sensor, each with its verdict (:func:`xhat.diagnostics.summary`).
+
+        Parameters
+        ----------
+        truth : Trajectory or (..., N+1, n) array_like, optional
+            The true states; without them only the innovations are tested.
+        level : float
+            Nominal coverage of the intervals tested.
+        which : {"predicted", "filtered", "delayed", "current"}
+            The estimate judged against the truth.
+        confidence : float
+            Of every test's acceptance bounds.
+
+        Returns
+        -------
+        xhat.diagnostics.FilterSummary
+
+        Examples
+        --------
+        >>> import numpy as np, xhat
+        >>> data = xhat.simulate(xhat.tank(), np.ones(200), 10.0, seed=2)
+        >>> r = xhat.kalman_filter(xhat.tank(), data.y, data.u, x0=10.0, P0=0.2)
+        >>> s = r.summary(data)
+        >>> s.samples, s.nis.name, len(s.verdicts) > 0
+        (200, 'NIS', True)
+        """
+        from .diagnostics import summary
+
+        return summary(self, truth, level=level, which=which, confidence=confidence)
 
     def interval(
         self, level: float = 0.95, which: str = "predicted"

@@ -75,7 +75,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _memory, _mhe_kernels
+from . import _display, _filter_kernels, _memory, _mhe_kernels
 from ._arrival_cost import KINDS, KalmanArrival, arrival_cost
 from ._mhe_data import (
     bad_sample,
@@ -123,7 +123,7 @@ def _stream_bytes(n: int, p: int, m: int, horizon: int, rows: int) -> int:
     return per * (horizon + 1)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class MHEResult:
     """Moving-horizon estimates of a record.
 
@@ -147,6 +147,12 @@ class MHEResult:
     active: np.ndarray
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
     rejected: np.ndarray | None = None
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def to_pandas(self, *, which: str | None = None, index: Any = None,
                   names: list[str] | tuple[str, ...] | None = None,
@@ -282,6 +288,12 @@ class MovingHorizonEstimator:
         # a singular P0 keeps x[0] - x0 in its range (prior_weight): no error
         self._arrival_cost = arrival_cost(model, self._P0, self.arrival)
         self._start(horizon, FullWindow(self._problem, horizon))
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def _start(self, horizon: int, full: FullWindow) -> None:
         """Empty streaming state; buffers start small and grow with the samples."""

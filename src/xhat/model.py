@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from . import _display
 from ._validate import (
     DEFINITE_RTOL,
     SYMMETRY_RTOL,
@@ -26,7 +27,7 @@ def _frozen(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, repr=False)
 class LinearModel:
     """``x[k+1] = A x[k] + B u[k] + G w[k]``, ``y[k] = C x[k] + D u[k] + H w[k] + v[k]``.
 
@@ -112,6 +113,12 @@ class LinearModel:
     Sxy: np.ndarray = field(repr=False)
     _inputs_required: bool = field(repr=False)
     _steps: int | None = field(repr=False)
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def __init__(
         self,

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _memory, varying
+from . import _display, _kernels, _memory, varying
 from ._validate import as_inputs, as_positive_int, as_state, check_model, contiguous
 from .exceptions import ShapeError
 from .kalman import check_finite, psd_factor
@@ -16,7 +16,7 @@ from .model import LinearModel
 __all__ = ["Trajectory", "simulate"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class Trajectory:
     """A simulated record.
 
@@ -39,6 +39,12 @@ class Trajectory:
     u: np.ndarray
     w: np.ndarray
     v: np.ndarray
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
 
 def simulate(

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, _large_kernels, _memory, parallel, per_series
+from . import _display, _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
 from .kalman import LARGE, KalmanResult, check_estimates, confidence_bounds, kalman_filter
@@ -16,7 +16,7 @@ from .model import LinearModel
 __all__ = ["SmootherResult", "rts_smoother"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class SmootherResult:
     """Smoothed estimates ``x(k|N-1)`` for ``k = 0..N`` (the last is the filter's prediction).
 
@@ -38,6 +38,12 @@ class SmootherResult:
     covariances: np.ndarray
     filter: KalmanResult
     labels: Any = field(default=None, repr=False)  # how the data were labelled (to_pandas)
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def interval(self, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Two-sided bounds ``means -+ z sqrt(diag(covariances))``, each (N+1, n).

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from . import _filter_kernels
+from . import _display, _filter_kernels
 from ._validate import (
     all_finite,
     as_batch,
@@ -33,7 +33,7 @@ from .varying import refuse_time_varying
 __all__ = ["Estimator", "SteadyState", "kalman", "steady_state", "steady_state_filter"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class SteadyState:
     """The stationary Kalman filter of a time-invariant model.
 
@@ -56,6 +56,12 @@ class SteadyState:
     M: np.ndarray
     Z: np.ndarray
     poles: np.ndarray
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
 
 def steady_state(model: LinearModel) -> SteadyState:
@@ -116,7 +122,7 @@ def steady_state(model: LinearModel) -> SteadyState:
 _SOLVED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class Estimator:
     """The steady-state estimator as a state-space system, as MATLAB's ``kalman`` returns it.
 
@@ -161,6 +167,12 @@ class Estimator:
     n_inputs: int
     inputs_required: bool
     T: float | None = None
+
+    def __repr__(self) -> str:
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     def __post_init__(self) -> None:
         A = as_square(self.A, "A")

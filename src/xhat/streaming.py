@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _display
 from ._validate import (
     all_finite,
     as_covariance,
@@ -156,9 +157,10 @@ class KalmanFilter:
         self._count = 0
 
     def __repr__(self) -> str:
-        m = self._model
-        steps = f", steps={m.steps}" if m.time_varying else ""
-        return f"KalmanFilter(n={m.n}, p={m.p}, m={m.m}{steps}, count={self._count})"
+        return _display.text(self)
+
+    def _repr_html_(self) -> str:
+        return _display.html(self)
 
     @property
     def model(self) -> LinearModel:
