@@ -282,6 +282,7 @@ def test_svg_text_is_an_element_with_ids_of_its_own():
     for text in (a, b):
         assert text.startswith("<svg") and text.rstrip().endswith("</svg>")
         assert "<?xml" not in text and "<!DOCTYPE" not in text
+        assert "http" not in text  # nothing outside the page, not even a namespace address
         ids = re.findall(r'\bid="([^"]+)"', text)
         refs = set(re.findall(r'(?:href="|url\()#([^")]+)', text))
         assert ids and refs <= set(ids)  # every reference still resolves

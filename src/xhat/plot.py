@@ -803,9 +803,10 @@ _ID = re.compile(r'\bid="([^"]+)"')
 
 
 def svg_text(fig: Figure) -> str:
-    """The figure as an inline ``<svg>`` element for an HTML page: no XML prolog or doctype,
-    text drawn as paths (no fonts needed), and every ``id`` prefixed by a digest of the
-    picture, so that several figures on one page never share an id.
+    """The figure as an inline ``<svg>`` element for an HTML page: no XML prolog, doctype,
+    metadata or namespace declarations (the HTML parser supplies them; the element names no
+    outside address), text drawn as paths (no fonts needed), and every ``id`` prefixed by a
+    digest of the picture, so that several figures on one page never share an id.
 
     Parameters
     ----------
@@ -830,6 +831,11 @@ def svg_text(fig: Figure) -> str:
     fig.savefig(buf, format="svg", metadata=_METADATA["svg"])
     text = buf.getvalue().decode("utf-8")
     text = text[text.index("<svg"):]
+    # Inline in HTML the parser supplies the SVG namespaces, and the metadata block names only
+    # outside addresses: both go, so that the page refers to nothing beyond itself.
+    text = re.sub(r"\s*<metadata>.*?</metadata>", "", text, count=1, flags=re.S)
+    head_end = text.index(">")
+    text = re.sub(r'\s+xmlns(?::xlink)?="[^"]*"', "", text[:head_end]) + text[head_end:]
     prefix = "f" + hashlib.sha1(text.encode(), usedforsecurity=False).hexdigest()[:10] + "-"
     ids = set(_ID.findall(text))
     if ids:
