@@ -648,9 +648,10 @@ def test_negative_option_values_need_no_equals_sign(files, capsys):
     assert read_record(folder / "s.csv").x[0, 0] == -2.0
 
 
-def test_estimate_output_must_be_csv(files, capsys):
+def test_estimate_output_of_an_unknown_format_is_refused(files, capsys):
     folder, model, data = files
-    fails(capsys, folder, _estimate_args(model, data, folder / "e.mat"), "estimate writes CSV")
+    fails(capsys, folder, _estimate_args(model, data, folder / "e.png"), "--out",
+          "unknown output format '.png'")
 
 
 NEAR_SINGULAR = {"A": [[-1.0, 0.0326], [-0.3, -1.0]], "B": [[1.0], [0.0]],

@@ -345,7 +345,7 @@ def test_ascii_numbers_in_options_still_work(files, capsys):
 def test_lab_options_are_blamed_by_name(tmp_path, capsys, args, words):
     assert run(["lab", "--out", tmp_path / "lab", "--no-plots", *args]) == 2
     line = _one_error_line(capsys)
-    assert line.startswith("xhat lab: argument --")
+    assert line.startswith("xhat lab: error: argument --")
     for word in words:
         assert word in line, line
     assert not (tmp_path / "lab").exists()

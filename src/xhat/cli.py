@@ -1,22 +1,33 @@
 """The command line: parses, calls the library, reports. ``xhat --help`` lists the commands.
 
-    xhat lab       [--out DIR] [--seed S] [--samples N] [--level L] [--no-plots]
+    xhat lab       [--data DATA] [--model M.json | --kv --kb --T --Q --R] [--x0 V] [--P0 V]
+                   [--horizon N] [--out DIR] [--seed S] [--samples N] [--level L]
+                   [--no-plots] [--report [FILE.html]]
     xhat simulate  --model M.json (--samples N | --inputs U.csv) [--input V] [--x0 V]
                    [--seed S] --out DATA.csv
-    xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv
-                   [--method kalman|steady|smoother|batch|mhe] [--horizon N]
+    xhat estimate  --model M.json --data DATA.csv|DATA.mat --out EST.csv|.mat|.json|.parquet|-
+                   [--method kalman|current|steady|estimator|smoother|batch|mhe|lmi]
+                   [--columns gains,covariances,innovations] [--horizon N]
                    [--arrival kalman|steady|fixed] [--x-min V] [--x-max V] [--level L]
-                   [--time-column NAME [--period SECONDS]] [--hold-inputs]
+                   [--time-column NAME [--period SECONDS]] [--hold-inputs] [--check]
+                   [--plots DIR] [--report FILE.html]
+    xhat check     --model M.json --data DATA [--level L]
+    xhat fit       --model M.json --data DATA --out FITTED.json [...]
+
+Each command's parts are modules of their own: ``xhat._cli_lab``, ``xhat._cli_estimate``,
+``xhat._cli_check``, ``xhat._cli_fit``; this one holds what they share (the option types, the
+checks of outputs, the error handling) and ``simulate``.
 
 Every failure prints one line to stderr and exits non-zero: ``xhat: error: ...`` and exit code 1
-for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), argparse's one
-line and exit code 2 for a bad command line, and ``xhat: error: internal error: ...`` with exit
-code 3 for anything else, which is a bug. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143,
-each after one line. No traceback reaches the user. Inputs are never written to and must be
-regular files; an output is written to a temporary file beside it and renamed, only after the
-computation succeeded, so a failed or interrupted run leaves no output and no temporary file. An
-output that is a character device or a FIFO (``--out /dev/stdout``) is written through instead,
-and the summary line then goes to stderr. Numbers in options are ASCII decimal.
+for bad input (an :class:`~xhat.XhatError` or an unreadable or unwritable file), one line naming
+the command (``xhat estimate: error: ...``) and exit code 2 for a bad command line, and ``xhat:
+error: internal error: ...`` with exit code 3 for anything else, which is a bug. Ctrl-C (SIGINT)
+exits with 130 and SIGTERM with 143, each after one line. No traceback reaches the user. Inputs
+are never written to and must be regular files; an output is written to a temporary file beside
+it and renamed, only after the computation succeeded, so a failed or interrupted run leaves no
+output and no temporary file. An output that is a character device or a FIFO (``--out
+/dev/stdout``) is written through instead, and the summary line then goes to stderr. Numbers in
+options are ASCII decimal.
 """
 
 from __future__ import annotations
@@ -26,11 +37,9 @@ import math
 import os
 import secrets
 import signal
-import stat
 import sys
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,9 +56,6 @@ EXIT_INTERNAL = 3
 EXIT_INTERRUPTED = 128 + signal.SIGINT
 EXIT_TERMINATED = 128 + signal.SIGTERM
 
-METHODS = ("kalman", "steady", "smoother", "batch", "mhe")
-ARRIVALS = ("kalman", "steady", "fixed")
-_CONSTRAINED = ("batch", "mhe")
 # The names error messages start with, by the file they concern.
 _MODEL_NAMES = {"A", "B", "C", "D", "Q", "R", "S", "G", "H", "T", "x0", "P0", "model",
                 "[[Q, S], [S', R]]",
@@ -63,7 +69,7 @@ class _UsageError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage block
-        raise _UsageError(f"{self.prog}: {message}")
+        raise _UsageError(f"{self.prog}: error: {message}")
 
 
 def _option(convert: Callable[[str], Any], accept: Callable[[Any], bool],
@@ -92,6 +98,7 @@ def _is_level(value: float) -> bool:
 
 
 _probability = _option(_decimal, _is_level, "a number in (0, 1), not 1 to within round-off")
+_number = _option(_decimal, math.isfinite, "a finite number")
 _any_int = _option(_integer, lambda v: True, "an integer")  # its range is the command's to check
 _positive_int = _option(_integer, lambda v: v >= 1, "a positive integer")
 _nonnegative_int = _option(_integer, lambda v: v >= 0, "an integer >= 0")
@@ -110,7 +117,24 @@ def _numbers(text: str) -> np.ndarray:
     return values
 
 
-_NUMBER_OPTIONS = ("--x-min", "--x-max", "--x0", "--input")
+_NUMBER_OPTIONS = ("--x-min", "--x-max", "--x0", "--input", "--P0", "--kv", "--kb", "--T", "--Q",
+                   "--R")
+
+MODEL_HELP = """model file (M.json), a JSON object:
+  A, C, Q, R     required: x[k+1] = A x[k] + B u[k] + w[k], y[k] = C x[k] + D u[k] + v[k],
+                 cov(w) = Q, cov(v) = R (matrices as lists of rows; a scalar system may use
+                 numbers)
+  B, D, S        optional: inputs (absent: none), feedthrough, cross-covariance cov(w, v)
+  G, H           optional: noise inputs (x[k+1] = .. + G w[k], y[k] = .. + H w[k] + v[k])
+  T              optional: sample time; A and B are then continuous-time, discretized exactly
+  x0, P0         the prior mean and covariance of x[0] (the estimators start from them)
+  e.g. {"A": -0.1, "B": 2, "C": 0.1, "Q": 0.1, "R": 0.1, "T": 1, "x0": 10, "P0": 0.2}"""
+
+DATA_HELP = """record (DATA): a CSV file with a header naming its columns, one line per sample:
+  y1..yp   measurements (an empty cell or nan: missing)
+  u1..um   inputs (needed when the model has inputs)
+  x1..xn   true states, optional (simulated data): the rmse is computed against them
+or a MATLAB .mat file with variables y, u (and x), or the lab's data = [u x y]."""
 
 
 def _is_numbers(text: str) -> bool:
@@ -139,18 +163,24 @@ def _attach_negative_values(argv: Sequence[str]) -> list[str]:
 
 
 def _parser() -> _Parser:
-    parser = _Parser(prog="xhat", description="Optimal state estimation of linear systems.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    lab = sub.add_parser("lab", help="run the whole optimal-estimation lab on the tank")
-    lab.add_argument("--out", default="xhat-lab", help="output folder (default xhat-lab)")
-    lab.add_argument("--seed", type=_any_int, default=5, help="seed of the data")
-    lab.add_argument("--samples", type=_any_int, default=100, help="number of samples N")
-    lab.add_argument("--level", type=_probability, default=0.95, help="confidence level")
-    lab.add_argument("--no-plots", action="store_true", help="do not draw the pictures")
+    from . import __version__
 
+    parser = _Parser(prog="xhat", description="Optimal state estimation of linear systems.",
+                     epilog="example:\n  xhat lab --R 1\n\n'xhat COMMAND --help' explains a "
+                            "command, the model file's keys and the data columns.",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"xhat {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
+                                metavar="{lab,simulate,estimate,check,fit}")
+    from . import _cli_check, _cli_estimate, _cli_fit, _cli_lab
+
+    _cli_lab.add_parser(sub)
     sim = sub.add_parser("simulate", help="simulate a model file, writing u, x, y columns",
                          description="Simulate the model from its x0 (or --x0) and write the "
-                                     "inputs, the true states and the measurements.")
+                                     "inputs, the true states and the measurements.",
+                         epilog="example:\n  xhat simulate --model tank.json --samples 100 "
+                                "--seed 1 --out record.csv\n\n" + MODEL_HELP,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     sim.add_argument("--model", required=True, metavar="M.json", help="model file")
     sim.add_argument("--samples", type=_positive_int, metavar="N",
                      help="number of samples (default: the length of --inputs)")
@@ -166,40 +196,8 @@ def _parser() -> _Parser:
     sim.add_argument("--out", required=True, metavar="DATA.csv",
                      help="output record (.csv, or .mat for MATLAB variables u, x, y)")
 
-    est = sub.add_parser("estimate", help="estimate the states of a record",
-                         description="Estimate xhat[0..N] from a record with the prior x0, P0 "
-                                     "of the model file and write k, xhat1..n and, where the "
-                                     "method has covariances, lower1..n, upper1..n (after "
-                                     "the time of each row with --time-column).")
-    est.add_argument("--model", required=True, metavar="M.json", help="model file")
-    est.add_argument("--data", required=True, metavar="DATA", help="record (.csv or .mat)")
-    est.add_argument("--out", required=True, metavar="EST.csv", help="output CSV")
-    est.add_argument("--method", choices=METHODS, default="kalman",
-                     help="estimator (default kalman)")
-    est.add_argument("--horizon", type=_positive_int, metavar="N",
-                     help="MHE window length (default 10; mhe only)")
-    est.add_argument("--arrival", choices=ARRIVALS,
-                     help="MHE arrival-cost weight (default kalman; mhe only)")
-    est.add_argument("--x-min", type=_numbers, metavar="V[,V...]",
-                     help="lower bound on the estimates (batch and mhe)")
-    est.add_argument("--x-max", type=_numbers, metavar="V[,V...]",
-                     help="upper bound on the estimates (batch and mhe)")
-    est.add_argument("--level", type=_probability,
-                     help="confidence level of the bounds (default 0.95)")
-    est.add_argument("--time-column", metavar="NAME",
-                     help="CSV column of time stamps (seconds or ISO 8601), put on the sample "
-                          "grid: a missing stamp is a missing sample; the output starts with "
-                          "the column NAME, the grid time of each row in the same notation")
-    est.add_argument("--period", type=_period, metavar="SECONDS",
-                     help="sample time of the grid (default: the model file's T; with "
-                          "--time-column only)")
-    est.add_argument("--hold-inputs", action="store_true",
-                     help="a missing input (an empty or nan cell, NaN in a .mat file) keeps "
-                          "the last value given for that input, and with --time-column a "
-                          "missing time stamp the inputs of the line before it (a zero-order "
-                          "hold); a missing input in the first sample is an error")
-    from . import _cli_fit
-
+    _cli_estimate.add_parser(sub)
+    _cli_check.add_parser(sub)
     _cli_fit.add_parser(sub, _positive_int, _probability)
     return parser
 
@@ -283,38 +281,13 @@ def _vector(values: np.ndarray, option: str, n: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ commands
-_LAB_OPTIONS = {"seed": "--seed", "samples": "--samples", "level": "--level"}
-
-
-def _lab(args: argparse.Namespace) -> None:
-    from .io import _kind
-    from .lab import _check_arguments, format_report, run_lab, write_lab
-
-    try:
-        _check_arguments(args.seed, args.samples, args.level)
-    except XhatError as exc:  # "samples: expected ...": the option, not the library, is wrong
-        name, _, rest = str(exc).partition(": ")
-        raise _UsageError(f"xhat lab: argument {_LAB_OPTIONS.get(name, name)}: {rest}") from None
-    try:
-        mode = os.stat(args.out).st_mode
-    except (OSError, ValueError):
-        mode = None  # a new folder, or one write_lab will fail to make and say why
-    if mode is not None and not stat.S_ISDIR(mode):
-        raise DataError(f"--out {args.out}: is {_kind(mode)}; expected a folder for the lab's "
-                        "files")
-    report = run_lab(seed=args.seed, samples=args.samples, level=args.level)
-    print(format_report(report))
-    written = write_lab(report, args.out, plots=not args.no_plots)
-    print(f"\nwrote {', '.join(p.name for p in written)} to {args.out}/")
-
-
 def _simulate(args: argparse.Namespace) -> None:
     from .io import Record, read_inputs, write_record
     from .modelfile import read_model
     from .simulate import simulate
 
     if args.samples is None and args.inputs is None:
-        raise _UsageError("xhat simulate: the following arguments are required: --samples "
+        raise _UsageError("xhat simulate: error: the following arguments are required: --samples "
                           "(or --inputs)")
     out = _output(args.out, {"--model": args.model, "--inputs": args.inputs})
     model, prior = read_model(args.model)
@@ -357,47 +330,6 @@ def _simulate(args: argparse.Namespace) -> None:
             f"seed {seed}); wrote {out}", out)
 
 
-@dataclass(frozen=True)
-class _Estimate:
-    means: np.ndarray
-    lower: np.ndarray | None
-    upper: np.ndarray | None
-    log_likelihood: float | None = None
-
-
-def _estimate_options(args: argparse.Namespace) -> None:
-    """Options that only some methods take."""
-    method = args.method
-    for option, value, methods in (("--x-min", args.x_min, _CONSTRAINED),
-                                   ("--x-max", args.x_max, _CONSTRAINED),
-                                   ("--horizon", args.horizon, ("mhe",)),
-                                   ("--arrival", args.arrival, ("mhe",))):
-        if value is not None and method not in methods:
-            raise _UsageError(f"xhat estimate: argument {option}: applies only to --method "
-                              f"{' or '.join(methods)}, not {method}")
-    if args.period is not None and args.time_column is None:
-        raise _UsageError("xhat estimate: argument --period: applies only with --time-column")
-    constrained = args.x_min is not None or args.x_max is not None
-    if args.level is not None and (method == "mhe" or (method == "batch" and constrained)):
-        raise _UsageError(f"xhat estimate: argument --level: --method {method}"
-                          f"{' with bounds' if method == 'batch' else ''} has no covariances, "
-                          "so no confidence bounds")
-
-
-def _constraints(args: argparse.Namespace, n: int):
-    from .constraints import Constraints
-
-    if args.x_min is None and args.x_max is None:
-        return None
-    lo = None if args.x_min is None else _vector(args.x_min, "--x-min", n)
-    hi = None if args.x_max is None else _vector(args.x_max, "--x-max", n)
-    if lo is not None and hi is not None and (lo > hi).any():
-        i = int(np.argmax(lo > hi))
-        raise ShapeError(f"--x-min, --x-max: infeasible bounds: --x-min {lo[i]:g} exceeds "
-                         f"--x-max {hi[i]:g} for state {i + 1}")
-    return Constraints(x_min=lo, x_max=hi)
-
-
 def _record_inputs(record, model, data: str, model_file: str) -> np.ndarray | None:
     """Check the record's columns against the model; the inputs to pass (None: zero)."""
     is_csv = record.lines is not None
@@ -419,110 +351,6 @@ def _record_inputs(record, model, data: str, model_file: str) -> np.ndarray | No
         raise ShapeError(f"{head}{u_cols} input column(s) {_span('u', u_cols)}, but "
                          f"{model_file} has m = {model.m} input(s)")
     return record.u
-
-
-def _run(method: str, model, y: np.ndarray, u: np.ndarray | None, prior: dict, args,
-         constraints) -> _Estimate:
-    from . import (
-        MovingHorizonEstimator,
-        batch_estimate,
-        kalman_filter,
-        rts_smoother,
-        steady_state_filter,
-    )
-    from .kalman import confidence_bounds
-
-    level = 0.95 if args.level is None else args.level
-    if method in ("kalman", "steady"):
-        if method == "kalman":
-            r = kalman_filter(model, y, u, x0=prior["x0"], P0=prior["P0"])
-        else:
-            r = steady_state_filter(model, y, u, x0=prior["x0"])
-        return _Estimate(r.predicted_means, *r.interval(level), r.log_likelihood)
-    if method == "smoother":
-        s = rts_smoother(model, y, u, x0=prior["x0"], P0=prior["P0"])
-        return _Estimate(s.means, *s.interval(level))
-    if method == "batch":
-        b = batch_estimate(model, y, u, x0=prior["x0"], P0=prior["P0"], constraints=constraints)
-        if b.covariances is None:
-            return _Estimate(b.means, None, None)
-        return _Estimate(b.means, *confidence_bounds(b.means, b.covariances, level))
-    # a horizon longer than the record is the record (no window can be longer)
-    horizon = min(10 if args.horizon is None else args.horizon, len(y))
-    mhe = MovingHorizonEstimator(model, horizon, x0=prior["x0"], P0=prior["P0"],
-                                 arrival=args.arrival or "kalman", constraints=constraints)
-    return _Estimate(mhe.run(y, u).means, None, None)
-
-
-def _time_column(args: argparse.Namespace, n: int) -> None:
-    """The time column may not take the name of another column of the output."""
-    from .io import _estimate_columns
-
-    name = args.time_column
-    constrained = args.x_min is not None or args.x_max is not None
-    bounds = not (args.method == "mhe" or (args.method == "batch" and constrained))
-    columns = _estimate_columns(n, bounds)
-    if name in columns:
-        raise DataError(f"--time-column {name}: the output has a column {name!r} of its own "
-                        f"({', '.join(columns)}); rename the time column of {args.data}")
-
-
-def _estimate(args: argparse.Namespace) -> None:
-    from .io import read_record, write_estimates
-    from .modelfile import read_model_period
-
-    _estimate_options(args)
-    method = args.method
-    out = _output(args.out, {"--model": args.model, "--data": args.data})
-    if out.suffix.lower() == ".mat":
-        raise XhatError(f"--out {args.out}: estimate writes CSV; give a .csv file name")
-    model, prior, T = read_model_period(args.model)
-    period = args.period if args.period is not None else T
-    if args.time_column is not None and period is None:
-        raise DataError(f"{args.model}: no sample time T; --time-column puts the record on the "
-                        "sample grid, so give its period with --period SECONDS")
-    needed = ("x0",) if method == "steady" else ("x0", "P0")
-    for key in needed:
-        if key not in prior:
-            raise DataError(f"{args.model}: no key {key!r}; --method {method} takes the prior "
-                            f"{' and '.join(needed)} from the model file")
-    if args.time_column is not None:
-        _time_column(args, model.n)
-    constraints = _constraints(args, model.n)
-    record = read_record(args.data, n=model.n, m=model.m, p=model.p, time=args.time_column,
-                         period=period, hold_inputs=args.hold_inputs)
-    u = _record_inputs(record, model, args.data, args.model)
-    if method == "steady" and np.isnan(record.y).any():
-        k, j = (int(i) for i in np.argwhere(np.isnan(record.y))[0])
-        raise DataError(f"{args.data}: {record.locate(k)}, column 'y{j + 1}': missing "
-                        "measurement; --method steady has a fixed gain and cannot skip one "
-                        "(use --method kalman)")
-    try:
-        result = _run(method, model, record.y, u, prior, args, constraints)
-    except XhatError as exc:
-        raise _blame(exc, args.model, args.data) from None
-    except np.linalg.LinAlgError as exc:  # a solve the library left unguarded
-        raise NumericalError(f"{args.data} with {args.model}: --method {method} failed "
-                             f"numerically ({exc}); the model is too ill-conditioned") from None
-    parts = [result.means] + ([] if result.lower is None else [result.lower, result.upper])
-    if not all(np.isfinite(a).all() for a in parts):
-        raise NumericalError(f"{args.data} with {args.model}: --method {method} gave non-finite "
-                             "estimates (overflow); rescale the model or the data")
-    # With a time column every row carries its grid time, the gaps' and the prediction's too.
-    _write(out, lambda t: write_estimates(t, result.means, result.lower, result.upper,
-                                          times=record.times,
-                                          time_column=args.time_column or "t"))
-    N = record.y.shape[0]
-    summary = [f"xhat: {method}: {N} samples, n = {model.n}"]
-    if args.time_column is not None and record.lines is not None:
-        gaps = int(np.count_nonzero(record.lines == 0))
-        summary[0] += f", {gaps} missing time stamp(s)"
-    if method == "kalman":
-        summary.append(f"log-likelihood {result.log_likelihood:.6g}")
-    if record.x is not None:
-        rmse = float(np.sqrt(np.nanmean((result.means[:-1] - record.x) ** 2)))
-        summary.append(f"rmse {rmse:.6g} against {_span('x', model.n)}")
-    _report("; ".join(summary) + f"; wrote {out}", out)
 
 
 COMPILING = ("xhat: compiling the numerical kernels (first run after install; later runs start "
@@ -578,10 +406,29 @@ def _fit(args: argparse.Namespace) -> None:
     _cli_fit.run(args)
 
 
+def _lab(args: argparse.Namespace) -> None:
+    from . import _cli_lab
+
+    _cli_lab.run(args)
+
+
+def _estimate(args: argparse.Namespace) -> None:
+    from . import _cli_estimate
+
+    _cli_estimate.run(args)
+
+
+def _check(args: argparse.Namespace) -> None:
+    from . import _cli_check
+
+    _cli_check.run(args)
+
+
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
     "lab": _lab,
     "simulate": _simulate,
     "estimate": _estimate,
+    "check": _check,
     "fit": _fit,
 }
 
@@ -637,7 +484,9 @@ def _main(argv: Sequence[str] | None) -> int:
             warnings.simplefilter("ignore")
             warnings.simplefilter("error", RuntimeWarning)
             argv = sys.argv[1:] if argv is None else argv
-            args = _parser().parse_args(_attach_negative_values([str(a) for a in argv]))
+            argv = [str(a) for a in argv]
+            args = _parser().parse_args(_attach_negative_values(argv))
+            args.argv = argv  # for the command line a report records
             try:
                 _announce_compiling()
             except (ImportError, AttributeError):  # numba's internals moved: only the notice

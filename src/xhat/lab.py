@@ -1,7 +1,9 @@
 """The whole lab on the tank: data, every estimator, the comparison, the pictures.
 
-``run_lab`` computes (pure, no files); ``write_lab`` writes ``summary.json``, the data and the
-pictures; ``format_report`` renders the tables the command line prints.
+``run_lab`` computes (pure, no files) on simulated tank data, ``run_lab_on`` on a record of
+one's own (any model, measured or simulated, with or without the true states); ``write_lab``
+writes ``summary.json``, the data and the pictures; ``format_report`` renders the tables the
+command line prints.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from ._validate import as_positive_int, as_probability
 from .batch import batch_estimate
 from .constraints import Constraints
 from .diagnostics import ConsistencyTest
+from .exceptions import ShapeError
 from .io import Record, atomic_write, write_json, write_record
 from .kalman import KalmanResult, confidence_bounds, kalman_filter
 from .mhe import MovingHorizonEstimator
@@ -26,7 +29,7 @@ from .model import LinearModel, tank
 from .simulate import Trajectory, simulate
 from .steady import SteadyState, estimator_from_gain, kalman, steady_state, steady_state_filter
 
-__all__ = ["LabReport", "MethodResult", "format_report", "run_lab", "write_lab"]
+__all__ = ["LabReport", "MethodResult", "format_report", "run_lab", "run_lab_on", "write_lab"]
 
 X1, P1 = 10.0, 0.2  # the lab's initial condition and its prior variance
 HORIZON = 10  # the lab's MHE window Nw
@@ -56,21 +59,23 @@ class MethodResult:
             return nan, nan
         return confidence_bounds(self.means, self.covariances, self.level)
 
-    def rmse(self, truth: np.ndarray) -> float:
-        """Root-mean-square error against the true states."""
+    def rmse(self, truth: np.ndarray | None) -> float | None:
+        """Root-mean-square error against the true states (None when they are unknown)."""
+        if truth is None:
+            return None
         return float(np.sqrt(np.mean((self.means - truth) ** 2)))
 
-    def coverage(self, truth: np.ndarray) -> ConsistencyTest | None:
+    def coverage(self, truth: np.ndarray | None) -> ConsistencyTest | None:
         """Fraction of true states inside the bounds, with its binomial acceptance region."""
-        if self.covariances is None:
+        if self.covariances is None or truth is None:
             return None
         lo, hi = self.bounds()
         return diagnostics.coverage(truth, lo, hi, level=self.level, axis=None,
                                     confidence=0.99)
 
-    def nees(self, truth: np.ndarray) -> ConsistencyTest | None:
+    def nees(self, truth: np.ndarray | None) -> ConsistencyTest | None:
         """Time-averaged NEES of this run (chi-square bounds that assume independent times)."""
-        if self.covariances is None:
+        if self.covariances is None or truth is None:
             return None
         return diagnostics.nees(truth - self.means, self.covariances, axis=None,
                                 confidence=0.99)
@@ -84,9 +89,28 @@ class MethodResult:
         return diagnostics.nis(e, S, axis=None, confidence=0.99)
 
 
+@dataclass(frozen=True)
+class Prior:
+    """The estimators' settings: the prior ``x0`` (n,), ``P0`` (n, n) and the MHE window."""
+
+    x0: np.ndarray
+    P0: np.ndarray
+    horizon: int = HORIZON
+
+
+TANK_PRIOR = Prior(np.array([X1]), np.array([[P1]]), HORIZON)
+
+
 @dataclass(frozen=True, eq=False)
 class LabReport:
-    """Everything the lab computes."""
+    """Everything the lab computes.
+
+    ``data`` is the record the estimators ran on; its ``x`` is None when the true states are
+    not known (a measured record), and ``truth`` then None. ``source`` says where the record
+    came from ("simulated tank, seed 5" or the file's name); ``record_tests`` holds the
+    consistency of the Kalman filter on this record (NIS per sensor, whiteness), which needs
+    no truth.
+    """
 
     model: LinearModel
     data: Trajectory
@@ -98,52 +122,57 @@ class LabReport:
     drain_truth: np.ndarray
     drain_methods: list[MethodResult]
     monte_carlo: dict[str, ConsistencyTest]
+    prior: Prior = TANK_PRIOR
+    source: str = "simulated tank"
+    record_tests: dict[str, ConsistencyTest] = field(default_factory=dict)
 
     @property
-    def truth(self) -> np.ndarray:
-        """The true states ``x[0..N-1]``, the lab's recorded column."""
-        return self.data.x[:-1]
+    def truth(self) -> np.ndarray | None:
+        """The true states ``x[0..N-1]``, the lab's recorded column (None when unknown)."""
+        return None if self.data.x is None else self.data.x[:-1]
 
 
-# A method maps (model, data) to estimates of x[0..N-1] and their covariances (or None).
-Method = Callable[[LinearModel, Trajectory], tuple[np.ndarray, np.ndarray | None]]
+# A method maps (model, data, prior) to estimates of x[0..N-1] and their covariances (or None).
+Method = Callable[[LinearModel, Trajectory, Prior], tuple[np.ndarray, np.ndarray | None]]
 
 
-def _kalman(model: LinearModel, data: Trajectory):
-    r = kalman_filter(model, data.y, data.u, x0=X1, P0=P1)
+def _kalman(model: LinearModel, data: Trajectory, prior: Prior):
+    r = kalman_filter(model, data.y, data.u, x0=prior.x0, P0=prior.P0)
     return r.predicted_means[:-1], r.predicted_covariances[:-1]
 
 
-def _steady(model: LinearModel, data: Trajectory):
-    r = steady_state_filter(model, data.y, data.u, x0=X1)
+def _steady(model: LinearModel, data: Trajectory, prior: Prior):
+    r = steady_state_filter(model, data.y, data.u, x0=prior.x0)
     return r.predicted_means[:-1], r.predicted_covariances[:-1]
 
 
-def _fixed_gain(est, model: LinearModel, data: Trajectory):
-    means = est.simulate(data.u, data.y, X1)[:, model.p:]
+def _fixed_gain(est, model: LinearModel, data: Trajectory, prior: Prior):
+    means = est.simulate(data.u, data.y, prior.x0)[:, model.p:]
     return means, np.broadcast_to(est.P, (len(means), model.n, model.n))
 
 
-def _estimator(model: LinearModel, data: Trajectory):
-    return _fixed_gain(kalman(model, "predicted"), model, data)
+def _estimator(model: LinearModel, data: Trajectory, prior: Prior):
+    return _fixed_gain(kalman(model, "predicted"), model, data, prior)
 
 
-def _batch(model: LinearModel, data: Trajectory):
-    b = batch_estimate(model, data.y, data.u, x0=X1, P0=P1)
+def _batch(model: LinearModel, data: Trajectory, prior: Prior):
+    b = batch_estimate(model, data.y, data.u, x0=prior.x0, P0=prior.P0)
     return b.means[:-1], b.covariances[:-1]
 
 
-def _lmi(model: LinearModel, data: Trajectory):
+def _lmi(model: LinearModel, data: Trajectory, prior: Prior):
     from .lmi import lmi_gain
 
     design = lmi_gain(model)
-    return _fixed_gain(estimator_from_gain(model, design.L, design.P), model, data)
+    return _fixed_gain(estimator_from_gain(model, design.L, design.P), model, data, prior)
 
 
-def _mhe(model: LinearModel, data: Trajectory):
-    r = MovingHorizonEstimator(model, HORIZON, x0=X1, P0=P1).run(data.y, data.u)
+def _mhe(model: LinearModel, data: Trajectory, prior: Prior):
+    # a window longer than the record is the record
+    horizon = min(prior.horizon, len(data.y))
+    r = MovingHorizonEstimator(model, horizon, x0=prior.x0, P0=prior.P0).run(data.y, data.u)
     # Unconstrained with the Kalman arrival cost, MHE's error covariance is the filter's.
-    P = kalman_filter(model, data.y, data.u, x0=X1, P0=P1).predicted_covariances
+    P = kalman_filter(model, data.y, data.u, x0=prior.x0, P0=prior.P0).predicted_covariances
     return r.means[:-1], P[:-1]
 
 
@@ -154,24 +183,34 @@ METHODS: list[tuple[str, str, bool, Method]] = [
     ("estimator", "estimator system kalman(sys), lsim (section 6)", True, _estimator),
     ("batch", "full-information estimate, smoothed x(k|N) (section 3)", False, _batch),
     ("lmi", "steady-state gain designed by LMIs (section 7)", True, _lmi),
-    ("mhe", f"moving horizon estimation, Nw = {HORIZON} (section 8)", True, _mhe),
+    ("mhe", "moving horizon estimation, Nw = {horizon} (section 8)", True, _mhe),
 ]
 
 
 def monte_carlo(model: LinearModel, samples: int, level: float, runs: int = 200,
-                seed: int = 0) -> dict[str, ConsistencyTest]:
+                seed: int = 0, *, u: np.ndarray | None = None, prior: Prior = TANK_PRIOR,
+                progress: Callable[[], None] | None = None) -> dict[str, ConsistencyTest]:
     """NEES, NIS and coverage of the Kalman filter over independent runs, by one batched call.
 
-    The true ``x[0]`` is drawn from the prior N(X1, P1), so that the filter's claim holds from
-    the first sample; the bounds are at 99 % (replicates for the time-averages).
+    The true ``x[0]`` is drawn from the prior N(x0, P0), so that the filter's claim holds from
+    the first sample; the bounds are at 99 % (replicates for the time-averages). The inputs
+    are ``u`` (samples, m), by default the tank's constant inflow 1; ``progress`` is called
+    after each simulated run.
     """
+    from .kalman import psd_factor
+
     rng = np.random.default_rng(seed)
-    x = np.empty((runs, samples + 1, 1))
-    y = np.empty((runs, samples, 1))
+    u = np.ones((samples, model.m)) if u is None else u
+    x = np.empty((runs, samples + 1, model.n))
+    y = np.empty((runs, samples, model.p))
+    factor = psd_factor(prior.P0)
     for i in range(runs):
-        t = simulate(model, np.ones(samples), X1 + np.sqrt(P1) * rng.standard_normal(), seed=rng)
+        x0 = prior.x0 + factor @ rng.standard_normal(model.n)
+        t = simulate(model, u, x0, seed=rng)
         x[i], y[i] = t.x, t.y
-    r = kalman_filter(model, y, np.ones(samples), x0=X1, P0=P1)
+        if progress is not None:
+            progress()
+    r = kalman_filter(model, y, u, x0=prior.x0, P0=prior.P0)
     lo, hi = r.interval(level)
     return {
         "nees": diagnostics.nees(x - r.predicted_means, r.predicted_covariances,
@@ -271,14 +310,100 @@ def run_lab(*, seed: int = 5, samples: int = 100, level: float = 0.95) -> LabRep
     seed, samples, level = _check_arguments(seed, samples, level)
     model = tank()
     data = simulate(model, np.ones(samples), X1, seed=seed)
-    filt = kalman_filter(model, data.y, data.u, x0=X1, P0=P1)
+    return _run(model, data, TANK_PRIOR, level, seed, f"simulated tank, seed {seed}", None)
+
+
+def run_lab_on(model: LinearModel, y: np.ndarray, u: np.ndarray | None = None, *,
+               x0: np.ndarray, P0: np.ndarray, truth: np.ndarray | None = None,
+               level: float = 0.95, horizon: int = HORIZON, seed: int = 0,
+               source: str = "record", progress: Callable[[str], None] | None = None
+               ) -> LabReport:
+    """Run every estimator of the lab on a record of one's own.
+
+    The lab's methods, tables and consistency tests on ``y``, ``u`` with the given model and
+    prior; the root-mean-square errors, coverages and NEES need ``truth`` and are left out
+    without it. The Monte Carlo check simulates the model with the record's inputs.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Time-invariant.
+    y : (N, p) array
+        Measurements (N >= 2); NaN marks a missing one, which the fixed-gain estimators
+        (``estimator``, ``lmi``) refuse.
+    u : (N, m) array, optional
+        Inputs (zero when omitted).
+    x0 : (n,) array
+    P0 : (n, n) array
+        The prior of ``x[0]``.
+    truth : (N, n) array, optional
+        The true states ``x[0..N-1]`` when known.
+    level : float
+        Confidence level of the bounds.
+    horizon : int
+        MHE window length.
+    seed : int
+        Seed of the Monte Carlo runs.
+    source : str
+        Where the record came from, for the report.
+    progress : callable, optional
+        Called with the name of each stage as it starts (a progress bar's hook).
+
+    Returns
+    -------
+    LabReport
+
+    Examples
+    --------
+    >>> import numpy as np, xhat
+    >>> from xhat.lab import run_lab_on
+    >>> model = xhat.tank(R=1.0)
+    >>> data = xhat.simulate(model, np.ones(40), 10.0, seed=1)
+    >>> report = run_lab_on(model, data.y, data.u, x0=np.array([10.0]), P0=np.array([[0.2]]))
+    >>> report.truth is None, report.methods[0].name
+    (True, 'kalman')
+    """
+    level = as_probability(level, "level")
+    horizon = as_positive_int(horizon, "horizon")
+    seed = as_positive_int(seed, "seed", minimum=0)
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 2 or y.shape[1] != model.p or y.shape[0] < 2:
+        raise ShapeError(f"y: expected (N, p) = (N >= 2, {model.p}) measurements, got shape "
+                         f"{y.shape}")
+    N = y.shape[0]
+    u = np.zeros((N, model.m)) if u is None else np.asarray(u, dtype=float)
+    if u.shape != (N, model.m):
+        raise ShapeError(f"u: expected shape {(N, model.m)}, got {u.shape}")
+    x = None
+    if truth is not None:
+        truth = np.asarray(truth, dtype=float)
+        if truth.shape != (N, model.n):
+            raise ShapeError(f"truth: expected shape {(N, model.n)}, got {truth.shape}")
+        x = np.vstack([truth, np.full((1, model.n), np.nan)])  # x[N] is not recorded
+    data = Trajectory(x=x, y=y, u=u, w=None, v=None)  # type: ignore[arg-type]
+    prior = Prior(np.asarray(x0, dtype=float), np.asarray(P0, dtype=float), horizon)
+    return _run(model, data, prior, level, seed, source, progress)
+
+
+def _run(model: LinearModel, data: Trajectory, prior: Prior, level: float, seed: int,
+         source: str, progress: Callable[[str], None] | None) -> LabReport:
+    say = progress or (lambda stage: None)
+    filt = kalman_filter(model, data.y, data.u, x0=prior.x0, P0=prior.P0)
     methods = []
     for name, description, predictor, fn in METHODS:
-        (means, cov), seconds = _timed(lambda fn=fn: fn(model, data))
-        methods.append(MethodResult(name, description, means, cov, predictor, seconds, level))
+        say(name)
+        (means, cov), seconds = _timed(lambda fn=fn: fn(model, data, prior))
+        methods.append(MethodResult(name, description.format(horizon=prior.horizon), means,
+                                    cov, predictor, seconds, level))
+    say("drain")
     drain_truth, drain = _drain_methods(level)
+    say("monte carlo")
+    mc = monte_carlo(model, len(data.y), level, seed=seed, u=data.u, prior=prior)
+    from ._consistency import record_tests
+
+    tests = record_tests(filt, level=0.99)
     return LabReport(model, data, filt, steady_state(model), methods, level, seed, drain_truth,
-                     drain, monte_carlo(model, samples, level, seed=seed))
+                     drain, mc, prior, source, tests)
 
 
 def riccati_rows(report: LabReport, digits: int = 4, max_rows: int = 40) -> list[list[float]]:
@@ -296,7 +421,10 @@ def riccati_rows(report: LabReport, digits: int = 4, max_rows: int = 40) -> list
 
 def format_report(report: LabReport) -> str:
     """The tables ``xhat lab`` prints."""
-    out = ["Riccati recursion of the tank, k = 0, 1, ...", "    k      L[k]      P[k]"]
+    what = "the tank" if report.source.startswith("simulated tank") else "the model"
+    out = [f"Record: {report.source}, {len(report.data.y)} samples"
+           + ("" if report.truth is not None else " (no true states: no rmse, coverage, NEES)"),
+           "", f"Riccati recursion of {what}, k = 0, 1, ...", "    k      L[k]      P[k]"]
     for k, (L, P) in enumerate(riccati_rows(report)):
         out.append(f"  {k:3d}  {L:8.4f}  {P:8.4f}")
     out.append(f"steady state  L = {report.steady.L[0, 0]:.4f}  P = {report.steady.P[0, 0]:.4f}"
@@ -307,25 +435,34 @@ def format_report(report: LabReport) -> str:
                f"  (coverage of the {pct} bounds; NEES, NIS time-averages, expected 1)")
     truth = report.truth
     for m in report.methods:
-        out.append(f"{m.name:<11}{m.rmse(truth):8.4f}{_stat(m.coverage(truth), 10, 3)}"
+        out.append(f"{m.name:<11}{_number(m.rmse(truth), 8)}{_stat(m.coverage(truth), 10, 3)}"
                    f"{_stat(m.nees(truth), 8, 3)}{_stat(m.nis(report.model, report.data), 8, 3)}"
                    f"{m.seconds:11.2e}  {m.description}")
+    if report.record_tests:
+        out += ["", "Consistency of the Kalman filter on this record, 99 % bounds:"]
+        out += [_test_line(key, test) for key, test in report.record_tests.items()]
     mc = report.monte_carlo
     out += ["", "Consistency of the Kalman filter over 200 runs (one batched call), 99 % bounds:"]
-    for key, test in mc.items():
-        if key == "whiteness":
-            out.append(f"  {'whiteness':<10} {test.outside} of {np.size(test.statistic)} lags "
-                       f"outside +-{float(np.max(test.upper)):.3f} (allowed {test.allowed})  "
-                       f"{'pass' if test.passed else 'FAIL'}")
-        else:
-            out.append(f"  {key:<10} {float(test.statistic):.4f} in [{float(test.lower):.4f}, "
-                       f"{float(test.upper):.4f}]  {'pass' if test.passed else 'FAIL'}")
+    out += [_test_line(key, test) for key, test in mc.items()]
     out += ["", "Constraints: the tank draining to empty (true volume >= 0)",
             f"{'method':<11}{'rmse':>9}{'min est':>10}{'seconds':>11}"]
     for m in report.drain_methods:
         out.append(f"{m.name:<11}{m.rmse(report.drain_truth):9.4f}{m.means.min():10.4f}"
                    f"{m.seconds:11.2e}  {m.description}")
     return "\n".join(out)
+
+
+def _test_line(key: str, test: ConsistencyTest) -> str:
+    verdict = "pass" if test.passed else "FAIL"
+    if key.startswith("whiteness"):
+        return (f"  {key:<13} {test.outside} of {np.size(test.statistic)} lags outside "
+                f"+-{float(np.max(test.upper)):.3f} (allowed {test.allowed})  {verdict}")
+    return (f"  {key:<13} {float(test.statistic):.4f} in [{float(test.lower):.4f}, "
+            f"{float(test.upper):.4f}]  {verdict}")
+
+
+def _number(value: float | None, width: int) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:{width}.4f}"
 
 
 def _stat(test: ConsistencyTest | None, width: int, digits: int) -> str:
@@ -342,6 +479,10 @@ def _test_json(test: ConsistencyTest | None) -> dict | None:
             "passed": bool(test.passed)}
 
 
+def _statistic(test: ConsistencyTest | None) -> float | None:
+    return None if test is None else float(test.statistic)
+
+
 def summary(report: LabReport) -> dict:
     """The content of ``summary.json``."""
     truth = report.truth
@@ -350,19 +491,23 @@ def summary(report: LabReport) -> dict:
                   "C": report.model.C.tolist(), "Q": report.model.Q.tolist(),
                   "R": report.model.R.tolist()},
         "seed": report.seed,
-        "samples": len(truth),
+        "source": report.source,
+        "samples": len(report.data.y),
         "level": report.level,
+        "prior": {"x0": report.prior.x0.tolist(), "P0": report.prior.P0.tolist(),
+                  "horizon": report.prior.horizon},
         "riccati": riccati_rows(report),
         "steady_state": {"L": report.steady.L.tolist(), "P": report.steady.P.tolist()},
         "methods": {
             m.name: {"rmse": m.rmse(truth),
-                     "coverage": float(m.coverage(truth).statistic),
+                     "coverage": _statistic(m.coverage(truth)),
                      "seconds": m.seconds,
                      "nees": _test_json(m.nees(truth)),
                      "nis": _test_json(m.nis(report.model, report.data))}
             for m in report.methods
         },
         "monte_carlo": {k: _test_json(v) for k, v in report.monte_carlo.items()},
+        "record": {k: _test_json(v) for k, v in report.record_tests.items()},
         "drain": {
             m.name: {"rmse": m.rmse(report.drain_truth), "min_estimate": float(m.means.min()),
                      "seconds": m.seconds}
@@ -379,10 +524,11 @@ def write_lab(report: LabReport, out: str | os.PathLike[str], *, plots: bool = T
     out = Path(out)
     d = report.data
     truth = report.truth
+    columns = [d.u, d.y] if truth is None else [d.u, truth, d.y]
     written = [
         write_record(out / "data.csv", Record(u=d.u, y=d.y, x=truth)),
         atomic_write(out / "data.mat",
-                     lambda fh: scipy.io.savemat(fh, {"data": np.hstack([d.u, truth, d.y])}),
+                     lambda fh: scipy.io.savemat(fh, {"data": np.hstack(columns)}),
                      binary=True),
         write_json(out / "summary.json", summary(report)),
     ]
