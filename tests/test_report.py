@@ -3,6 +3,7 @@
 import re
 import shutil
 import subprocess
+import sys
 from datetime import UTC, datetime
 from html.parser import HTMLParser
 from pathlib import Path
@@ -265,10 +266,11 @@ def test_lab_report_has_the_lab_tables_verdicts_and_pictures(tmp_path, lab, lab_
 # -- rendered in headless Chromium ---------------------------------------------------------------
 
 CONSOLE = re.compile(r":CONSOLE[:(]\d*\)?\] (.*)")
+DEBIAN_CHROMIUM = Path("/usr/bin/chromium")
 
 
 def _chromium() -> str:
-    found = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists()
+    found = shutil.which("chromium") or (str(DEBIAN_CHROMIUM) if DEBIAN_CHROMIUM.exists()
                                          else None)
     if found is None:
         pytest.fail("chromium is not installed: the report is rendered in Debian's headless "
@@ -305,6 +307,13 @@ def shown(tmp_path: Path, page: Path, *args: str) -> _Page:
         w, h = (int(v) for v in size.split("x"))
         assert w > 0 and h > 0, size
     return dom
+
+
+def test_a_missing_chromium_fails_saying_how_to_install_it(monkeypatch, tmp_path):
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    monkeypatch.setattr(sys.modules[__name__], "DEBIAN_CHROMIUM", tmp_path / "no-chromium")
+    with pytest.raises(pytest.fail.Exception, match=r"apt-get install -y chromium"):
+        _chromium()
 
 
 def test_lab_report_renders_in_chromium_with_a_screenshot(tmp_path, lab_page):

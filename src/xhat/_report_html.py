@@ -84,12 +84,25 @@ footer { margin-top: 2.5rem; color: var(--soft); font-size: .85rem; }
 
 
 def escape(value: Any) -> str:
-    """``value`` as HTML text: every ``& < > " '`` escaped (safe in text and attributes)."""
+    """``value`` as HTML text: every ``& < > " '`` escaped (safe in text and attributes).
+
+    Examples
+    --------
+    >>> escape("<b>y1 & y2</b>")
+    '&lt;b&gt;y1 &amp; y2&lt;/b&gt;'
+    """
     return html.escape(str(value), quote=True)
 
 
 def slug(text: str, used: set[str]) -> str:
-    """An HTML id from ``text`` (letters, digits and dashes only), unique within ``used``."""
+    """An HTML id from ``text`` (letters, digits and dashes only), unique within ``used``.
+
+    Examples
+    --------
+    >>> used = set()
+    >>> slug("Bound widths", used), slug("bound  widths!", used)
+    ('bound-widths', 'bound-widths-2')
+    """
     base = re.sub(r"[^a-z0-9]+", "-", str(text).lower()).strip("-") or "item"
     candidate, k = base, 2
     while candidate in used:
@@ -100,7 +113,13 @@ def slug(text: str, used: set[str]) -> str:
 
 def number(value: Any, digits: int = 4) -> str:
     """A table cell's text: numbers to ``digits`` significant digits, booleans as pass/FAIL,
-    None and NaN as a dash."""
+    None and NaN as a dash.
+
+    Examples
+    --------
+    >>> number(0.123456), number(3), number(True), number(float("nan"))
+    ('0.1235', '3', 'pass', '–')
+    """
     if value is None:
         return "\u2013"
     if isinstance(value, bool | np.bool_):
@@ -118,7 +137,13 @@ def _is_number(value: Any) -> bool:
 
 
 def cell(value: Any, tag: str = "td") -> str:
-    """One ``<td>`` (numbers right-aligned; pass/FAIL coloured)."""
+    """One ``<td>`` (numbers right-aligned; pass/FAIL coloured).
+
+    Examples
+    --------
+    >>> cell(2.5), cell(False)
+    ('<td class="num">2.5</td>', '<td class="fail">FAIL</td>')
+    """
     text = number(value)
     classes = []
     if _is_number(value):
@@ -135,6 +160,23 @@ class Table:
 
     Cells may be numbers (shown to 4 significant digits), booleans (pass/FAIL), None (a dash)
     or text; everything is HTML-escaped.
+
+    Parameters
+    ----------
+    title : str
+        The table's caption.
+    columns : tuple of str
+        The column names.
+    rows : tuple of tuples
+        The rows, each with one cell per column.
+    note : str, optional
+        A line under the table (none by default).
+
+    Examples
+    --------
+    >>> from xhat.report import Table
+    >>> Table("numbers", ("k", "x"), ((0, 1.5), (1, 2.25))).columns
+    ('k', 'x')
     """
 
     title: str
@@ -145,7 +187,25 @@ class Table:
 
 @dataclass(frozen=True)
 class Verdict:
-    """One consistency test's outcome: what was tested, the numbers, passed, what it suggests."""
+    """One consistency test's outcome: what was tested, the numbers, passed, what it suggests.
+
+    Parameters
+    ----------
+    name : str
+        What was tested (``"NIS y1"``).
+    value : str
+        The numbers (``"1.02 in [0.8, 1.2]"``).
+    passed : bool or None
+        The outcome; None when the test could not be decided.
+    meaning : str, optional
+        What the numbers suggest (``"R looks too large for y2"``).
+
+    Examples
+    --------
+    >>> from xhat.report import Verdict
+    >>> Verdict("NIS y1", "1.02 in [0.8, 1.2]", True).passed
+    True
+    """
 
     name: str
     value: str
@@ -154,7 +214,14 @@ class Verdict:
 
 
 def table_html(table: Table, ident: str) -> str:
-    """A ``<table>`` with a caption, a header row and the rows, inside a scrolling box."""
+    """A ``<table>`` with a caption, a header row and the rows, inside a scrolling box.
+
+    Examples
+    --------
+    >>> text = table_html(Table("rmse", ("method", "rmse"), (("kalman", 0.5),)), "t1")
+    >>> "<caption>rmse</caption>" in text, '<td class="num">0.5</td>' in text
+    (True, True)
+    """
     head = "".join(f'<th scope="col">{escape(c)}</th>' for c in table.columns)
     body = "\n".join("<tr>" + "".join(cell(v) for v in row) + "</tr>" for row in table.rows)
     note = f'<p class="note">{escape(table.note)}</p>' if table.note else ""
@@ -167,7 +234,14 @@ MAX_MATRIX = 24  # rows and columns of a matrix shown; a larger one shows its le
 
 
 def matrix_html(name: str, M: np.ndarray, rows: Sequence[str], cols: Sequence[str]) -> str:
-    """A matrix as a small table whose headers are the signals' names."""
+    """A matrix as a small table whose headers are the signals' names.
+
+    Examples
+    --------
+    >>> text = matrix_html("C", np.array([[0.1, 0.0]]), ["q_out"], ["x1", "x2"])
+    >>> "<caption>C (1 × 2)</caption>" in text, '<th scope="row">q_out</th>' in text
+    (True, True)
+    """
     M = np.atleast_2d(np.asarray(M, dtype=float))
     r, c = min(M.shape[0], MAX_MATRIX), min(M.shape[1], MAX_MATRIX)
     cut = M.shape[0] > r or M.shape[1] > c
@@ -201,6 +275,13 @@ def inline_svg(text: str, prefix: str, label: str) -> str:
     ``prefix``, and every reference to it follows: matplotlib numbers its groups ``figure_1``,
     ``axes_1``... and its glyphs by name, the same in every figure, so two pictures on one page
     would otherwise share ids and one picture's clip paths could cut another's.
+
+    Examples
+    --------
+    >>> svg = ('<?xml version="1.0"?><svg xmlns="http://www.w3.org/2000/svg">'
+    ...        '<path id="a"/><use xlink:href="#a"/></svg>')
+    >>> inline_svg(svg, "f0-", "a picture")
+    '<svg role="img" aria-label="a picture"><path id="f0-a"/><use xlink:href="#f0-a"/></svg>'
     """
     start = text.find("<svg")
     end = text.rfind("</svg>")
@@ -216,14 +297,28 @@ def inline_svg(text: str, prefix: str, label: str) -> str:
 
 
 def script_hash() -> str:
-    """The CSP source that lets exactly :data:`SCRIPT` run and nothing else."""
+    """The CSP source that lets exactly :data:`SCRIPT` run and nothing else.
+
+    Examples
+    --------
+    >>> script_hash().startswith("'sha256-")
+    True
+    """
     digest = hashlib.sha256(SCRIPT.encode("utf-8")).digest()
     return "'sha256-" + base64.b64encode(digest).decode("ascii") + "'"
 
 
 def page(*, title: str, header: str, nav: Sequence[tuple[str, str]], sections: Sequence[str],
          footer: str, counts: dict[str, int], generator: str) -> str:
-    """The whole document. ``sections`` and ``header`` are HTML already; ``nav`` is (id, text)."""
+    """The whole document. ``sections`` and ``header`` are HTML already; ``nav`` is (id, text).
+
+    Examples
+    --------
+    >>> text = page(title="t", header="<h1>t</h1>", nav=[("a", "A")], sections=[],
+    ...             footer="", counts={"figures": 0}, generator="xhat")
+    >>> text.startswith("<!DOCTYPE html>"), '<body data-figures="0">' in text
+    (True, True)
+    """
     csp = ("default-src 'none'; style-src 'unsafe-inline'; img-src data:; "
            f"script-src {script_hash()}; base-uri 'none'; form-action 'none'")
     links = "".join(f'<li><a href="#{ident}">{escape(text)}</a></li>' for ident, text in nav)

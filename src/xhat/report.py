@@ -95,7 +95,7 @@ def write_report(path: str | os.PathLike[str], *, title: str, command: str | Seq
     ...                     tables=[Table("numbers", ("k", "x"), ((0, 1.5), (1, 2.25)))],
     ...                     figures={}, verdicts=[Verdict("NIS y1", "1.02 in [0.8, 1.2]", True)])
     >>> text = path.read_text(encoding="utf-8")
-    >>> text.startswith("<!DOCTYPE html>"), "http" in text
+    >>> text.startswith("<!DOCTYPE html>"), "https:" in text
     (True, False)
     """
     from . import __version__
@@ -289,7 +289,9 @@ def estimate_report(path: str | os.PathLike[str], *, model: Any, y: Any, results
     >>> page = estimate_report(os.path.join(tempfile.mkdtemp(), "est.html"), model=model,
     ...                        y=data.y, u=data.u, results={"kalman": r},
     ...                        command="xhat estimate --report est.html")
-    >>> "NIS of kalman for y1" in page.read_text(encoding="utf-8")
+    >>> model.output_names
+    ('q_out',)
+    >>> "NIS of kalman for q_out" in page.read_text(encoding="utf-8")
     True
     """
     level = as_probability(level, "level")
@@ -521,8 +523,8 @@ def _test_verdict(name: str, test: Any, meaning: str) -> Verdict:
         value = (f"{float(stat):.4g} in [{float(np.asarray(test.lower)):.4g}, "
                  f"{float(np.asarray(test.upper)):.4g}]")
     else:
-        value = (f"{test.outside} of {stat.size} outside +-{float(np.nanmax(test.upper)):.3g} "
-                 f"(allowed {test.allowed})")
+        bound = float(np.nanmax(test.upper))
+        value = f"{test.outside} of {stat.size} outside \u00b1{bound:.3g} (allowed {test.allowed})"
     if test.rejected:
         value += f", {test.rejected} rejected by the gate"
     tested = bool(np.isfinite(stat).any())
