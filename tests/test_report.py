@@ -1,5 +1,7 @@
 """The HTML report: one self-contained page, escaped, atomic; rendered in headless Chromium."""
 
+import dataclasses
+import os
 import re
 import shutil
 import subprocess
@@ -233,6 +235,26 @@ def test_estimate_report_compares_the_methods_and_reads_each_sensor(two_sensor_p
     assert "predicted x(k|k-1)" in text and "smoothed x(k|N-1)" in text
 
 
+def test_estimate_report_shows_more_verdicts_it_is_given(tmp_path, record):
+    model, data = record
+    r = xhat.kalman_filter(model, data.y, data.u, x0=10.0, P0=0.2)
+    path = estimate_report(tmp_path / "e.html", model=model, y=data.y, u=data.u,
+                           results={"current": r}, command="c",
+                           verdicts=["R <looks> too large for y2", Verdict("mine", "1", False)])
+    text = path.read_text(encoding="utf-8")
+    assert "<td>what the tests suggest</td><td></td><td>\u2013</td>" in text
+    assert "R &lt;looks&gt; too large for y2" in text and "<td>mine</td>" in text
+    assert "filtered x(k|k)" in text  # the name "current" asks for x(k|k)
+    with pytest.raises(ShapeError, match="verdicts: expected a sequence, got str"):
+        estimate_report(tmp_path / "e.html", model=model, y=data.y, u=data.u,
+                        results={"kalman": r}, command="c", verdicts="bad")
+
+
+def test_a_device_is_written_through_whatever_its_name(tmp_path):
+    assert write_report(os.devnull, title="t", command="c", model=None, tables=[], figures={},
+                        verdicts=[]) == Path(os.devnull)
+
+
 def test_estimate_report_refuses_a_result_that_does_not_fit(tmp_path, record):
     model, data = record
     with pytest.raises(ShapeError, match=re.escape(
@@ -261,6 +283,14 @@ def test_lab_report_has_the_lab_tables_verdicts_and_pictures(tmp_path, lab, lab_
     assert int(body["data-figures"]) == len(page.figure_svgs)
     with pytest.raises(ShapeError, match=r"report: expected an xhat\.lab\.LabReport"):
         lab_report({}, tmp_path / "x.html", command="c")
+
+
+def test_lab_report_on_a_record_without_truth(tmp_path, lab):
+    measured = dataclasses.replace(lab, data=dataclasses.replace(lab.data, x=None))
+    text = lab_report(measured, tmp_path / "lab.html", command="xhat lab --data d.csv",
+                      title="mine").read_text(encoding="utf-8")
+    assert "no RMSE, coverage or NEES" in text and ">RMSE<" not in text.split("Constraints")[0]
+    assert "<title>mine</title>" in text and "NIS of kalman on the record" in text
 
 
 # -- rendered in headless Chromium ---------------------------------------------------------------

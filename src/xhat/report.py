@@ -51,7 +51,8 @@ def write_report(path: str | os.PathLike[str], *, title: str, command: str | Seq
     Parameters
     ----------
     path : path-like
-        The page, ending ``.html`` or ``.htm``; missing folders are created.
+        The page, ending ``.html`` or ``.htm`` (or a character device or FIFO, such as
+        ``/dev/stdout``, written through); missing folders are created.
     title : str
         The page's title.
     command : str or sequence of str
@@ -102,7 +103,7 @@ def write_report(path: str | os.PathLike[str], *, title: str, command: str | Seq
     from .io import atomic_write
 
     target = Path(os.fspath(path))
-    if target.suffix.lower() not in SUFFIXES:
+    if target.suffix.lower() not in SUFFIXES and not _stream(target):
         raise DataError(f"path: expected a file name ending .html or .htm, got {str(target)!r}")
     title = _text(title, "title")
     command = _command(command)
@@ -217,27 +218,47 @@ def lab_report(report: Any, path: str | os.PathLike[str], *, command: str | Sequ
                    m.seconds) for m in report.drain_methods)))
     words = {"nees": "NEES", "nis": "NIS"}
     verdicts = [_test_verdict(f"{words.get(key, key)} of the Kalman filter over the Monte Carlo "
-                              "runs", test,
-                              _lab_meaning(key, test))
+                              "runs", test, _lab_meaning(key, test))
                 for key, test in (report.monte_carlo or {}).items()]
+    for key, test in (getattr(report, "record_tests", None) or {}).items():
+        kind, _, sensor = str(key).partition(" ")
+        sensor = _sensor_name(model, sensor)
+        meaning = (_white_meaning(sensor, test) if kind.lower() == "whiteness"
+                   else _nis_meaning(sensor, test))
+        verdicts.append(_test_verdict(f"{kind} of the Kalman filter for {sensor} on the record",
+                                      test, meaning))
     for m in report.methods:
         nis = m.nis(model, data)
         if nis is not None:
             verdicts.append(_test_verdict(f"NIS of {m.name} on the record", nis,
                                           _lab_meaning("nis", nis)))
     N = len(data.y)
-    notes = [f"{N} samples, seed {report.seed}; bounds at {pct}, consistency tests at 99 %.",
-             "The Monte Carlo tests draw the true initial state from the prior, so that the "
-             "filter's claim holds from the first sample."]
+    source = getattr(report, "source", None) or f"simulated tank, seed {report.seed}"
+    notes = [f"The record: {source}, {N} samples; bounds at {pct}, consistency tests at 99 %."]
+    if report.monte_carlo:
+        notes.append("The Monte Carlo tests draw the true initial state from the prior, so that "
+                     "the filter's claim holds from the first sample.")
+    if truth is None:
+        notes.append("The true states are not known: no RMSE, coverage or NEES.")
     return write_report(
-        path, title=title or f"xhat lab: the tank, {N} samples, seed {report.seed}",
-        command=command, model=model, tables=tables, figures=_lab_figures(report),
-        verdicts=verdicts, notes=notes, created=created)
+        path, title=title or f"xhat lab: {source}, {N} samples", command=command, model=model,
+        tables=tables, figures=_lab_figures(report), verdicts=verdicts, notes=notes,
+        created=created)
+
+
+def _sensor_name(model: Any, key: str) -> str:
+    """The sensor's name for a test key's ``y2`` (the model's own name when it has one)."""
+    names = model.output_names
+    if key in names:
+        return key
+    if key[:1] == "y" and key[1:].isdigit() and 1 <= int(key[1:]) <= len(names):
+        return names[int(key[1:]) - 1]
+    return key
 
 
 def estimate_report(path: str | os.PathLike[str], *, model: Any, y: Any, results: Any,
                     command: str | Sequence[str], u: Any = None, truth: Any = None,
-                    level: float = 0.95, title: str | None = None,
+                    level: float = 0.95, title: str | None = None, verdicts: Any = (),
                     created: datetime | None = None) -> Path:
     """The page of a user's own record: the record, the estimates of each method compared, their
     bounds, the consistency of each filter per sensor, the pictures and the model.
@@ -265,6 +286,9 @@ def estimate_report(path: str | os.PathLike[str], *, model: Any, y: Any, results
         Level of the bounds and confidence of the tests, in (0, 1).
     title : str, optional
         The page's title; by default it names the methods and the record's size.
+    verdicts : sequence, optional
+        More verdicts, after the page's own: as for :func:`write_report`, and a plain str is a
+        reading of the tests ("R looks too large for y2").
     created : datetime, optional
         The date shown; now when omitted.
 
@@ -302,16 +326,20 @@ def estimate_report(path: str | os.PathLike[str], *, model: Any, y: Any, results
                          f"{describe(results)}")
     series = [_series(str(name), r, N, model.n) for name, r in results.items()]
     truth_arr = None if truth is None else _rows(truth, "truth", N, model.n)
+    if isinstance(verdicts, str) or not isinstance(verdicts, Sequence):
+        raise ShapeError(f"verdicts: expected a sequence, got {describe(verdicts)}")
+    extra = _verdicts([Verdict("what the tests suggest", "", None, v) if isinstance(v, str)
+                       else v for v in verdicts])
     tables = [_record_table(model, y, u)]
     tables.append(_estimates_table(series, truth_arr, model, level))
     tables.append(_width_table(series, model, level))
     if len(series) > 1:
         tables.append(_differences_table(series, model))
-    verdicts = []
+    shown = []
     for s in series:
-        verdicts += _sensor_verdicts(s, model, level)
+        shown += _sensor_verdicts(s, model, level)
         if truth_arr is not None and s.covariances is not None:
-            verdicts += _truth_verdicts(s, truth_arr, level)
+            shown += _truth_verdicts(s, truth_arr, level)
     names = ", ".join(s.name for s in series)
     notes = [f"{N} samples, n = {model.n} state(s), p = {model.p} output(s), m = {model.m} "
              f"input(s); bounds at {100 * level:g} %, tests at the same confidence.",
@@ -321,10 +349,22 @@ def estimate_report(path: str | os.PathLike[str], *, model: Any, y: Any, results
         path, title=title or f"xhat estimate: {names} on {N} samples", command=command,
         model=model, tables=tables, figures=_record_figures(model, y, u, results, truth_arr,
                                                             level),
-        verdicts=verdicts, notes=notes, created=created)
+        verdicts=shown + extra, notes=notes, created=created)
 
 
 # -- the parts of write_report -----------------------------------------------------------------
+
+
+def _stream(target: Path) -> bool:
+    """Whether ``target`` is a character device or a FIFO (``/dev/stdout``, a pipe), which is
+    written through whatever its name."""
+    import stat
+
+    try:
+        mode = target.stat().st_mode
+    except OSError:
+        return False
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
 
 
 def _text(value: Any, name: str) -> str:
@@ -732,25 +772,32 @@ def _sensor_verdicts(s: _Series, model: Any, level: float) -> list[Verdict]:
         ej, Sj = e[:, j:j + 1], S[:, j:j + 1, j:j + 1]
         rj = None if rejected is None else rejected[:, j:j + 1]
         nis = diagnostics.nis(ej, Sj, confidence=level, rejected=rj)
-        stat = float(np.asarray(nis.statistic))
-        if nis.passed:
-            meaning = "consistent with the model"
-        elif stat > float(np.asarray(nis.upper)):
-            meaning = (f"the innovations of {sensor} are larger than the model says: R looks "
-                       f"too small for {sensor} (or Q too small)")
-        else:
-            meaning = (f"the innovations of {sensor} are smaller than the model says: R looks "
-                       f"too large for {sensor} (or Q too large)")
-        out.append(_test_verdict(f"NIS of {s.name} for {sensor}", nis, meaning))
+        out.append(_test_verdict(f"NIS of {s.name} for {sensor}", nis, _nis_meaning(sensor, nis)))
         observed = int(np.isfinite(ej).sum())
         if observed >= 3 and N >= 3:
             white = diagnostics.whiteness(ej, Sj, lags=min(20, N - 1), confidence=level,
                                           rejected=rj)
-            meaning = ("white, as the model says" if white.passed else
-                       f"the innovations of {sensor} are correlated in time: the dynamics, or "
-                       f"the split between Q and R, look wrong for {sensor}")
-            out.append(_test_verdict(f"whiteness of {s.name} for {sensor}", white, meaning))
+            out.append(_test_verdict(f"whiteness of {s.name} for {sensor}", white,
+                                     _white_meaning(sensor, white)))
     return out
+
+
+def _nis_meaning(sensor: str, nis: Any) -> str:
+    """What one sensor's NIS says: its innovations larger or smaller than the model's."""
+    if nis.passed:
+        return "consistent with the model"
+    if float(np.asarray(nis.statistic)) > float(np.asarray(nis.upper)):
+        return (f"the innovations of {sensor} are larger than the model says: R looks too small "
+                f"for {sensor} (or Q too small)")
+    return (f"the innovations of {sensor} are smaller than the model says: R looks too large "
+            f"for {sensor} (or Q too large)")
+
+
+def _white_meaning(sensor: str, white: Any) -> str:
+    if white.passed:
+        return "white, as the model says"
+    return (f"the innovations of {sensor} are correlated in time: the dynamics, or the split "
+            f"between Q and R, look wrong for {sensor}")
 
 
 def _truth_verdicts(s: _Series, truth: np.ndarray, level: float) -> list[Verdict]:
