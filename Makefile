@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= xhat-lab
 
-.PHONY: lab test bench lint clean dynamax-venv
+.PHONY: lab test docs bench lint clean dynamax-venv
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# the API reference and the tutorials, as tests/test_docs.py builds them (warnings are errors)
+docs: $(VENV)/.installed-test
+	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
+	@echo "docs: open docs/_build/html/index.html"
+
 # dynamax pins its own jax and numpy, so the bench runs it from a venv of its own; pip's output
 # stays in install.log, where the bench reads why its rows are missing when the install failed
 DYNAMAX := .venv-dynamax
@@ -47,4 +52,4 @@ bench: $(VENV)/.installed-bench
 	$(BIN)/python benchmarks/run.py $(if $(QUICK),--quick,)
 
 clean:
-	rm -rf $(VENV) $(DYNAMAX) $(OUT) build src/*.egg-info
+	rm -rf $(VENV) $(DYNAMAX) $(OUT) build docs/_build src/*.egg-info

@@ -36,6 +36,11 @@ class KalmanResult:
     "predicted" and "filtered" are the library's words for the two; MATLAB's ``kalman`` calls
     them "delayed" and "current", accepted as aliases wherever a ``which`` or ``form`` is asked.
 
+    Covariance, gain and innovation fields are None when the filter ran with
+    ``store="means"``. With a gate each series has its own covariances, its gains are zero
+    for the rejected measurements, and ``innovations`` keeps a rejected measurement's
+    innovation (what the gate refused).
+
     Attributes
     ----------
     predicted_means : (N+1, n) array
@@ -61,11 +66,6 @@ class KalmanResult:
         With a gate (``gate=level``): the measurements the gate rejected, which the filter
         then treated as missing (False where accepted or missing; see :mod:`xhat.gating`).
         None without a gate.
-
-    Covariance, gain and innovation fields are None when the filter ran with
-    ``store="means"``. With a gate each series has its own covariances, its gains are zero
-    for the rejected measurements, and ``innovations`` keeps a rejected measurement's
-    innovation (what the gate refused).
     """
 
     predicted_means: np.ndarray
