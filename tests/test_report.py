@@ -195,6 +195,8 @@ def test_a_dataframe_and_consistency_tests_are_accepted(tmp_path, record):
     ({"figures": {"a": 3}}, ShapeError, "figures['a']: expected a matplotlib Figure, got int"),
     ({"figures": [figure()]}, ShapeError, "figures: expected a mapping"),
     ({"tables": [("a", "b")]}, ShapeError, "tables[0]: expected an xhat.report.Table"),
+    ({"tables": [Table("a", ("k",), 5)]}, ShapeError,
+     "tables[0]: expected columns as a sequence of names and rows as a sequence of sequences"),
     ({"verdicts": [3]}, ShapeError, "verdicts[0]: expected a Verdict"),
     ({"model": "tank"}, ShapeError, "model: expected an xhat.LinearModel or None, got str"),
     ({"command": 3}, ShapeError, "command: expected a str or a sequence of str"),
@@ -248,6 +250,17 @@ def test_estimate_report_shows_more_verdicts_it_is_given(tmp_path, record):
     with pytest.raises(ShapeError, match="verdicts: expected a sequence, got str"):
         estimate_report(tmp_path / "e.html", model=model, y=data.y, u=data.u,
                         results={"kalman": r}, command="c", verdicts="bad")
+
+
+def test_a_record_with_almost_nothing_measured_says_so_without_warnings(tmp_path):
+    model = xhat.tank()
+    y = np.full(30, np.nan)
+    y[[0, 5]] = 2.0  # pytest turns any warning (an all-NaN mean, say) into an error
+    r = xhat.kalman_filter(model, y, np.ones(30), x0=10.0, P0=0.2)
+    text = estimate_report(tmp_path / "e.html", model=model, y=y, u=np.ones(30),
+                           results={"kalman": r}, command="c").read_text(encoding="utf-8")
+    assert '<td class="num">28</td>' in text  # the missing measurements, counted
+    assert "NIS of kalman for q_out" in text
 
 
 def test_a_device_is_written_through_whatever_its_name(tmp_path):

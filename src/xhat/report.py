@@ -393,6 +393,7 @@ def _tables(tables: Any) -> list[Table]:
     for i, (title, t) in enumerate(items):
         where = f"tables[{title!r}]" if title is not None else f"tables[{i}]"
         if isinstance(t, Table):
+            _check_table(t, where)
             out.append(t if title is None else Table(str(title), t.columns, t.rows, t.note))
         elif _is_dataframe(t):
             out.append(_frame_table(str(title if title is not None else i + 1), t))
@@ -400,6 +401,17 @@ def _tables(tables: Any) -> list[Table]:
             raise ShapeError(f"{where}: expected an xhat.report.Table or a pandas DataFrame, "
                              f"got {describe(t)}")
     return out
+
+
+def _check_table(t: Table, where: str) -> None:
+    """A table's columns are a sequence and its rows sequences of cells."""
+    rows = t.rows
+    if (isinstance(t.columns, str) or not isinstance(t.columns, Sequence)
+            or isinstance(rows, str) or not isinstance(rows, Sequence)
+            or any(isinstance(r, str) or not isinstance(r, Sequence) for r in rows)):
+        raise ShapeError(f"{where}: expected columns as a sequence of names and rows as a "
+                         f"sequence of sequences of cells, got columns {describe(t.columns)} "
+                         f"and rows {describe(rows)}")
 
 
 def _is_dataframe(value: Any) -> bool:
@@ -559,6 +571,8 @@ def _test_verdict(name: str, test: Any, meaning: str) -> Verdict:
         raise ShapeError(f"verdicts[{name!r}]: expected a ConsistencyTest or a Verdict, got "
                          f"{describe(test)}")
     stat = np.asarray(test.statistic, dtype=float)
+    if not np.isfinite(stat).any():
+        return Verdict(name, "no data", None, "nothing to test (no observed data)")
     if stat.ndim == 0:
         value = (f"{float(stat):.4g} in [{float(np.asarray(test.lower)):.4g}, "
                  f"{float(np.asarray(test.upper)):.4g}]")
@@ -567,9 +581,7 @@ def _test_verdict(name: str, test: Any, meaning: str) -> Verdict:
         value = f"{test.outside} of {stat.size} outside \u00b1{bound:.3g} (allowed {test.allowed})"
     if test.rejected:
         value += f", {test.rejected} rejected by the gate"
-    tested = bool(np.isfinite(stat).any())
-    return Verdict(name, value, bool(test.passed) if tested else None,
-                   meaning if tested else "nothing to test (no observed data)")
+    return Verdict(name, value, bool(test.passed), meaning)
 
 
 def _lab_meaning(key: str, test: Any) -> str:
@@ -633,7 +645,11 @@ def _rows(values: Any, name: str, N: int, n: int) -> np.ndarray:
 def _covariance_rows(values: Any, name: str, N: int, n: int) -> np.ndarray | None:
     if values is None:
         return None
-    arr = np.asarray(values, dtype=float)
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ShapeError(f"{name}: expected covariances of shape ({N}, {n}, {n}), got "
+                         f"{describe(values)}") from None
     if arr.ndim == 2 and arr.shape == (n, n):
         arr = np.broadcast_to(arr, (N, n, n))
     if arr.ndim != 3 or arr.shape[0] not in (N, N + 1) or arr.shape[1:] != (n, n):
