@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from .exceptions import ShapeError
+
 # The page's one script. It measures every picture and table as laid out, writes the size into
 # ``data-rendered`` (which a headless browser's ``--dump-dom`` shows) and says in the console only
 # when something is not shown, so that a clean console means a complete page.
@@ -286,7 +288,7 @@ def inline_svg(text: str, prefix: str, label: str) -> str:
     start = text.find("<svg")
     end = text.rfind("</svg>")
     if start < 0 or end < start:
-        raise ValueError("not an SVG document")  # converted by the caller, which knows the name
+        raise ShapeError(f"figure {label!r}: its SVG text has no <svg> element")
     svg = text[start:end + len("</svg>")]
     svg = _METADATA.sub("", _COMMENT.sub("", svg))
     svg = _XMLNS.sub("", svg)

@@ -15,6 +15,7 @@ import os
 import platform
 import shlex
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -616,15 +617,18 @@ def _lab_figures(report: Any) -> dict[str, Any]:
 # -- a user's record ----------------------------------------------------------------------------
 
 
+@dataclass(frozen=True, eq=False)
 class _Series:
     """One method's estimates of x[0..N-1] on the record, with what it knows of them."""
 
-    def __init__(self, name: str, kind: str, means: np.ndarray, covariances: np.ndarray | None,
-                 innovations: np.ndarray | None = None, S: np.ndarray | None = None,
-                 log_likelihood: float | None = None, rejected: np.ndarray | None = None):
-        self.name, self.kind, self.means, self.covariances = name, kind, means, covariances
-        self.innovations, self.S, self.log_likelihood = innovations, S, log_likelihood
-        self.rejected = rejected
+    name: str
+    kind: str
+    means: np.ndarray
+    covariances: np.ndarray | None
+    innovations: np.ndarray | None = None
+    S: np.ndarray | None = None
+    log_likelihood: float | None = None
+    rejected: np.ndarray | None = None
 
 
 def _rows(values: Any, name: str, N: int, n: int) -> np.ndarray:
