@@ -77,28 +77,6 @@ class CommandHelp(Directive):
         return block
 
 
-class ModuleIfPresent(Directive):
-    """``.. xhat-module:: xhat.report``: the module's reference, while its part of issue 12 may
-    not have landed yet (then one line says so instead)."""
-
-    required_arguments = 1
-
-    def run(self) -> list[nodes.Node]:
-        import importlib.util
-
-        name = self.arguments[0]
-        if importlib.util.find_spec(name) is None:
-            text = f"{name} is not part of this build."
-            return [nodes.paragraph(text, text)]
-        from docutils.statemachine import StringList
-
-        holder = nodes.section()
-        self.state.nested_parse(StringList([f".. automodule:: {name}", "   :members:"]),
-                                self.content_offset, holder)
-        return holder.children
-
-
 def setup(app):
     app.add_directive("xhat-help", CommandHelp)
-    app.add_directive("xhat-module", ModuleIfPresent)
     return {"parallel_read_safe": True}
