@@ -69,22 +69,27 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     L = np.vstack([Lw, Lv])
     noise = np.block([[model.Q, model.S], [model.S.T, model.R]])
     total = np.zeros((q + p, q + p))
-    pair = np.empty((N, 2 * n, 2 * n))
+    pair: np.ndarray | None = None  # (N, 2n, 2n) joint covariances, built only for gaps
+    built = -1
     for s in range(S):
         g = s if len(Ps) > 1 else 0
         us = u3[0 if shared_u else s]
-        if s == 0 or len(Ps) > 1:
-            pair[:, :n, :n] = Ps[g, :-1]
-            pair[:, n:, n:] = Ps[g, 1:]
-            pair[:, :n, n:] = cross[g]
-            pair[:, n:, :n] = np.swapaxes(cross[g], 1, 2)
         observed = ~np.isnan(data[s])
         cw = -(us @ (Gp @ model.B).T)
         cv = np.where(observed, data[s], 0.0) - us @ model.D.T - cw @ model.H.T
         mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
-        if observed.all():
-            total += _pattern_moment(L, noise, pair.sum(axis=0), mean, np.ones(q + p, bool))
+        if observed.all():  # only the sum over the steps is needed: no (N, 2n, 2n) array
+            total += _pattern_moment(L, noise, _pair_sum(Ps[g], cross[g]), mean,
+                                     np.ones(q + p, bool))
             continue
+        if built != g:
+            pair = np.empty((N, 2 * n, 2 * n)) if pair is None else pair
+            pair[:, :n, :n] = Ps[g, :-1]
+            pair[:, n:, n:] = Ps[g, 1:]
+            pair[:, :n, n:] = cross[g]
+            pair[:, n:, :n] = np.swapaxes(cross[g], 1, 2)
+            built = g
+        assert pair is not None
         for rows, pattern in _patterns(observed):
             total += _pattern_moment(L, noise, pair[rows].sum(axis=0), mean[rows],
                                      np.concatenate([np.ones(q, bool), pattern]))
@@ -92,6 +97,19 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     first = np.array(np.broadcast_to(Ps[:, 0], (S, n, n)))
     return Statistics(loglik, 0.5 * (total + total.T), S * N, xs[:, 0].copy(), first, free,
                       rejected)
+
+
+def _pair_sum(Ps: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    """``sum_k Cov([x[k]; x[k+1]] | Y)`` from the smoothed covariances (N+1, n, n) and the
+    lag-one ones (N, n, n)."""
+    n = Ps.shape[1]
+    c = cross.sum(axis=0)
+    out = np.empty((2 * n, 2 * n))
+    out[:n, :n] = Ps[:-1].sum(axis=0)
+    out[n:, n:] = Ps[1:].sum(axis=0)
+    out[:n, n:] = c
+    out[n:, :n] = c.T
+    return out
 
 
 def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,

@@ -372,20 +372,21 @@ def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], 
 def standard_errors(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray]
                     ) -> dict[str, np.ndarray]:
     """Standard errors from the observed information, the Hessian of ``-l`` in natural
-    coordinates: central differences of the analytic score (a Jacobian of the Fisher-identity
-    gradient, not second differences of the likelihood)."""
+    coordinates: forward differences of the analytic score (a Jacobian of the Fisher-identity
+    gradient, not second differences of the likelihood). Steps of 1e-4 of each parameter's
+    scale leave a relative error of about 1e-4 in the information, far below the standard
+    errors' own sampling error, at k + 1 evaluations instead of central differences' 2 k."""
     theta = natural(blocks, params)
     h = natural_steps(blocks, params)
     k = theta.size
     hess = np.empty((k, k))
+    at = natural_score(blocks, score_matrices(blocks, evaluate(params), params))
     for i in range(k):
-        cols = []
-        for sign in (1.0, -1.0):
-            t = theta.copy()
-            t[i] += sign * h[i]
-            trial = from_natural(blocks, t, params)
-            cols.append(natural_score(blocks, score_matrices(blocks, evaluate(trial), trial)))
-        hess[:, i] = (cols[0] - cols[1]) / (2.0 * h[i])
+        t = theta.copy()
+        t[i] += h[i]
+        trial = from_natural(blocks, t, params)
+        step = natural_score(blocks, score_matrices(blocks, evaluate(trial), trial))
+        hess[:, i] = (step - at) / h[i]
     info = -0.5 * (hess + hess.T)
     try:
         np.linalg.cholesky(info)
