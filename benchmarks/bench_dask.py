@@ -42,7 +42,7 @@ def dask_case(cfg: dict) -> list[Row]:
     for workers in (1, 2):
         tool = f"xhat.kalman_filter on Dask, LocalCluster {workers} worker process(es)"
         cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
-                                           processes=True, dashboard_address=None)
+                                           processes=True, dashboard_address=":0")
         try:
             with distributed.Client(cluster) as client:
                 yd = client.persist(da.from_array(y, chunks=(-(-S // CHUNKS), N, 2)))

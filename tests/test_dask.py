@@ -416,7 +416,7 @@ def test_local_cluster_two_worker_processes(case, fleet):
     models, _, _, _, P0s = fleet
     eager_fleet = xhat.kalman_filter(models, y, u, x0=x0, P0=P0s)
     cluster = LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
-                           dashboard_address=None)
+                           dashboard_address=":0")
     try:
         with Client(cluster) as client:
             r = xhat.kalman_filter(model, lazy(y), u, x0=x0, P0=P0)
