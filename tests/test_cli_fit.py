@@ -143,3 +143,25 @@ def test_fit_prior_diffuse_and_stationary(tmp_path, capsys):
     fitted, prior = read_model(out)
     np.testing.assert_allclose(prior["P0"], xhat.priors.stationary_covariance(fitted),
                                rtol=1e-10)
+
+
+def test_fit_shows_a_progress_bar_on_a_terminal_only(files, tmp_path, capsys, monkeypatch):
+    import io
+    import sys
+
+    class FakeTTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    model_file, data_file, _ = files
+    args = ["fit", "--model", str(model_file), "--data", str(data_file), "--structure",
+            "scalar", "--iterations", "40"]
+    # (40 EM iterations are not enough: the report says "NOT converged", no warning escapes)
+    assert main([*args, "--out", str(tmp_path / "a.json")]) == 0
+    assert "[" not in capsys.readouterr().err  # not a terminal: silent
+    tty = FakeTTY()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert main([*args, "--out", str(tmp_path / "b.json")]) == 0
+    text = tty.getvalue()
+    assert "\rxhat fit (em) [" in text and "40/40" in text and "log-likelihood" in text
+    assert text.endswith("\r")

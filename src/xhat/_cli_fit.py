@@ -79,6 +79,7 @@ def _names(text: str) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> None:
     """Read, fit, write the fitted model file whole (or nothing), print the report."""
     from . import cli
+    from ._progress import Progress
     from .fit import fit_noise
     from .io import read_record
     from .modelfile import read_model_period, write_model
@@ -106,7 +107,11 @@ def run(args: argparse.Namespace) -> None:
                                        structure=args.structure, gate=gate)
         if args.iterations is not None:
             options["iterations"] = args.iterations
-        result = fit_noise(model, y, u, x0=x0, P0=P0, **options)
+        # the bar counts log-likelihood evaluations against the most iterations allowed: EM
+        # evaluates once an iteration, and a converging fit ends short of the total
+        with Progress(options.get("iterations", 500), f"xhat fit ({args.method})") as bar:
+            options["callback"] = lambda ll: bar.step(f"log-likelihood {ll:.8g}")
+            result = fit_noise(model, y, u, x0=x0, P0=P0, **options)
         after = _verdicts(result.model, y, u, result.x0, result.P0, args.level, gate)
     except XhatError as exc:
         raise cli._blame(exc, args.model, args.data) from None

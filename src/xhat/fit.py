@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +98,7 @@ def fit_noise(
     fit: Any = ("Q", "R"), structure: Any = "full", iterations: int = 500,
     tol: float = 1e-8, pooled: bool = False, inputs: str = "complete",
     standard_errors: bool = True, gate: float | None = None, gate_by: str = "sample",
+    callback: Callable[[float], None] | None = None,
 ) -> NoiseFit:
     """Fit noise covariances (and the prior) to a record by maximum likelihood.
 
@@ -161,13 +163,17 @@ def fit_noise(
     inputs : {"complete", "hold"}
         Missing inputs, as in :func:`xhat.kalman_filter`.
     standard_errors : bool
-        Compute the standard errors (2 smoother passes per free parameter).
+        Compute the standard errors (one more smoother pass per free parameter).
     gate : float, optional
         An outlier gate of this level (a probability, say 0.999) in the filter and smoother
         of every iteration; the result's ``rejected`` says what it rejected at the end. Not
         with a diffuse prior (no finite innovation covariance to size it by) nor with "als".
     gate_by : {"sample", "component"}
         As in :func:`xhat.kalman_filter`.
+    callback : callable, optional
+        Called with the log-likelihood after every evaluation of it: once per EM iteration;
+        for ``"mle"`` once per function evaluation, line searches and the standard errors'
+        included. A progress hook (``xhat fit`` draws its bar with it); it must not raise.
 
     Returns
     -------
@@ -239,7 +245,7 @@ def fit_noise(
     prior = _Prior(diffuse, P0 if diffuse is not None else None, gate_spec)
     if pooled or not batch:
         one = _fit(model, blocks, y3, u3, x0s, P0m, method, iterations, float(tol),
-                   standard_errors, bool(batch) and "x0" not in names, prior)
+                   standard_errors, bool(batch) and "x0" not in names, prior, callback)
         if not one.converged:
             warnings.warn(f"fit_noise: {method} did not converge within {iterations} "
                           f"iterations (tol={tol}); the result is the last iterate, "
@@ -249,7 +255,7 @@ def fit_noise(
         return one
     fits = [_fit(model, blocks, y3[s:s + 1], u3[min(s, len(u3) - 1):][:1],
                  x0s[min(s, len(x0s) - 1):][:1], P0m, method, iterations, float(tol),
-                 standard_errors, False, prior) for s in range(len(y3))]
+                 standard_errors, False, prior, callback) for s in range(len(y3))]
     stuck = [s for s, f in enumerate(fits) if not f.converged]
     if stuck:
         warnings.warn(f"fit_noise: {method} did not converge within {iterations} iterations "
@@ -317,14 +323,18 @@ def _model(model: LinearModel, params: dict[str, np.ndarray], names: tuple[str, 
 
 def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
          P0: np.ndarray, method: str, iterations: int, tol: float, errors: bool,
-         shared_x0: bool, prior: _Prior) -> NoiseFit:
+         shared_x0: bool, prior: _Prior,
+         callback: Callable[[float], None] | None = None) -> NoiseFit:
     names = blocks.fit
     observed = int(np.sum(~np.isnan(y3)))
 
     def evaluate(params: dict[str, np.ndarray], data: np.ndarray = y3,
                  gate: Any = prior.gate) -> Statistics:
-        return expected_statistics(_model(model, params, names), data, u3, params["x0"],
-                                   params["P0"], diffuse=prior.diffuse, gate=gate)
+        stats = expected_statistics(_model(model, params, names), data, u3, params["x0"],
+                                    params["P0"], diffuse=prior.diffuse, gate=gate)
+        if callback is not None:
+            callback(stats.log_likelihood)
+        return stats
 
     try:
         return _fit_core(model, blocks, y3, u3, x0, P0, method, iterations, tol, errors,
