@@ -434,14 +434,31 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     for k in range(N - 1, -1, -1):
         # A converged stretch (constant model, the same covariances and missing pattern as the
         # step after): the same inputs give the same bits, so the step is a copy
-        if constant and k + 2 <= N - 1 and _same(Pf[k], Pf[k + 1]) and \
-                _same(Pp[k + 1], Pp[k + 2]) and _same_pattern(y, k):
-            Jk[k] = Jk[k + 1]
-            if _same(Ps[k + 1], Ps[k + 2]):
-                Ps[k] = Ps[k + 1]
+        # (written out: at the kernels' -O1 a helper call per step, with its array views,
+        # cost more than the step it saves)
+        if constant and k + 2 <= N - 1:
+            same = True
+            for i in range(n):
+                for j in range(n):
+                    if Pf[k, i, j] != Pf[k + 1, i, j] or Pp[k + 1, i, j] != Pp[k + 2, i, j]:
+                        same = False
+            for r in range(p):
+                if math.isnan(y[k, r]) != math.isnan(y[k + 1, r]):
+                    same = False
+            if same:
+                settled_ = True
+                for i in range(n):
+                    for j in range(n):
+                        Jk[k, i, j] = Jk[k + 1, i, j]
+                        if Ps[k + 1, i, j] != Ps[k + 2, i, j]:
+                            settled_ = False
+                if settled_:
+                    for i in range(n):
+                        for j in range(n):
+                            Ps[k, i, j] = Ps[k + 1, i, j]
+                else:
+                    _smoothed_step(Jk[k], Pf[k], Pp[k + 1], Ps[k + 1], dP, cross, Ps[k])
                 continue
-            _smoothed_step(Jk[k], Pf[k], Pp[k + 1], Ps[k + 1], dP, cross, Ps[k])
-            continue
         # step k's matrices by index, a constant one at 0: no view (and no reference
         # count) per matrix and step
         kA = k if A.shape[0] > 1 else 0
@@ -523,25 +540,6 @@ def _smoothed_step(J, Pf, Pp_next, Ps_next, dP, work, out):
     for i in range(n):
         for j in range(n):
             out[i, j] = 0.5 * (work[i, j] + work[j, i])
-
-
-@_jit
-def _same(X, Y):
-    """Whether two matrices are equal bit for bit (NaN never is)."""
-    for i in range(X.shape[0]):
-        for j in range(X.shape[1]):
-            if X[i, j] != Y[i, j]:
-                return False
-    return True
-
-
-@_jit
-def _same_pattern(y, k):
-    """Whether samples k and k + 1 of ``y`` (N, p) miss the same components."""
-    for r in range(y.shape[1]):
-        if math.isnan(y[k, r]) != math.isnan(y[k + 1, r]):
-            return False
-    return True
 
 
 @_jit
