@@ -1,10 +1,12 @@
 """What the pictures of :mod:`xhat.plot` share: estimates read from any result, the time axis,
-the axes a drawing goes into, the words for the methods' keys and their colours."""
+the axes a drawing goes into, the words for the methods' keys and their colours, a confidence
+level's z and its words."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -200,3 +202,12 @@ def limits(ax: Axes, *arrays: np.ndarray | None, margin: float = 0.15) -> None:
     hi = max(float(v.max()) for v in values)
     span = hi - lo if hi > lo else (abs(hi) or 1.0)  # a flat curve: its own size
     ax.set_ylim(lo - margin * span, hi + margin * span)
+
+
+def _z(level: float) -> float:
+    # from the tail, 1 - level, which stays exact for a level next to 1
+    return -NormalDist().inv_cdf(0.5 * (1.0 - level))
+
+
+def _pct(level: float) -> str:
+    return f"{100 * level:g} %"
