@@ -569,7 +569,7 @@ def test_replicates_bounds_of_huge_deviations_are_finite():
 
 def test_a_nan_statistic_with_data_behind_it_fails():
     # the decision itself: whatever produced it, a NaN that is not "no data" cannot pass
-    from xhat.diagnostics import _result
+    from xhat._pooling import _result
 
     stat, lo, hi = np.array([0.1, np.nan, 0.0]), np.full(3, -1.0), np.full(3, 1.0)
     dof = np.ones(3, dtype=np.int64)
