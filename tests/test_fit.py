@@ -392,8 +392,8 @@ def test_lag_one_covariance_is_minus_mk_transpose_times_the_next_covariance():
     np.testing.assert_allclose(ours, lag, rtol=1e-10, atol=1e-13)
     from xhat._em import _smoothed_posterior
 
-    _, _, _, rts, _ = _smoothed_posterior(model, y3, np.zeros((1, 6, 0)), x0, P0, None)
-    np.testing.assert_allclose(ours, rts[0], rtol=1e-9, atol=1e-12)
+    _, _, Ps, J, _ = _smoothed_posterior(model, y3, np.zeros((1, 6, 0)), x0, P0, None)
+    np.testing.assert_allclose(ours, J[0] @ Ps[0, 1:], rtol=1e-9, atol=1e-12)
     _, _, _, b, Mk, lag = _dense_check_problem(np.zeros((2, 2)))
     np.testing.assert_allclose(-np.swapaxes(Mk, 1, 2) @ b.covariances[1:], lag, rtol=1e-10,
                                atol=1e-12)

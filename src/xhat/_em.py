@@ -56,10 +56,10 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     S, N, p = y3.shape
     n, q = model.n, model.q
     if diffuse is not None:
-        loglik, xs, Ps, cross = _diffuse_posterior(model, y3, u3, x0, diffuse)
+        loglik, xs, Ps, J = _diffuse_posterior(model, y3, u3, x0, diffuse)
         data, rejected = y3, None
     else:
-        loglik, xs, Ps, cross, rejected = _smoothed_posterior(model, y3, u3, x0, P0, gate)
+        loglik, xs, Ps, J, rejected = _smoothed_posterior(model, y3, u3, x0, P0, gate)
         data = y3 if rejected is None else np.where(rejected, np.nan, y3)
     shared_u = u3.shape[0] == 1
     Gp = np.linalg.pinv(model.G)
@@ -71,23 +71,29 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     total = np.zeros((q + p, q + p))
     pair: np.ndarray | None = None  # (N, 2n, 2n) joint covariances, built only for gaps
     built = -1
+    has_u = model.m > 0
     for s in range(S):
         g = s if len(Ps) > 1 else 0
         us = u3[0 if shared_u else s]
         observed = ~np.isnan(data[s])
-        cw = -(us @ (Gp @ model.B).T)
-        cv = np.where(observed, data[s], 0.0) - us @ model.D.T - cw @ model.H.T
-        mean = np.hstack([xs[s, :-1], xs[s, 1:]]) @ L.T + np.hstack([cw, cv])
+        # the mean of z[k] = L [x[k]; x[k+1]] + [cw; cv]: two products, no (N, 2n) copy
+        mean = xs[s, :-1] @ L[:, :n].T + xs[s, 1:] @ L[:, n:].T
+        mean[:, q:] += np.where(observed, data[s], 0.0)
+        if has_u:
+            cw = -(us @ (Gp @ model.B).T)
+            mean[:, :q] += cw
+            mean[:, q:] -= us @ model.D.T + cw @ model.H.T
         if observed.all():  # only the sum over the steps is needed: no (N, 2n, 2n) array
-            total += _pattern_moment(L, noise, _pair_sum(Ps[g], cross[g]), mean,
+            total += _pattern_moment(L, noise, _pair_sum(Ps[g], J[g]), mean,
                                      np.ones(q + p, bool))
             continue
         if built != g:
+            cross = J[g] @ Ps[g, 1:]
             pair = np.empty((N, 2 * n, 2 * n)) if pair is None else pair
             pair[:, :n, :n] = Ps[g, :-1]
             pair[:, n:, n:] = Ps[g, 1:]
-            pair[:, :n, n:] = cross[g]
-            pair[:, n:, :n] = np.swapaxes(cross[g], 1, 2)
+            pair[:, :n, n:] = cross
+            pair[:, n:, :n] = np.swapaxes(cross, 1, 2)
             built = g
         assert pair is not None
         for rows, pattern in _patterns(observed):
@@ -99,14 +105,19 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
                       rejected)
 
 
-def _pair_sum(Ps: np.ndarray, cross: np.ndarray) -> np.ndarray:
-    """``sum_k Cov([x[k]; x[k+1]] | Y)`` from the smoothed covariances (N+1, n, n) and the
-    lag-one ones (N, n, n)."""
-    n = Ps.shape[1]
-    c = cross.sum(axis=0)
+def _pair_sum(Ps: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """``sum_k Cov([x[k]; x[k+1]] | Y)`` from the smoothed covariances Ps (N+1, n, n) and the
+    lag-one factors J (N, n, n), ``Cov(x[k], x[k+1] | Y) = J[k] Ps[k+1]``: matrix products
+    over the steps (BLAS), not reductions of N small matrices."""
+    N, n = J.shape[0], Ps.shape[1]
+    flat = Ps.reshape(N + 1, n * n)
+    ones = np.ones(N)
+    # sum_k J[k] Ps[k+1] as one (n, N n) x (N n, n) product
+    c = np.ascontiguousarray(J.transpose(1, 0, 2)).reshape(n, N * n) @ \
+        Ps[1:].reshape(N * n, n)
     out = np.empty((2 * n, 2 * n))
-    out[:n, :n] = Ps[:-1].sum(axis=0)
-    out[n:, n:] = Ps[1:].sum(axis=0)
+    out[:n, :n] = (ones @ flat[:-1]).reshape(n, n)
+    out[n:, n:] = (ones @ flat[1:]).reshape(n, n)
     out[:n, n:] = c
     out[n:, :n] = c.T
     return out
@@ -115,8 +126,9 @@ def _pair_sum(Ps: np.ndarray, cross: np.ndarray) -> np.ndarray:
 def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
                         P0: Any, gate: tuple[float, str] | None
                         ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, Any]:
-    """The RTS smoother's means (S, N+1, n), covariances and lag-one covariances
-    ``J[k] P(k+1|N)`` (1 or S, ...), the log-likelihood and what a gate rejected."""
+    """The RTS smoother's means (S, N+1, n), covariances and gains J (1 or S, ...), whose
+    lag-one covariances are ``J[k] P(k+1|N)``, the log-likelihood and what a gate
+    rejected."""
     S, N, _ = y3.shape
     n = model.n
     shared_u = u3.shape[0] == 1
@@ -137,9 +149,8 @@ def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
         Ps = np.asarray(smooth.covariances).reshape(S, N + 1, n, n)
     else:
         Ps = np.asarray(smooth.covariances).reshape(-1, N + 1, n, n)[:1]
-    cross = np.stack(gains) @ Ps[:, 1:]
     rejected = None if filt.rejected is None else np.asarray(filt.rejected).reshape(y3.shape)
-    return float(np.sum(filt.log_likelihood)), xs, Ps, cross, rejected
+    return float(np.sum(filt.log_likelihood)), xs, Ps, np.stack(gains), rejected
 
 
 def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
@@ -148,7 +159,8 @@ def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: n
     """Under a flat prior on ``prior.states``: the diffuse log-likelihood (D&K 7.4) and the
     exact posterior, the full-information solve with zero prior weight on those states
     (:mod:`xhat.priors`), whose block LDL' factor gives the lag-one covariances
-    ``Cov(x[k], x[k+1] | Y) = -Mk[k]' P(k+1|N)``."""
+    ``Cov(x[k], x[k+1] | Y) = -Mk[k]' P(k+1|N)``: returned as ``J = -Mk'``, the factor
+    that plays the smoother gain's part."""
     from . import batch as _batch
     from .priors import _require_determined
     from .priors import kalman_filter as diffuse_filter
@@ -171,7 +183,7 @@ def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: n
     xs = np.empty((S, N + 1, n))
     many = len(groups) > 1
     Ps = np.empty((S if many else 1, N + 1, n, n))
-    cross = np.empty((S if many else 1, N, n, n))
+    J = np.empty((S if many else 1, N, n, n))
     for rows in groups.values():
         idx = np.array(rows)
         b, Mk = _batch._unconstrained(model, y3[idx], u3 if shared_u else u3[idx],
@@ -179,8 +191,8 @@ def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: n
         xs[idx] = b.means
         where = idx if many else [0]
         Ps[where] = b.covariances
-        cross[where] = -np.swapaxes(Mk, 1, 2) @ b.covariances[1:]
-    return float(np.sum(filt.log_likelihood)), xs, Ps, cross
+        J[where] = -np.swapaxes(Mk, 1, 2)
+    return float(np.sum(filt.log_likelihood)), xs, Ps, J
 
 
 def _patterns(observed: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
