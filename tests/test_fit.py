@@ -579,3 +579,35 @@ def test_the_gate_per_component_and_per_series():
     np.testing.assert_array_equal(each.rejected[0], each.rejected[1])
     with pytest.raises(xhat.ShapeError, match="gate_by"):
         fit_noise(start, y, x0=np.zeros(2), P0=np.eye(2), gate=0.99, gate_by="sensor")
+
+
+@pytest.mark.parametrize("case", ["one series with gaps", "three series with inputs and S"])
+def test_the_e_steps_shared_posterior_is_the_public_smoother_bit_for_bit(case):
+    """The E-step reads the filter and smoother through their kernels, not their entry points
+    (``_em._shared_posterior``): the same numbers as ``kalman_filter`` and ``rts_smoother``."""
+    from xhat._em import _shared_posterior
+
+    rng = np.random.default_rng(5)
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    if case.startswith("one"):
+        model = xhat.LinearModel(A, None, [[1.0, 0.0]], Q=0.1 * np.eye(2), R=[[0.3]])
+        u = None
+        y = xhat.simulate(model, 300, np.zeros(2), seed=1).y[None]
+        y[0, [5, 40, 41]] = np.nan
+        x0 = np.array([[0.5, -0.2]])
+    else:
+        model = xhat.LinearModel(A, [[0.0], [1.0]], np.eye(2), [[0.1], [0.0]],
+                                 Q=0.1 * np.eye(2), R=0.3 * np.eye(2),
+                                 S=[[0.02, 0.0], [0.0, 0.01]])
+        u = rng.standard_normal((3, 300, 1))
+        y = np.stack([xhat.simulate(model, u[s], np.zeros(2), seed=s).y for s in range(3)])
+        x0 = rng.standard_normal((3, 2))
+    P0 = np.array([[1.0, 0.2], [0.2, 0.5]])
+    u3 = np.zeros((1, 300, 0)) if u is None else u
+    loglik, xs, Ps, J, rejected = _shared_posterior(model, y, u3, x0, P0)
+    ref = xhat.rts_smoother(model, y if len(y) > 1 else y[0], u if u is not None else None,
+                            x0=x0 if len(x0) > 1 else x0[0], P0=P0)
+    assert np.array_equal(xs.reshape(ref.means.shape), ref.means)
+    covs = ref.covariances if ref.covariances.ndim == 3 else ref.covariances[0]
+    assert np.array_equal(Ps[0], covs)
+    assert loglik == float(np.sum(ref.filter.log_likelihood)) and rejected is None

@@ -16,8 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from . import _kernels
 from .exceptions import ShapeError
-from .kalman import kalman_filter
+from .kalman import _means as filter_means
+from .kalman import check_estimates, covariance_sequence, expand, kalman_filter
 from .model import LinearModel
 from .priors import DiffusePrior
 from .smoother import _gains, smooth_filtered
@@ -131,6 +133,8 @@ def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     rejected."""
     S, N, _ = y3.shape
     n = model.n
+    if gate is None and not model.time_varying and (S == 1 or not np.isnan(y3).any()):
+        return _shared_posterior(model, y3, u3, x0, P0)
     shared_u = u3.shape[0] == 1
     options: dict[str, Any] = {} if gate is None else dict(gate=gate[0], gate_by=gate[1])
     filt = kalman_filter(model, y3, u3[0] if shared_u else u3,
@@ -151,6 +155,26 @@ def _smoothed_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
         Ps = np.asarray(smooth.covariances).reshape(-1, N + 1, n, n)[:1]
     rejected = None if filt.rejected is None else np.asarray(filt.rejected).reshape(y3.shape)
     return float(np.sum(filt.log_likelihood)), xs, Ps, np.stack(gains), rejected
+
+
+def _shared_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
+                      P0: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, None]:
+    """``_smoothed_posterior`` of series sharing one covariance sequence (one series, or no
+    gaps), from the filter's and smoother's own steps without their public entry points: a
+    fit evaluates this dozens of times on inputs validated once, and the entry points'
+    checks and the covariances the E-step does not read (gains, innovation covariances) cost
+    more than the recursions. The same kernels, so the same bits (tested)."""
+    S, N, p = y3.shape
+    missing = np.isnan(y3[0])
+    observed = ~missing if missing.any() else np.ones((0, p), dtype=bool)
+    cov = covariance_sequence(model, P0, observed, N)
+    means = filter_means(model, cov, y3, u3, x0, "all")
+    Pp, Pf = expand(cov.Pp, N + 1), expand(cov.Pf, N)
+    J, Ps = _gains(model, means["innov"][0], Pp, Pf)
+    xs = np.empty((S, N + 1, model.n))
+    _kernels.rts_means(J, means["xp"], means["xf"], xs)
+    check_estimates(xs)
+    return float(np.sum(means["loglik"])), xs, Ps[None], J[None], None
 
 
 def _diffuse_posterior(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
