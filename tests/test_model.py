@@ -185,3 +185,22 @@ def test_bad_continuous_noise_is_refused_naming_the_argument(kwargs, pattern):
     with pytest.raises(xhat.XhatError, match=pattern) as info:
         xhat.LinearModel.from_continuous(-np.eye(2), None, [1.0, 1.0], T=1.0, R=1.0, **kwargs)
     assert isinstance(info.value, ValueError)
+
+
+def test_a_fits_candidate_model_equals_the_validated_one():
+    """``_with_valid_noise`` (a fit's candidates, not validated again) builds the same model
+    as ``replace``, with and without noise inputs."""
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    plain = xhat.LinearModel(A, None, np.eye(2), Q=np.eye(2), R=np.eye(2))
+    noisy = xhat.LinearModel(A, None, np.eye(2), Q=[[1.0]], R=np.eye(2), G=[[1.0], [0.5]],
+                             H=[[0.2], [0.0]])
+    for model, Q, R, S in ((plain, [[0.3, 0.1], [0.1, 0.2]], [[0.5, 0.0], [0.0, 0.4]],
+                            [[0.01, 0.0], [0.0, 0.02]]),
+                           (noisy, [[0.3]], [[0.5, 0.1], [0.1, 0.4]], [[0.01, 0.02]])):
+        fast = model._with_valid_noise(np.array(Q), np.array(R), np.array(S))
+        slow = model.replace(Q=Q, R=R, S=S)
+        for name in ("A", "B", "C", "D", "Q", "R", "S", "G", "H", "Qx", "Ry", "Sxy"):
+            np.testing.assert_allclose(getattr(fast, name), getattr(slow, name), rtol=1e-15,
+                                       atol=1e-17, err_msg=name)
+        assert fast.has_noise_inputs == slow.has_noise_inputs
+        assert not fast.Q.flags.writeable and not fast.Ry.flags.writeable

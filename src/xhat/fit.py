@@ -315,10 +315,17 @@ def _params(model: LinearModel, x0: np.ndarray, P0: np.ndarray) -> dict[str, np.
                 x0=np.array(x0), P0=np.array(P0))
 
 
-def _model(model: LinearModel, params: dict[str, np.ndarray], names: tuple[str, ...]
-           ) -> LinearModel:
+def _model(model: LinearModel, params: dict[str, np.ndarray], names: tuple[str, ...],
+           *, candidate: bool = False) -> LinearModel:
+    """The model with the fitted covariances; a ``candidate`` of an iteration (whose
+    parametrization keeps it valid) without validating it again, the result validated."""
     changes = {k: params[k] for k in ("Q", "R", "S") if k in names}
-    return model.replace(**changes) if changes else model
+    if not changes:
+        return model
+    if candidate and not model.time_varying:
+        return model._with_valid_noise(changes.get("Q", model.Q), changes.get("R", model.R),
+                                       changes.get("S", model.S))
+    return model.replace(**changes)
 
 
 def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray,
@@ -330,7 +337,8 @@ def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0:
 
     def evaluate(params: dict[str, np.ndarray], data: np.ndarray = y3,
                  gate: Any = prior.gate) -> Statistics:
-        stats = expected_statistics(_model(model, params, names), data, u3, params["x0"],
+        stats = expected_statistics(_model(model, params, names, candidate=True), data, u3,
+                                    params["x0"],
                                     params["P0"], diffuse=prior.diffuse, gate=gate)
         if callback is not None:
             callback(stats.log_likelihood)

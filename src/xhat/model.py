@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -213,6 +214,34 @@ class LinearModel:
             args.update(G=self.G, H=self.H)
         args.update(changes)
         return LinearModel(**args)
+
+    def _with_valid_noise(self, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> LinearModel:
+        """A copy with noise covariances the caller guarantees valid (symmetric, Q positive
+        semi-definite, R and the output noise's covariance positive definite, the joint one
+        semi-definite), of a time-invariant model, built without validating them again.
+
+        For a fit, whose parametrization keeps every candidate valid and which builds dozens
+        of candidates from inputs validated once; the fit's result is built by
+        :meth:`replace`, which validates.
+        """
+        new = object.__new__(LinearModel)
+        for f in dataclasses.fields(LinearModel):
+            object.__setattr__(new, f.name, getattr(self, f.name))
+        Q, R, S = (_frozen(np.array(X, dtype=float)) for X in (Q, R, S))
+        for key, value in (("Q", Q), ("R", R), ("S", S)):
+            object.__setattr__(new, key, value)
+        if self.has_noise_inputs:
+            G, H = self.G, self.H
+            Qx = G @ Q @ G.T
+            HS = H @ S
+            Ry = R + H @ Q @ H.T + HS + HS.T
+            derived = (0.5 * (Qx + Qx.T), 0.5 * (Ry + Ry.T), G @ (Q @ H.T + S))
+        else:  # the same objects, as the constructor makes them (has_noise_inputs reads it)
+            derived = (Q, R, S)
+        for key, value in zip(("Qx", "Ry", "Sxy"), derived, strict=True):
+            object.__setattr__(new, key, value if value is Q or value is R or value is S
+                               else _frozen(value))
+        return new
 
     @property
     def n(self) -> int:
