@@ -64,12 +64,18 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
         loglik, xs, Ps, J, rejected = _smoothed_posterior(model, y3, u3, x0, P0, gate)
         data = y3 if rejected is None else np.where(rejected, np.nan, y3)
     shared_u = u3.shape[0] == 1
-    Gp = np.linalg.pinv(model.G)
+    # (without noise inputs G = I and H = 0: no pseudo-inverse to take)
+    Gp = np.linalg.pinv(model.G) if model.has_noise_inputs else np.eye(n)
     # z = L [x[k]; x[k+1]] + c[k]
-    Lw = Gp @ np.hstack([-model.A, np.eye(n)])
-    Lv = np.hstack([-model.C, np.zeros((model.p, n))]) - model.H @ Lw
-    L = np.vstack([Lw, Lv])
-    noise = np.block([[model.Q, model.S], [model.S.T, model.R]])
+    L = np.zeros((q + p, 2 * n))
+    L[:q, :n] = -Gp @ model.A
+    L[:q, n:] = Gp
+    L[q:, :n] = -model.C
+    if model.has_noise_inputs:
+        L[q:] -= model.H @ L[:q]
+    noise = np.empty((q + p, q + p))
+    noise[:q, :q], noise[:q, q:], noise[q:, :q], noise[q:, q:] = \
+        model.Q, model.S, model.S.T, model.R
     total = np.zeros((q + p, q + p))
     pair: np.ndarray | None = None  # (N, 2n, 2n) joint covariances, built only for gaps
     built = -1
