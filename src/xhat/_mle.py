@@ -337,15 +337,22 @@ def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], 
     rules relative: the objective is ``-l / scale``, whose natural size is one."""
     cache: dict[bytes, tuple[dict[str, np.ndarray], Statistics]] = {}
 
+    values: dict[bytes, tuple[float, np.ndarray]] = {}
+
     def objective(phi: np.ndarray) -> tuple[float, np.ndarray]:
+        key = phi.tobytes()
+        if key in values:  # (scipy evaluates the start once more): the same numbers
+            f, g = values[key]
+            return f, g.copy()
         try:
             trial = from_unconstrained(blocks, phi, params)
             stats = evaluate(trial)
         except (XhatError, np.linalg.LinAlgError, FloatingPointError):
             return np.inf, np.zeros_like(phi)  # outside the valid models: the search backs off
-        cache[phi.tobytes()] = (trial, stats)
+        cache[key] = (trial, stats)
         g = unconstrained_score(blocks, score_matrices(blocks, stats, trial), trial)
-        return -stats.log_likelihood / scale, -g / scale
+        values[key] = (-stats.log_likelihood / scale, -g / scale)
+        return values[key][0], values[key][1].copy()
 
     phi0 = unconstrained(blocks, params)
     f0, _ = objective(phi0)
@@ -369,8 +376,8 @@ def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], 
     return Optimum(best, stats, history, converged, int(res.nit))
 
 
-def standard_errors(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray]
-                    ) -> dict[str, np.ndarray]:
+def standard_errors(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray],
+                    stats: Statistics | None = None) -> dict[str, np.ndarray]:
     """Standard errors from the observed information, the Hessian of ``-l`` in natural
     coordinates: forward differences of the analytic score (a Jacobian of the Fisher-identity
     gradient, not second differences of the likelihood). Steps of 1e-4 of each parameter's
@@ -380,7 +387,9 @@ def standard_errors(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.nda
     h = natural_steps(blocks, params)
     k = theta.size
     hess = np.empty((k, k))
-    at = natural_score(blocks, score_matrices(blocks, evaluate(params), params))
+    # the score at the optimum: from the fit's own last statistics when it hands them over
+    at = natural_score(blocks, score_matrices(blocks, evaluate(params) if stats is None
+                                              else stats, params))
     for i in range(k):
         t = theta.copy()
         t[i] += h[i]

@@ -378,7 +378,7 @@ def _fit_core(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray
         masked = np.where(stats.rejected, np.nan, y3)
         se = standard_errors(blocks, lambda p: evaluate(p, masked, None), params)
     else:
-        se = standard_errors(blocks, evaluate, params) if errors else None
+        se = standard_errors(blocks, evaluate, params, stats) if errors else None
     x0_out = params["x0"]
     x0_out = x0_out[0] if len(x0_out) == 1 and not shared_x0 else x0_out
     P0_out = prior.given if prior.diffuse is not None else np.array(params["P0"])
