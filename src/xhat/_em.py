@@ -80,13 +80,19 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
     pair: np.ndarray | None = None  # (N, 2n, 2n) joint covariances, built only for gaps
     built = -1
     has_u = model.m > 0
+    # the mean of z[k] = L [x[k]; x[k+1]] + [cw; cv] as matrix products into one array (the
+    # measurements put in place by [0 I], not by a strided add into its columns)
+    L1, L2 = np.ascontiguousarray(L[:, :n].T), np.ascontiguousarray(L[:, n:].T)
+    place = np.zeros((p, q + p))
+    place[:, q:] = np.eye(p)
+    mean = np.empty((N, q + p))
     for s in range(S):
         g = s if len(Ps) > 1 else 0
         us = u3[0 if shared_u else s]
         observed = ~np.isnan(data[s])
-        # the mean of z[k] = L [x[k]; x[k+1]] + [cw; cv]: two products, no (N, 2n) copy
-        mean = xs[s, :-1] @ L[:, :n].T + xs[s, 1:] @ L[:, n:].T
-        mean[:, q:] += np.where(observed, data[s], 0.0)
+        np.matmul(xs[s, :-1], L1, out=mean)
+        mean += xs[s, 1:] @ L2
+        mean += np.where(observed, data[s], 0.0) @ place
         if has_u:
             cw = -(us @ (Gp @ model.B).T)
             mean[:, :q] += cw
@@ -120,9 +126,10 @@ def _pair_sum(Ps: np.ndarray, J: np.ndarray) -> np.ndarray:
     N, n = J.shape[0], Ps.shape[1]
     flat = Ps.reshape(N + 1, n * n)
     ones = np.ones(N)
-    # sum_k J[k] Ps[k+1] as one (n, N n) x (N n, n) product
-    c = np.ascontiguousarray(J.transpose(1, 0, 2)).reshape(n, N * n) @ \
-        Ps[1:].reshape(N * n, n)
+    # sum_k J[k] Ps[k+1]: M[(i, a), (b, j)] = sum_k J[k, i, a] Ps[k+1, b, j] by one product
+    # of the flattened sequences (no copy), then its entries with a = b
+    M = (J.reshape(N, n * n).T @ flat[1:]).reshape(n, n, n, n)
+    c = np.einsum("iaaj->ij", M)
     out = np.empty((2 * n, 2 * n))
     out[:n, :n] = (ones @ flat[:-1]).reshape(n, n)
     out[n:, n:] = (ones @ flat[1:]).reshape(n, n)
