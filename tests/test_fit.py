@@ -604,7 +604,7 @@ def test_the_e_steps_shared_posterior_is_the_public_smoother_bit_for_bit(case):
         x0 = rng.standard_normal((3, 2))
     P0 = np.array([[1.0, 0.2], [0.2, 0.5]])
     u3 = np.zeros((1, 300, 0)) if u is None else u
-    loglik, xs, Ps, J, rejected = _shared_posterior(model, y, u3, x0, P0)
+    loglik, xs, Ps, _J, rejected = _shared_posterior(model, y, u3, x0, P0)
     ref = xhat.rts_smoother(model, y if len(y) > 1 else y[0], u if u is not None else None,
                             x0=x0 if len(x0) > 1 else x0[0], P0=P0)
     assert np.array_equal(xs.reshape(ref.means.shape), ref.means)
