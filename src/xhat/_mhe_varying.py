@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from . import _kernels, _memory, _window_qp
-from ._mhe_window import _DENSE_CAP, _EMPTY3, _solve_qp, constraint_layout
-from .batch import _step_weights, block_tridiagonal_matrix, prior_equalities
+from . import _kernels, _memory
+from ._mhe_window import _DENSE_CAP, _solve_qp, constraint_layout, window_minimizer
+from .batch import _step_weights
 from .constraints import Constraints
-from .exceptions import NumericalError, ShapeError
+from .exceptions import ShapeError
 from .model import LinearModel
 
 _KEYS = ("Hkk", "Hnn", "Hoff", "Ju_next", "Jy_next", "Ju_k", "Jy_k")
@@ -176,21 +176,7 @@ def solve_varying_window(w: VaryingProblem, window: np.ndarray, s: int, xbar: np
                                   stack["Ju_k"], stack["Jy_k"], np.where(observed, y_w, 0.0),
                                   u_w, Pinv, Pinv @ xbar, Hd, Hs, rhs)
     eqs = _noise_equalities(w.model, s, blocks, observed, y_w, u_w)
-    if Ea.shape[0]:  # a singular arrival covariance: x_s - xbar stays in its range
-        rows, right = prior_equalities(Ea, xbar, L + 1)
-        eqs = (rows, right) if eqs is None else (
-            sp.vstack([eqs[0], rows], format="csr"), np.concatenate([eqs[1], right]))
-    if eqs is None:
-        X = np.empty_like(rhs)
-        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
-        if failed >= 0 or not np.all(np.isfinite(X)):
-            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
-                                 "definite; the model's Q (or the arrival covariance) is "
-                                 "too ill-conditioned")
-    else:  # the exact minimizer on the equalities
-        Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), eqs[0],
-                                      np.concatenate([rhs.reshape(-1), eqs[1]]), t)
-        X = Z[:rhs.size].reshape(rhs.shape)
+    X, eqs = window_minimizer(Hd, Hs, rhs, eqs, Ea, xbar, t, check_finite=True)
     if w.constraints is None:
         return X[-1].copy(), False
     A, lo, hi = w.constraints.rows(steps(w.model, s, L), y_w, u_w)

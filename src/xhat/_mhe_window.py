@@ -130,6 +130,33 @@ def dense_ok(w: WindowProblem, Kn: int, r: int, q: int, most: int | None = None)
     return Kn <= most and dense_bytes(Kn, r, q, w.n) <= w.dense_budget
 
 
+def window_minimizer(Hd: np.ndarray, Hs: np.ndarray, rhs: np.ndarray, eqs: Any,
+                     Ea: np.ndarray, xbar: np.ndarray, t: int,
+                     check_finite: bool = False) -> tuple[np.ndarray, Any]:
+    """The unconstrained minimizer (L+1, n) of a window's normal equations (block-tridiagonal
+    ``Hd``, ``Hs``, right side ``rhs``), on the noise equalities ``eqs`` (or None) and, for a
+    singular arrival covariance (``Ea`` rows), ``x_s - xbar`` in its range; with the
+    equalities it kept (the constrained window keeps them too). ``t`` names the sample in
+    errors; ``check_finite`` also refuses a solve that overflowed."""
+    L = rhs.shape[0] - 1
+    if Ea.shape[0]:  # a singular arrival covariance: x_s - xbar stays in its range
+        rows, right = prior_equalities(Ea, xbar, L + 1)
+        eqs = (rows, right) if eqs is None else (
+            sp.vstack([eqs[0], rows], format="csr"), np.concatenate([eqs[1], right]))
+    if eqs is None:
+        X = np.empty_like(rhs)
+        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
+        if failed >= 0 or (check_finite and not np.all(np.isfinite(X))):
+            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
+                                 "definite; the model's Q (or the arrival covariance) is "
+                                 "too ill-conditioned")
+        return X, eqs
+    # the exact minimizer on the equalities
+    Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), eqs[0],
+                                  np.concatenate([rhs.reshape(-1), eqs[1]]), t)
+    return Z[:rhs.size].reshape(rhs.shape), eqs
+
+
 def solve_window(w: WindowProblem, window: np.ndarray, xbar: np.ndarray,
                  weight: tuple[np.ndarray, np.ndarray], t: int, missing: bool,
                  full: FullWindow) -> tuple[np.ndarray, bool]:
@@ -158,21 +185,7 @@ def solve_window(w: WindowProblem, window: np.ndarray, xbar: np.ndarray,
         _kernels.information_assemble(np.zeros(L, dtype=np.int64), st["Hkk"], st["Hnn"],
                                       st["Hoff"], st["Ju_next"], st["Jy_next"], st["Ju_k"],
                                       st["Jy_k"], y_w, u_w, Pinv, Pinv @ xbar, Hd, Hs, rhs)
-    if Ea.shape[0]:  # a singular arrival covariance: x_s - xbar stays in its range
-        rows, right = prior_equalities(Ea, xbar, L + 1)
-        eqs = (rows, right) if eqs is None else (
-            sp.vstack([eqs[0], rows], format="csr"), np.concatenate([eqs[1], right]))
-    if eqs is None:
-        X = np.empty_like(rhs)
-        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
-        if failed >= 0:
-            raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
-                                 "definite; the model's Q (or the arrival covariance) is "
-                                 "too ill-conditioned")
-    else:  # the exact minimizer on the equalities
-        Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), eqs[0],
-                                      np.concatenate([rhs.reshape(-1), eqs[1]]), t)
-        X = Z[:rhs.size].reshape(rhs.shape)
+    X, eqs = window_minimizer(Hd, Hs, rhs, eqs, Ea, xbar, t)
     if w.constraints is None:
         return X[-1].copy(), False
     bounds = None if missing or L < full.horizon else full.bounds()
