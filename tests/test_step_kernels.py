@@ -130,3 +130,31 @@ def test_rts_converged_stretches_are_copies_of_the_full_step():
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
     # the shortcut did have converged stretches to copy
     assert sum(np.array_equal(Pf[k], Pf[k + 1]) for k in range(N - 1)) > N // 2
+
+
+def test_rts_shortcut_with_s_also_needs_the_same_prediction_covariance():
+    """With S, J[k] reads P(k|k-1) through the cross term: a step whose Pf[k], Pp[k+1] and
+    pattern equal the next step's but whose Pp[k] does not is not a copy (the per-step route,
+    which never copies, gives another J[k])."""
+    import xhat
+
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    C = np.array([[1.0, 0.0], [0.5, 1.0]])
+    m = xhat.LinearModel(A, None, C, Q=[[0.3, 0.05], [0.05, 0.2]], R=[[0.5, 0.1], [0.1, 0.4]],
+                         S=[[0.05, 0.0], [0.0, 0.02]])
+    N = 300
+    y = np.zeros((N, 2))
+    f = xhat.kalman_filter(m, y, x0=np.zeros(2), P0=np.eye(2))
+    Pp, Pf = f.predicted_covariances.copy(), f.filtered_covariances.copy()
+    k = N // 2
+    assert np.array_equal(Pf[k], Pf[k + 1]) and np.array_equal(Pp[k + 1], Pp[k + 2])
+    Pp[k] *= 1.5  # only step k's cross term (and step k - 1's J) read it
+    out = []
+    for per_step in (False, True):
+        mats = [np.ascontiguousarray(np.broadcast_to(X, (N, *X.shape))) if per_step else X[None]
+                for X in (m.A, m.C, m.Ry, m.Sxy)]
+        J, Ps = np.empty((N, 2, 2)), np.empty((N + 1, 2, 2))
+        assert _kernels.rts_covariances_steps(*mats, y, Pp, Pf, J, Ps, 1e-12) == -1
+        out.append((J, Ps))
+    assert not np.array_equal(out[1][0][k], out[1][0][k + 1])
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])

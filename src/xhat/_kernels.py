@@ -433,14 +433,16 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     constant = A.shape[0] == 1 and C.shape[0] == 1 and R.shape[0] == 1 and S.shape[0] == 1
     for k in range(N - 1, -1, -1):
         # A converged stretch (constant model, the same covariances and missing pattern as the
-        # step after): the same inputs give the same bits, so the step is a copy
+        # step after; Pp[k] too, which the cross term of S reads): the same inputs give the
+        # same bits, so the step is a copy
         # (written out: at the kernels' -O1 a helper call per step, with its array views,
         # cost more than the step it saves)
         if constant and k + 2 <= N - 1:
             same = True
             for i in range(n):
                 for j in range(n):
-                    if Pf[k, i, j] != Pf[k + 1, i, j] or Pp[k + 1, i, j] != Pp[k + 2, i, j]:
+                    if Pf[k, i, j] != Pf[k + 1, i, j] or Pp[k + 1, i, j] != Pp[k + 2, i, j] \
+                            or Pp[k, i, j] != Pp[k + 1, i, j]:
                         same = False
             for r in range(p):
                 if math.isnan(y[k, r]) != math.isnan(y[k + 1, r]):
