@@ -122,3 +122,16 @@ def test_report_of_the_lab_on_the_record(record, capsys, monkeypatch):
     assert _lab(tmp_path, "--data", str(tmp_path / "y.csv"), "--report") == 0
     html = (tmp_path / "lab" / "report.html").read_text()
     assert html.lstrip().lower().startswith("<!doctype html") and "y.csv" in html
+
+
+def test_the_table_says_the_expected_nees_and_nis_of_the_models_dimensions(tmp_path, capsys):
+    # The time-averaged NEES and NIS are not divided by n and p: they average n and p.
+    model = xhat.LinearModel(A=[[0.9, 0.1], [0.0, 0.8]], B=[[1.0], [0.5]], C=np.eye(2),
+                             Q=0.1 * np.eye(2), R=np.diag([0.2, 0.3]))
+    write_model(tmp_path / "m.json", model, x0=np.zeros(2), P0=np.eye(2))
+    data = xhat.simulate(model, np.ones((80, 1)), np.zeros(2), seed=3)
+    write_record(tmp_path / "d.csv", Record(u=data.u, y=data.y, x=data.x[:-1]))
+    assert _lab(tmp_path, "--data", str(tmp_path / "d.csv"), "--model",
+                str(tmp_path / "m.json")) == 0
+    printed = capsys.readouterr().out
+    assert "expected n = 2 and p = 2)" in printed and "expected 1)" not in printed

@@ -431,8 +431,11 @@ def format_report(report: LabReport) -> str:
                f"  pole of A - L C = {report.steady.poles[0].real:.4f}")
     out.append("")
     pct = f"{100 * report.level:g} %"
+    # Unnormalized time-averages: the NEES of n states averages n, the NIS of p outputs p.
+    n, p = report.model.n, report.model.p
+    expected = "1" if n == p == 1 else f"n = {n} and p = {p}"
     out.append(f"{'method':<11}{'rmse':>8}{'coverage':>10}{'NEES':>8}{'NIS':>8}{'seconds':>11}"
-               f"  (coverage of the {pct} bounds; NEES, NIS time-averages, expected 1)")
+               f"  (coverage of the {pct} bounds; NEES, NIS time-averages, expected {expected})")
     truth = report.truth
     for m in report.methods:
         out.append(f"{m.name:<11}{_number(m.rmse(truth), 8)}{_stat(m.coverage(truth), 10, 3)}"
