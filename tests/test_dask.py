@@ -324,6 +324,15 @@ def test_per_series_models_dask_inputs_prior_and_shared_P0(fleet):
         assert_bitwise(r, eager)
 
 
+def test_per_series_models_with_a_dask_per_series_P0(fleet):
+    """A per-series P0 as a Dask array (chunked unlike y) goes with its series' chunks, as a
+    NumPy one does, instead of reaching the probe whole as if it were shared."""
+    models, y, u, x0, P0 = fleet
+    eager = xhat.kalman_filter(models, y, u, x0=x0, P0=P0)
+    r = xhat.kalman_filter(models, lazy(y), u, x0=x0, P0=da.from_array(P0, chunks=(1, 4, 3, 3)))
+    assert_bitwise(r, eager)
+
+
 def test_per_series_models_constrained_batch_estimate(fleet):
     models, y, u, x0, P0 = fleet
     y, u, x0 = y[..., :12, :], u[..., :12, :], x0

@@ -159,8 +159,10 @@ def run(func: Callable[..., Any], model: Any, y: Any, u: Any = None, *, x0: Any,
         probe_model = model
     else:  # models are refused or taken as the in-memory per-series run takes them
         probe_model = [next((m for m in models if m.inputs_required), first)]
-        if P0_block is not None:
-            probe_options["P0"] = np.asarray(options["P0"])[(0,) * len(batch)]
+        if P0_block is not None:  # a Dask P0 is not computed here: its chunks check it
+            P0 = options["P0"]
+            probe_options["P0"] = np.eye(first.n) if is_dask(P0) else \
+                np.asarray(P0)[(0,) * len(batch)]
     probe = func(probe_model, np.zeros((1, N, p)), u_probe, x0=x0_probe, **probe_options)
     fields = dict(_arrays(probe))
     if constrained:  # the QP's estimate has no covariances, and its status is the chunks'
@@ -219,8 +221,8 @@ def _models(models: tuple[Any, ...], batch: tuple[int, ...], chunks: Any, da: An
 def _covariances(P0: Any, n: int, batch: tuple[int, ...], chunks: Any, da: Any) -> Any:
     """A per-series ``P0`` of per-series models as a Dask array with ``y``'s batch chunks, or
     None when it is shared (and goes to every chunk as it is)."""
-    if P0 is None or is_dask(P0) or np.ndim(P0) <= 2:
-        return None  # a Dask P0 is refused by name by the probe, as any non-array is
+    if P0 is None or np.ndim(P0) <= 2:
+        return None
     return _per_series(P0, "P0", batch, 2, chunks, da, ("states", "states"))
 
 
