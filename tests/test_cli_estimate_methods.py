@@ -215,3 +215,13 @@ def test_progress_bar_on_a_terminal_only(files, capsys, monkeypatch):
     text = tty.getvalue()
     assert "\rxhat estimate (mhe) [" in text and "2/2" in text
     assert text.endswith("\r")  # erased, so the next line starts clean
+
+
+def test_pictures_and_report_of_a_fixed_gain_run_are_drawn(files, capsys):
+    # Drawn for real: a fixed-gain run reaches xhat.plot as something it reads (it once got a
+    # (means, covariances) tuple, which xhat.plot refused as "expected numbers, got tuple").
+    tmp_path, _ = files
+    assert _estimate(tmp_path, "estimator", "e.csv", "--plots", str(tmp_path / "pics"),
+                     "--report", str(tmp_path / "r.html")) == 0, capsys.readouterr().err
+    assert (tmp_path / "pics" / "estimates.png").read_bytes()[:4] == b"\x89PNG"
+    assert "<svg" in (tmp_path / "r.html").read_text()

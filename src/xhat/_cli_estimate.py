@@ -112,6 +112,15 @@ class Estimate:
     log_likelihood: float | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class FixedGainRun:
+    """A fixed-gain estimator's run as the pictures and the report read a result: its
+    predictions ``means`` (N, n) and their constant covariances (N, n, n)."""
+
+    means: np.ndarray
+    covariances: np.ndarray
+
+
 def _columns(text: str | None, method: str, has_covariances: bool) -> tuple[str, ...]:
     if text is None:
         return ()
@@ -204,8 +213,8 @@ def run_method(method: str, model: Any, y: np.ndarray, u: np.ndarray | None, pri
         means = est.simulate(u0, y, prior["x0"])[:, model.p:]
         cov = np.broadcast_to(est.P, (N, model.n, model.n))
         gains = np.broadcast_to(est.L, (N, model.n, model.p))
-        # the pictures and the report take a fixed-gain run as (means, covariances)
-        return Estimate(means, cov, gains, _innovations(model, means, y, u0), (means, cov))
+        return Estimate(means, cov, gains, _innovations(model, means, y, u0),
+                        FixedGainRun(means, cov))
     if method == "smoother":
         s = xhat.rts_smoother(model, y, u, x0=prior["x0"], P0=prior["P0"])
         return Estimate(s.means, s.covariances, None, None, s)
