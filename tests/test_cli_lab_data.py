@@ -135,3 +135,11 @@ def test_the_table_says_the_expected_nees_and_nis_of_the_models_dimensions(tmp_p
                 str(tmp_path / "m.json")) == 0
     printed = capsys.readouterr().out
     assert "expected n = 2 and p = 2)" in printed and "expected 1)" not in printed
+
+
+def test_a_report_name_that_is_not_html_is_refused_before_anything_is_written(tmp_path,
+                                                                              capsys):
+    assert _lab(tmp_path, "--R", "1", "--report", str(tmp_path / "r.txt")) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("xhat: error: --report ") and ".html" in err
+    assert not (tmp_path / "lab").exists() and not (tmp_path / "r.txt").exists()

@@ -158,6 +158,9 @@ def run(args: argparse.Namespace) -> None:
         report_module = _optional_module("report", "lab_report", "--report")
         inputs = {"--data": args.data, "--model": args.model}
         cli._output(report_path, inputs)
+        # refused now, not after the lab has written its folder
+        if os.path.splitext(report_path)[1].lower() not in (".html", ".htm"):
+            raise DataError(f"--report {report_path}: the report is HTML; give a .html name")
     custom = (args.data is not None or args.model is not None or args.x0 is not None
               or args.P0 is not None or any(getattr(args, k) is not None for k in TANK_OPTIONS))
     stages = len(METHODS) + 2
