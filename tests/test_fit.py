@@ -611,3 +611,30 @@ def test_the_e_steps_shared_posterior_is_the_public_smoother_bit_for_bit(case):
     covs = ref.covariances if ref.covariances.ndim == 3 else ref.covariances[0]
     assert np.array_equal(Ps[0], covs)
     assert loglik == float(np.sum(ref.filter.log_likelihood)) and rejected is None
+
+
+@pytest.mark.parametrize("n", [2, 32])
+def test_the_e_steps_lag_one_sum_is_the_sum_of_products_in_memory_linear_in_the_record(n):
+    """``_em._pair_sum``: ``sum_k Cov([x[k]; x[k+1]])`` with ``Cov(x[k], x[k+1]) = J[k]
+    Ps[k+1]``, built without an (n^2, n^2) intermediate (at n = 32 that is 8 MB for a record
+    of 3 steps, 30 times the inputs)."""
+    import tracemalloc
+
+    from xhat._em import _pair_sum
+
+    rng = np.random.default_rng(2)
+    N = 3
+    Ps, J = rng.standard_normal((N + 1, n, n)), rng.standard_normal((N, n, n))
+    tracemalloc.start()
+    try:
+        out = _pair_sum(Ps, J)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    cross = sum(J[k] @ Ps[k + 1] for k in range(N))
+    np.testing.assert_allclose(out[:n, n:], cross, rtol=1e-12, atol=1e-12 * np.abs(cross).max())
+    np.testing.assert_allclose(out[n:, :n], cross.T, rtol=1e-12,
+                               atol=1e-12 * np.abs(cross).max())
+    np.testing.assert_allclose(out[:n, :n], Ps[:-1].sum(axis=0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[n:, n:], Ps[1:].sum(axis=0), rtol=1e-12, atol=1e-12)
+    assert peak <= 4 * (Ps.nbytes + J.nbytes) + 4096  # (+ a few array headers)

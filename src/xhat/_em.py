@@ -119,6 +119,12 @@ def expected_statistics(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: 
                       rejected)
 
 
+# Up to this many states the lag-one sum is one product of the flattened sequences (faster for
+# small n, where a (n, N n) x (N n, n) product has too little to do per call); beyond it, the
+# flattened product's n^4 cost and memory lose (measured: 6x slower at n = 16).
+_FLAT_PAIRS = 8
+
+
 def _pair_sum(Ps: np.ndarray, J: np.ndarray) -> np.ndarray:
     """``sum_k Cov([x[k]; x[k+1]] | Y)`` from the smoothed covariances Ps (N+1, n, n) and the
     lag-one factors J (N, n, n), ``Cov(x[k], x[k+1] | Y) = J[k] Ps[k+1]``: matrix products
@@ -126,10 +132,16 @@ def _pair_sum(Ps: np.ndarray, J: np.ndarray) -> np.ndarray:
     N, n = J.shape[0], Ps.shape[1]
     flat = Ps.reshape(N + 1, n * n)
     ones = np.ones(N)
-    # sum_k J[k] Ps[k+1]: M[(i, a), (b, j)] = sum_k J[k, i, a] Ps[k+1, b, j] by one product
-    # of the flattened sequences (no copy), then its entries with a = b
-    M = (J.reshape(N, n * n).T @ flat[1:]).reshape(n, n, n, n)
-    c = np.einsum("iaaj->ij", M)
+    if n <= _FLAT_PAIRS:
+        # sum_k J[k] Ps[k+1]: M[(i, a), (b, j)] = sum_k J[k, i, a] Ps[k+1, b, j] by one product
+        # of the flattened sequences (no copy), then its entries with a = b
+        M = (J.reshape(N, n * n).T @ flat[1:]).reshape(n, n, n, n)
+        c = np.einsum("iaaj->ij", M)
+    else:
+        # that product is O(N n^4) work and n^4 memory of which n^3 entries are read: one
+        # (n, N n) x (N n, n) product instead, after one (N, n, n) copy of J, O(N n^3)
+        c = np.ascontiguousarray(J.transpose(1, 0, 2)).reshape(n, N * n) @ \
+            Ps[1:].reshape(N * n, n)
     out = np.empty((2 * n, 2 * n))
     out[:n, :n] = (ones @ flat[:-1]).reshape(n, n)
     out[n:, n:] = (ones @ flat[1:]).reshape(n, n)
