@@ -225,3 +225,24 @@ def test_pictures_and_report_of_a_fixed_gain_run_are_drawn(files, capsys):
                      "--report", str(tmp_path / "r.html")) == 0, capsys.readouterr().err
     assert (tmp_path / "pics" / "estimates.png").read_bytes()[:4] == b"\x89PNG"
     assert "<svg" in (tmp_path / "r.html").read_text()
+
+
+def test_progress_bar_counts_the_pictures_and_the_report(files, monkeypatch):
+    import matplotlib.figure
+
+    import xhat.plot
+
+    def one_figure(model, y, results, **kwargs):  # the stages, not matplotlib's speed
+        fig = matplotlib.figure.Figure(figsize=(1, 1))
+        fig.add_subplot().plot(y[:, 0])
+        return {"record": fig}
+
+    monkeypatch.setattr(xhat.plot, "record_figures", one_figure)
+    tmp_path, _ = files
+    for extra, total in ((["--report", str(tmp_path / "r.html")], 3),
+                         (["--plots", str(tmp_path / "p"), "--report", str(tmp_path / "r.html")],
+                          4)):
+        tty = FakeTTY()
+        monkeypatch.setattr(sys, "stderr", tty)
+        assert _estimate(tmp_path, "kalman", "e.csv", *extra) == 0
+        assert f"{total}/{total}" in tty.getvalue(), (extra, tty.getvalue())

@@ -403,7 +403,7 @@ def run(args: argparse.Namespace) -> None:
         if figures is not None:
             assert plots is not None
             written += _save_figures(plot_module, plots, figures)
-            bar.step("report")
+            bar.step("report" if report_module is not None else "")
         if report_module is not None:
             assert report_path is not None
             command = "xhat " + " ".join(_quote(a) for a in getattr(args, "argv", []))
@@ -412,6 +412,7 @@ def run(args: argparse.Namespace) -> None:
                 results={method: result.result}, command=command, u=u, truth=truth,
                 level=level, verdicts=[v.advice for v in verdicts]))
             written.append(str(report_path))
+            bar.step()
     N = record.y.shape[0]
     summary = [f"xhat: {method}: {N} samples, n = {model.n}"]
     if args.time_column is not None and record.lines is not None:
