@@ -200,7 +200,6 @@ def test_a_fits_candidate_model_equals_the_validated_one():
         fast = model._with_valid_noise(np.array(Q), np.array(R), np.array(S))
         slow = model.replace(Q=Q, R=R, S=S)
         for name in ("A", "B", "C", "D", "Q", "R", "S", "G", "H", "Qx", "Ry", "Sxy"):
-            np.testing.assert_allclose(getattr(fast, name), getattr(slow, name), rtol=1e-15,
-                                       atol=1e-17, err_msg=name)
+            assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
         assert fast.has_noise_inputs == slow.has_noise_inputs
         assert not fast.Q.flags.writeable and not fast.Ry.flags.writeable
