@@ -179,6 +179,21 @@ def test_a_time_column_named_like_an_output_column_is_refused(tmp_path, capsys):
     assert [r[0] for r in _rows(tmp_path / "est.csv")] == ["lower1", "0.0", "1.0", "2.0"]
 
 
+@pytest.mark.parametrize("name, extra", [("xhat", []), ("upper", []),
+                                         ("e", ["--columns", "innovations"])])
+def test_a_time_column_named_like_an_array_of_the_output_is_refused(tmp_path, capsys, name,
+                                                                     extra):
+    # In est.mat the stamps replaced the estimates of that name; in est.json the reverse.
+    log = tmp_path / "log.csv"
+    log.write_text(f"{name},y1\n0,1.5\n1,1.6\n")
+    assert main(["estimate", "--model", str(_model(tmp_path)), "--data", str(log), "--out",
+                 str(tmp_path / "est.mat"), "--time-column", name, "--period", "1",
+                 *extra]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"xhat: error: --time-column {name}: the output has an array")
+    assert not (tmp_path / "est.mat").exists()
+
+
 def test_a_time_column_of_a_matlab_record_is_an_error_not_ignored(tmp_path, capsys):
     data = tmp_path / "d.mat"
     scipy.io.savemat(data, {"y": np.ones((4, 1))})

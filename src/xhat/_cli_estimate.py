@@ -230,12 +230,18 @@ def run_method(method: str, model: Any, y: np.ndarray, u: np.ndarray | None, pri
     return Estimate(r.means, None, None, _innovations(model, r.means, y, u0), r)
 
 
-def _time_column(args: argparse.Namespace, n: int) -> None:
-    """The time column may not take the name of another column of the output."""
+def _time_column(args: argparse.Namespace, n: int, names: tuple[str, ...]) -> None:
+    """The time column may not take the name of another column of the output, nor of an array
+    of the .mat and .json outputs (where it would replace the estimates or be replaced)."""
     from .io import _estimate_columns
 
     name = args.time_column
     columns = _estimate_columns(n, _has_covariances(args))
+    arrays = ["xhat"] + (["lower", "upper"] if _has_covariances(args) else []) + [
+        {"gains": "L", "covariances": "P", "innovations": "e"}[c] for c in names]
+    if name in arrays:
+        raise DataError(f"--time-column {name}: the output has an array {name!r} of its own "
+                        f"({', '.join(arrays)}); rename the time column of {args.data}")
     if name in columns:
         raise DataError(f"--time-column {name}: the output has a column {name!r} of its own "
                         f"({', '.join(columns)}); rename the time column of {args.data}")
@@ -343,7 +349,7 @@ def run(args: argparse.Namespace) -> None:
             raise DataError(f"{args.model}: no key {key!r}; --method {method} takes the prior "
                             f"{' and '.join(needed)} from the model file")
     if args.time_column is not None:
-        _time_column(args, model.n)
+        _time_column(args, model.n, names)
     constraints = _constraints(args, model.n)
     record = read_record(args.data, n=model.n, m=model.m, p=model.p, time=args.time_column,
                          period=period, hold_inputs=args.hold_inputs)
