@@ -638,3 +638,21 @@ def test_the_e_steps_lag_one_sum_is_the_sum_of_products_in_memory_linear_in_the_
     np.testing.assert_allclose(out[:n, :n], Ps[:-1].sum(axis=0), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(out[n:, n:], Ps[1:].sum(axis=0), rtol=1e-12, atol=1e-12)
     assert peak <= 4 * (Ps.nbytes + J.nbytes) + 4096  # (+ a few array headers)
+
+
+def test_a_pooled_fit_returns_a_held_x0_as_given_and_the_filter_reads_it_back():
+    """``NoiseFit.x0`` is (n,) or (S, n) and ``kalman_filter(fit.model, y, x0=fit.x0,
+    P0=fit.P0)`` has the fit's log-likelihood: a shared x0 held fixed in a pooled fit was
+    returned as (1, n), which the filter refuses for S series."""
+    model = xhat.LinearModel([[0.9, 0.1], [0.0, 0.8]], None, np.eye(2), Q=np.eye(2),
+                             R=np.eye(2))
+    y = np.stack([xhat.simulate(model, 200, np.zeros(2), seed=s).y for s in range(3)])
+    start = model.replace(Q=0.5 * np.eye(2))
+    for x0, shape in ((np.zeros(2), (2,)), (np.zeros((3, 2)), (3, 2))):
+        fit = fit_noise(start, y, x0=x0, P0=np.eye(2), pooled=True, standard_errors=False)
+        assert np.shape(fit.x0) == shape
+        again = xhat.kalman_filter(fit.model, y, x0=fit.x0, P0=fit.P0).log_likelihood
+        assert float(np.sum(again)) == pytest.approx(fit.log_likelihood, rel=1e-10)
+    one = fit_noise(start, y[:1], x0=np.zeros((1, 2)), P0=np.eye(2), pooled=True,
+                    standard_errors=False)
+    assert np.shape(one.x0) == (1, 2)

@@ -244,8 +244,11 @@ def fit_noise(
                     lyapunov)
     prior = _Prior(diffuse, P0 if diffuse is not None else None, gate_spec)
     if pooled or not batch:
+        # an x0 held fixed is returned as it was given: one (n,) for every series, or one
+        # per series (also a batch of one)
+        per_series_x0 = bool(batch) and "x0" not in names and np.ndim(x0r) >= 2
         one = _fit(model, blocks, y3, u3, x0s, P0m, method, iterations, float(tol),
-                   standard_errors, bool(batch) and "x0" not in names, prior, callback)
+                   standard_errors, per_series_x0, prior, callback)
         if not one.converged:
             warnings.warn(f"fit_noise: {method} did not converge within {iterations} "
                           f"iterations (tol={tol}); the result is the last iterate, "
