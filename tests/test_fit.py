@@ -656,3 +656,23 @@ def test_a_pooled_fit_returns_a_held_x0_as_given_and_the_filter_reads_it_back():
     one = fit_noise(start, y[:1], x0=np.zeros((1, 2)), P0=np.eye(2), pooled=True,
                     standard_errors=False)
     assert np.shape(one.x0) == (1, 2)
+
+
+def test_a_pooled_x0_fit_from_per_series_starts_is_one_x0_for_every_series():
+    """Pooled, x0 is one mean for all series (the M-step's and the score's); started from one
+    x0 per series, MLE's standard errors broke with a raw ValueError (S n parameters, n
+    steps) and EM and MLE fitted different things."""
+    model = xhat.LinearModel([[0.9, 0.1], [0.0, 0.8]], None, np.eye(2), Q=np.eye(2),
+                             R=np.eye(2))
+    y = np.stack([xhat.simulate(model, 300, np.ones(2), seed=s).y for s in range(3)])
+    start = model.replace(Q=0.5 * np.eye(2))
+    starts = np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 1.0]])
+    fits = {method: fit_noise(start, y, x0=starts, P0=np.eye(2), pooled=True,
+                              fit=("Q", "R", "x0"), method=method, tol=1e-12)
+            for method in ("em", "mle")}
+    for fit in fits.values():
+        assert fit.x0.shape == (2,) and fit.standard_errors["x0"].shape == (2,)
+        assert np.all(np.isfinite(fit.standard_errors["x0"]))
+    np.testing.assert_allclose(fits["em"].x0, fits["mle"].x0,
+                               atol=0.05 * fits["mle"].standard_errors["x0"].max())
+    assert fits["em"].log_likelihood == pytest.approx(fits["mle"].log_likelihood, abs=1e-3)

@@ -137,7 +137,8 @@ def fit_noise(
         (``pooled=True``).
     u : (N, m) or (S, N, m) array_like, optional
     x0 : (n,) or (S, n) array_like
-        Prior mean of ``x[0]``: the start when fitted, else fixed.
+        Prior mean of ``x[0]``: the start when fitted (pooled: one for every series, from
+        the mean of those given), else fixed.
     P0 : (n, n) array_like, "diffuse", "stationary" or xhat.priors.Diffuse
         Prior covariance of ``x[0]``: the start when fitted (positive definite), else fixed;
         or a prior of :mod:`xhat.priors` (x0 may then be omitted: ignored on the diffuse
@@ -234,6 +235,10 @@ def fit_noise(
     stationary = diffuse is None and isinstance(P0, str)
     check_prior(names, method, diffuse is not None, stationary, gate_spec is not None, P0)
     x0s = as_batch_state(x0r, "x0", model.n, batch)
+    if pooled and "x0" in names:
+        # a pooled fit has one x0 for every series (the M-step's and the score's): it starts
+        # from the mean of those given
+        x0s = x0s.mean(axis=0, keepdims=True)
     P0m = as_covariance(P0r, "P0", model.n)
     if method == "als":
         return _als(model, y3, u3, x0s, P0 if isinstance(P0, str) else P0m, names,
