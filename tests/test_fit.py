@@ -676,3 +676,21 @@ def test_a_pooled_x0_fit_from_per_series_starts_is_one_x0_for_every_series():
     np.testing.assert_allclose(fits["em"].x0, fits["mle"].x0,
                                atol=0.05 * fits["mle"].standard_errors["x0"].max())
     assert fits["em"].log_likelihood == pytest.approx(fits["mle"].log_likelihood, abs=1e-3)
+
+
+def test_als_through_fit_noise_with_a_covariance_prior_of_several_states():
+    """``method="als"`` with a matrix P0 of n >= 2: comparing it with "stationary" gave an
+    array (numpy 2), whose truth value was a raw ValueError."""
+    model = xhat.LinearModel([[0.9, 0.1], [0.0, 0.8]], None, np.eye(2), Q=np.eye(2),
+                             R=np.eye(2))
+    y = xhat.simulate(model, 5000, np.zeros(2), seed=1).y
+    P0 = np.array([[1.0, 0.2], [0.2, 0.5]])
+    fit = fit_noise(model.replace(Q=0.5 * np.eye(2)), y, x0=np.zeros(2), P0=P0,
+                    method="als", structure="diagonal")
+    assert fit.method == "als" and np.array_equal(fit.P0, P0)
+    direct = xhat.als.als_fit(model.replace(Q=0.5 * np.eye(2)), y, x0=np.zeros(2), P0=P0,
+                              structure="diagonal")
+    np.testing.assert_array_equal(fit.model.Q, direct.Q)
+    assert fit.log_likelihood == pytest.approx(
+        float(xhat.kalman_filter(fit.model, y, x0=np.zeros(2), P0=P0).log_likelihood),
+        rel=1e-12)

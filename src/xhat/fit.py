@@ -533,7 +533,8 @@ def _als(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x0: np.ndarray, P0:
         y = y if len(y) > 1 else y[0]
         fitted = als_fit(model, y, u, x0=x, P0=P0, fit=names, structure=structures).model
         loglik = float(np.sum(kalman_filter(fitted, y, u, x0=x, P0=P0).log_likelihood))
-        P0_out = stationary_covariance(fitted) if P0 == "stationary" else P0
+        P0_out = stationary_covariance(fitted) if isinstance(P0, str) and P0 == "stationary" \
+            else P0
         return NoiseFit(fitted, loglik, np.array([loglik]), True, 1, "als", None, x, P0_out)
 
     if pooled or not batch:
