@@ -694,3 +694,42 @@ def test_als_through_fit_noise_with_a_covariance_prior_of_several_states():
     assert fit.log_likelihood == pytest.approx(
         float(xhat.kalman_filter(fit.model, y, x0=np.zeros(2), P0=P0).log_likelihood),
         rel=1e-12)
+
+
+def test_q_and_r_by_mle_with_a_nonzero_s_held_fixed():
+    """A fixed nonzero S couples Q and R through the joint covariance of [w; v]: the MLE finds
+    the optimum of the exact likelihood (its finite-difference gradient vanishes there, on the
+    scale of the standard errors) and the truth lies within a few standard errors; EM, which
+    has no closed-form update here, is refused pointing to MLE."""
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    S = np.array([[0.05, 0.0], [0.02, 0.03]])
+    truth = xhat.LinearModel(A, None, [[1.0, 0.5], [0.0, 1.0]], Q=[[0.2, 0.03], [0.03, 0.1]],
+                             R=[[0.3, 0.05], [0.05, 0.2]], S=S)
+    y = xhat.simulate(truth, 8000, np.zeros(2), seed=11).y
+    start = truth.replace(Q=0.5 * np.eye(2), R=np.eye(2))
+    x0, P0 = np.zeros(2), np.eye(2)
+    fit = fit_noise(start, y, x0=x0, P0=P0, method="mle")
+    assert fit.converged
+    np.testing.assert_array_equal(fit.model.S, S)
+
+    def loglik(Q, R):
+        m = truth.replace(Q=Q, R=R)
+        return float(xhat.kalman_filter(m, y, x0=x0, P0=P0).log_likelihood)
+
+    assert fit.log_likelihood >= loglik(truth.Q, truth.R)
+    assert abs(fit.log_likelihood - loglik(fit.model.Q, fit.model.R)) <= 1e-9 * abs(
+        fit.log_likelihood)
+    Q, R = fit.model.Q, fit.model.R
+    for name, i, j in (("Q", 0, 0), ("Q", 0, 1), ("Q", 1, 1), ("R", 0, 0), ("R", 0, 1),
+                       ("R", 1, 1)):
+        se = fit.standard_errors[name][i, j]
+        h = 1e-3 * se
+        E = np.zeros((2, 2))
+        E[i, j] = E[j, i] = 1.0
+        up = loglik(Q + h * E, R) if name == "Q" else loglik(Q, R + h * E)
+        down = loglik(Q - h * E, R) if name == "Q" else loglik(Q, R - h * E)
+        assert abs((up - down) / (2 * h)) * se < 0.05, name  # flat on the scale of its SE
+        true = (truth.Q if name == "Q" else truth.R)[i, j]
+        assert abs((Q if name == "Q" else R)[i, j] - true) <= 4 * se, name
+    with pytest.raises(xhat.ShapeError, match="method='mle'"):
+        fit_noise(start, y, x0=x0, P0=P0, method="em")

@@ -38,7 +38,8 @@ def check_prior(names: tuple[str, ...], method: str, diffuse: bool, stationary: 
 
 
 def check_fit(model: LinearModel, names: tuple[str, ...], structures: dict[str, str],
-               P0: np.ndarray, y3: np.ndarray, pooled: bool, batched: bool) -> None:
+               P0: np.ndarray, y3: np.ndarray, pooled: bool, batched: bool,
+               method: str = "em") -> None:
     """Refuse what cannot be estimated, naming the parameter and the reason."""
     n, p, q = model.n, model.p, model.q
     if "S" in names:
@@ -49,9 +50,10 @@ def check_fit(model: LinearModel, names: tuple[str, ...], structures: dict[str, 
             raise ShapeError(f"structure: with S fitted, Q and R must be 'full' (the joint "
                              f"covariance has no closed-form constrained update); got "
                              f"{structures!r}")
-    elif np.any(model.S) and ({"Q", "R"} & set(names)):
+    elif np.any(model.S) and ({"Q", "R"} & set(names)) and method == "em":
         raise ShapeError("fit: the model has a nonzero S held fixed, with which Q and R have "
-                         "no closed-form update; fit S too (fit=('Q', 'R', 'S')) or give S=0")
+                         "no closed-form EM update; use method='mle', fit S too "
+                         "(fit=('Q', 'R', 'S')) or give S=0")
     for name, M in (("Q", model.Q), ("R", model.R), ("P0", P0)):
         if name in names and np.linalg.eigvalsh(M)[0] <= 1e-12 * np.abs(M).max():
             raise ShapeError(f"{name}: a fitted covariance must start positive definite (EM "

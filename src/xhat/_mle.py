@@ -45,6 +45,9 @@ class Blocks:
     p: int
     # (A, G) of a stationary prior: P0 = A P0 A' + G Q G' moves with Q
     lyapunov: tuple[np.ndarray, np.ndarray] | None = None
+    # a nonzero cross-covariance held fixed: Q and R then enter the likelihood through the
+    # joint covariance [[Q, S], [S', R]], not one by one
+    coupled: bool = False
 
     @property
     def joint(self) -> bool:
@@ -69,10 +72,11 @@ def score_matrices(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarr
     symmetric dX), by Fisher's identity from the E-step's statistics."""
     q, N, M = blocks.q, stats.steps, stats.second_moment
     out: dict[str, np.ndarray] = {}
-    if blocks.joint:
+    if blocks.joint or blocks.coupled:
         G = _gaussian_score(np.block([[params["Q"], params["S"]],
                                       [params["S"].T, params["R"]]]), M, N)
-        out.update(Q=G[:q, :q], R=G[q:, q:], S=2.0 * G[:q, q:])
+        scores = dict(Q=G[:q, :q], R=G[q:, q:], S=2.0 * G[:q, q:])
+        out.update({k: v for k, v in scores.items() if k in blocks.fit})
     else:
         if "Q" in blocks.fit:
             out["Q"] = _gaussian_score(params["Q"], M[:q, :q], N)
@@ -116,7 +120,7 @@ def q_function(blocks: Blocks, stats: Statistics, params: dict[str, np.ndarray])
             return -np.inf
         return -0.5 * (count * logdet + float(np.trace(np.linalg.solve(Sigma, Mx))))
 
-    if blocks.joint:
+    if blocks.joint or blocks.coupled:
         total += gaussian(_joint(params), M, N)
     else:
         if "Q" in blocks.fit:

@@ -147,7 +147,9 @@ def fit_noise(
     method : {"em", "mle", "als"}
     fit : sequence of str
         Any of "Q", "R", "S", "x0", "P0". S is fitted jointly with Q and R (the joint
-        covariance of ``[w; v]``), all "full". P0 needs several series, pooled.
+        covariance of ``[w; v]``), all "full". A nonzero S held fixed couples Q and R
+        through that joint covariance: ``"mle"`` fits them (EM has no closed-form update
+        then and is refused). P0 needs several series, pooled.
     structure : {"full", "diagonal", "scalar"} or dict
         "diagonal" fits the variances only, "scalar" a multiple of the given matrix; a dict
         gives it per matrix name (Q, R, P0), "full" for the ones it omits.
@@ -243,10 +245,10 @@ def fit_noise(
     if method == "als":
         return _als(model, y3, u3, x0s, P0 if isinstance(P0, str) else P0m, names,
                     structures, batch, pooled)
-    check_fit(model, names, structures, P0m, y3, pooled, bool(batch))
+    check_fit(model, names, structures, P0m, y3, pooled, bool(batch), method)
     lyapunov = (model.A, model.G) if stationary and "Q" in names else None
     blocks = Blocks(names, structures, dict(Q=model.Q, R=model.R, P0=P0m), model.q, model.p,
-                    lyapunov)
+                    lyapunov, coupled="S" not in names and bool(np.any(model.S)))
     prior = _Prior(diffuse, P0 if diffuse is not None else None, gate_spec)
     if pooled or not batch:
         # an x0 held fixed is returned as it was given: one (n,) for every series, or one
@@ -345,8 +347,10 @@ def _fit(model: LinearModel, blocks: Blocks, y3: np.ndarray, u3: np.ndarray, x0:
 
     def evaluate(params: dict[str, np.ndarray], data: np.ndarray = y3,
                  gate: Any = prior.gate) -> Statistics:
-        stats = expected_statistics(_model(model, params, names, candidate=True), data, u3,
-                                    params["x0"],
+        # (with a fixed nonzero S, Q and R from their own factors may make the joint
+        # covariance indefinite: such a candidate is validated, and refused as a step too far)
+        stats = expected_statistics(_model(model, params, names, candidate=not blocks.coupled),
+                                    data, u3, params["x0"],
                                     params["P0"], diffuse=prior.diffuse, gate=gate)
         if callback is not None:
             callback(stats.log_likelihood)
