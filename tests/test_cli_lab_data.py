@@ -143,3 +143,26 @@ def test_a_report_name_that_is_not_html_is_refused_before_anything_is_written(tm
     err = capsys.readouterr().err
     assert err.startswith("xhat: error: --report ") and ".html" in err
     assert not (tmp_path / "lab").exists() and not (tmp_path / "r.txt").exists()
+
+
+def test_a_record_with_gaps_runs_every_method_that_can_skip_a_measurement(record, capsys):
+    """The Kalman filter, full information and MHE take the gaps (equal to the library on the
+    same record); the fixed-gain methods say why they did not run, in the table and in
+    summary.json, instead of failing the whole lab."""
+    tmp_path, data = record
+    y = data.y.copy()
+    y[[7, 8, 20]] = np.nan
+    write_record(tmp_path / "g.csv", Record(u=data.u, y=y, x=data.x[:-1]))
+    assert _lab(tmp_path, "--data", str(tmp_path / "g.csv")) == 0
+    printed = capsys.readouterr().out
+    for name in ("steady", "estimator", "lmi"):
+        line = next(s for s in printed.splitlines() if s.startswith(f"{name:<11}"))
+        assert "not run: a fixed gain cannot skip" in line
+    summary = json.loads((tmp_path / "lab" / "summary.json").read_text())
+    assert summary["methods"]["lmi"] == {"skipped": "missing measurements"}
+    m = xhat.tank()
+    kf = xhat.kalman_filter(m, y, data.u, x0=10.0, P0=0.2)
+    rmse = float(np.sqrt(np.mean((kf.predicted_means[:-1] - data.x[:-1]) ** 2)))
+    assert summary["methods"]["kalman"]["rmse"] == pytest.approx(rmse, rel=1e-12)
+    assert summary["methods"]["batch"]["rmse"] is not None
+    assert summary["methods"]["mhe"]["rmse"] is not None

@@ -51,6 +51,8 @@ class MethodResult:
     predictor: bool
     seconds: float
     level: float
+    # why the method did not run on this record (its means are NaN), or None
+    skipped: str | None = None
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The ``level`` confidence bounds (NaN when there are no covariances)."""
@@ -60,8 +62,9 @@ class MethodResult:
         return confidence_bounds(self.means, self.covariances, self.level)
 
     def rmse(self, truth: np.ndarray | None) -> float | None:
-        """Root-mean-square error against the true states (None when they are unknown)."""
-        if truth is None:
+        """Root-mean-square error against the true states (None when they are unknown, or
+        when the method did not run)."""
+        if truth is None or self.skipped is not None:
             return None
         return float(np.sqrt(np.mean((self.means - truth) ** 2)))
 
@@ -175,6 +178,9 @@ def _mhe(model: LinearModel, data: Trajectory, prior: Prior):
     P = kalman_filter(model, data.y, data.u, x0=prior.x0, P0=prior.P0).predicted_covariances
     return r.means[:-1], P[:-1]
 
+
+# the methods with a fixed gain, which cannot run on a record with missing measurements
+FIXED_GAIN = frozenset({"steady", "estimator", "lmi"})
 
 # name, description, predictor?, function; later sections append here and nowhere else.
 METHODS: list[tuple[str, str, bool, Method]] = [
@@ -389,9 +395,19 @@ def _run(model: LinearModel, data: Trajectory, prior: Prior, level: float, seed:
          source: str, progress: Callable[[str], None] | None) -> LabReport:
     say = progress or (lambda stage: None)
     filt = kalman_filter(model, data.y, data.u, x0=prior.x0, P0=prior.P0)
+    gaps = bool(np.isnan(data.y).any())
     methods = []
     for name, description, predictor, fn in METHODS:
         say(name)
+        if gaps and name in FIXED_GAIN:
+            # a fixed gain has no answer for a missing measurement: the other methods take
+            # the record, these say why they did not run
+            means = np.full((len(data.y), model.n), np.nan)
+            methods.append(MethodResult(name, description.format(horizon=prior.horizon)
+                                        + "; not run: a fixed gain cannot skip the record's "
+                                        "missing measurements", means, None, predictor,
+                                        float("nan"), level, skipped="missing measurements"))
+            continue
         (means, cov), seconds = _timed(lambda fn=fn: fn(model, data, prior))
         methods.append(MethodResult(name, description.format(horizon=prior.horizon), means,
                                     cov, predictor, seconds, level))
@@ -440,7 +456,8 @@ def format_report(report: LabReport) -> str:
     for m in report.methods:
         out.append(f"{m.name:<11}{_number(m.rmse(truth), 8)}{_stat(m.coverage(truth), 10, 3)}"
                    f"{_stat(m.nees(truth), 8, 3)}{_stat(m.nis(report.model, report.data), 8, 3)}"
-                   f"{m.seconds:11.2e}  {m.description}")
+                   + (f"{'-':>11}" if m.skipped else f"{m.seconds:11.2e}")
+                   + f"  {m.description}")
     if report.record_tests:
         out += ["", "Consistency of the Kalman filter on this record, 99 % bounds:"]
         out += [_test_line(key, test) for key, test in report.record_tests.items()]
@@ -451,7 +468,8 @@ def format_report(report: LabReport) -> str:
             f"{'method':<11}{'rmse':>9}{'min est':>10}{'seconds':>11}"]
     for m in report.drain_methods:
         out.append(f"{m.name:<11}{m.rmse(report.drain_truth):9.4f}{m.means.min():10.4f}"
-                   f"{m.seconds:11.2e}  {m.description}")
+                   + (f"{'-':>11}" if m.skipped else f"{m.seconds:11.2e}")
+                   + f"  {m.description}")
     return "\n".join(out)
 
 
@@ -502,7 +520,8 @@ def summary(report: LabReport) -> dict:
         "riccati": riccati_rows(report),
         "steady_state": {"L": report.steady.L.tolist(), "P": report.steady.P.tolist()},
         "methods": {
-            m.name: {"rmse": m.rmse(truth),
+            m.name: {"skipped": m.skipped} if m.skipped is not None else {
+                     "rmse": m.rmse(truth),
                      "coverage": _statistic(m.coverage(truth)),
                      "seconds": m.seconds,
                      "nees": _test_json(m.nees(truth)),
