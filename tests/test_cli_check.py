@@ -114,3 +114,16 @@ def test_python_dash_m_xhat(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "xhat", "--version"], capture_output=True,
                           text=True, cwd=tmp_path)
     assert proc.returncode == 0 and proc.stdout.strip() == f"xhat {xhat.__version__}"
+
+
+def test_a_sensor_that_measured_nothing_is_said_so_and_the_others_are_tested(tmp_path,
+                                                                            capsys):
+    data = xhat.simulate(TRUE, np.zeros((400, 0)), X0, seed=8)
+    y = data.y.copy()
+    y[:, 1] = np.nan  # y2 dead for the whole record
+    write_record(tmp_path / "d.csv", Record(u=data.u, y=y))
+    assert _check(tmp_path, TRUE) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "; consistent" in lines[0]
+    assert lines[1].startswith("  y1: consistent")
+    assert lines[2] == "  y2: not tested: fewer than 2 measurements of it in the record"

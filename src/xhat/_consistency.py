@@ -24,18 +24,29 @@ class SensorVerdict:
     """The tests of one sensor's innovations and the one-line reading of them."""
 
     sensor: str
-    nis: ConsistencyTest
-    whiteness: ConsistencyTest
+    nis: ConsistencyTest | None  # None: the sensor measured too little to be tested
+    whiteness: ConsistencyTest | None
     advice: str
 
     @property
     def consistent(self) -> bool:
-        """Whether both tests passed."""
+        """Whether both tests passed (a sensor with too few measurements to test counts as
+        consistent: nothing speaks against it)."""
+        if self.nis is None or self.whiteness is None:
+            return True
         return bool(self.nis.passed and self.whiteness.passed)
 
 
 def _lags(N: int) -> int:
     return max(1, min(20, N - 1))
+
+
+# fewer measurements of a sensor than this leave nothing to test (whiteness needs a lag)
+FEWEST = 2
+
+
+def _testable(filt: KalmanResult, j: int) -> bool:
+    return int(np.count_nonzero(~np.isnan(filt.innovations[:, j]))) >= FEWEST
 
 
 def _one(filt: KalmanResult, j: int, confidence: float) -> tuple[ConsistencyTest,
@@ -62,7 +73,8 @@ def record_tests(filt: KalmanResult, level: float = 0.99) -> dict[str, Consisten
     """
     out: dict[str, ConsistencyTest] = {}
     for j in range(filt.innovations.shape[-1]):
-        out[f"NIS y{j + 1}"], out[f"whiteness y{j + 1}"] = _one(filt, j, level)
+        if _testable(filt, j):  # (a sensor that measured nothing has nothing to test)
+            out[f"NIS y{j + 1}"], out[f"whiteness y{j + 1}"] = _one(filt, j, level)
     return out
 
 
@@ -120,6 +132,10 @@ def sensor_verdicts(filt: KalmanResult, level: float = 0.95,
     names = tuple(f"y{j + 1}" for j in range(p)) if names is None else names
     out = []
     for j in range(p):
+        if not _testable(filt, j):
+            out.append(SensorVerdict(names[j], None, None, f"{names[j]}: not tested: fewer "
+                                     f"than {FEWEST} measurements of it in the record"))
+            continue
         nis, white = _one(filt, j, level)
         out.append(SensorVerdict(names[j], nis, white, _advice(names[j], nis, white)))
     return out
