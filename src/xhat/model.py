@@ -231,11 +231,7 @@ class LinearModel:
         for key, value in (("Q", Q), ("R", R), ("S", S)):
             object.__setattr__(new, key, value)
         if self.has_noise_inputs:
-            G, H = self.G, self.H
-            Qx = G @ Q @ G.T
-            HS = H @ S
-            Ry = R + H @ Q @ H.T + HS + HS.T
-            derived = (0.5 * (Qx + Qx.T), 0.5 * (Ry + Ry.T), G @ (Q @ H.T + S))
+            derived = _noise_covariances(self.G, self.H, Q, R, S, validate=False)
         else:  # the same objects, as the constructor makes them (has_noise_inputs reads it)
             derived = (Q, R, S)
         for key, value in zip(("Qx", "Ry", "Sxy"), derived, strict=True):
@@ -693,15 +689,18 @@ def _positive_scalar(value: Any, name: str) -> float:
 
 
 def _noise_covariances(G: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                       S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       S: np.ndarray, *, validate: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``G Q G'``, ``R + H Q H' + H S + S' H'`` and ``G Q H' + G S``: the covariances of the
-    state noise ``G w`` and the output noise ``H w + v`` (MATLAB's ``kalman`` equations)."""
+    state noise ``G w`` and the output noise ``H w + v`` (MATLAB's ``kalman`` equations);
+    the output noise's checked positive definite unless the caller vouches for it."""
     Qx = G @ Q @ G.T
     HS = H @ S
     Ry = R + H @ Q @ H.T + HS + HS.T
-    Ry = as_covariance(0.5 * (Ry + Ry.T),
-                       "R + H Q H' + H S + S' H' (the covariance of the output noise H w + v)",
-                       len(R), positive=True)
+    Ry = 0.5 * (Ry + Ry.T)
+    if validate:
+        Ry = as_covariance(Ry, "R + H Q H' + H S + S' H' (the covariance of the output "
+                           "noise H w + v)", len(R), positive=True)
     return 0.5 * (Qx + Qx.T), Ry, G @ (Q @ H.T + S)
 
 
