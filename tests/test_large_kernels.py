@@ -91,3 +91,61 @@ def test_the_blas_smoother_pass_is_the_loop_pass(n, p, missing, cross):
     J, Ps = np.empty((N, n, n)), np.empty((N + 1, n, n))
     assert _large_kernels.rts_covariances(model.A, model.C, model.Ry, model.Sxy, mask, Pz, Pf,
                                           J, Ps, 1e-10) == 5
+
+
+_MEANS_FROM = _large_kernels.MEANS_FROM
+
+
+def _means_both_ways(monkeypatch, model, y, u, x0, **options):
+    """The filter with a large model's converged tail through BLAS, and through the loops."""
+    out = []
+    for start in (_MEANS_FROM, 10**9):
+        monkeypatch.setattr(_large_kernels, "MEANS_FROM", start)
+        out.append(xhat.kalman_filter(model, y, u, x0=x0, P0=np.eye(model.n), **options))
+    return out
+
+
+@pytest.mark.parametrize("n, p, m, cross", [(12, 5, 2, True), (16, 8, 0, False),
+                                            (20, 1, 3, True)])
+def test_the_blas_tail_of_the_means_is_the_loop_tail(monkeypatch, n, p, m, cross):
+    rng = np.random.default_rng(7 + n)
+    model = random_model(rng, n, p, m, cross=cross)
+    series = [record(model, 400, seed) for seed in range(3)]
+    y = np.stack([s[1] for s in series])
+    u = np.stack([s[2] for s in series]) if m else None
+    x0 = rng.standard_normal((3, n))
+    blas, loops = _means_both_ways(monkeypatch, model, y, u, x0)
+    for key in ("predicted_means", "filtered_means", "innovations"):
+        a, b = getattr(loops, key), getattr(blas, key)
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * np.max(np.abs(a)), err_msg=key)
+    np.testing.assert_allclose(blas.log_likelihood, loops.log_likelihood, rtol=1e-12)
+    assert not np.array_equal(blas.filtered_means, loops.filtered_means)  # two routes ran
+    # only the means kept: the same estimates without the innovations
+    means, _ = _means_both_ways(monkeypatch, model, y, u, x0, store="means")
+    np.testing.assert_array_equal(means.filtered_means, blas.filtered_means)
+
+
+def test_a_gap_in_a_converged_tail_keeps_the_loops(monkeypatch):
+    # gains that converged on a complete pattern, applied to a record with a late gap: the
+    # loops skip the missing output, which the tail's matrix products cannot
+    import importlib
+
+    kalman = importlib.import_module("xhat.kalman")
+    rng = np.random.default_rng(11)
+    model = random_model(rng, 12, 4, 0)
+    _, y, _ = record(model, 300, 2)
+    y[250, 1] = np.nan
+    cov = kalman.covariance_sequence(model, np.eye(12), np.ones((0, 4), dtype=bool), 300)
+    assert cov.K < 250
+    out = []
+    for start in (_MEANS_FROM, 10**9):
+        monkeypatch.setattr(_large_kernels, "MEANS_FROM", start)
+        xp, xf = np.empty((1, 301, 12)), np.empty((1, 300, 12))
+        loglik = np.empty(1)
+        _filter_kernels.means_pass(model.A, model.B, model.C, model.D, cov.G, cov.M, cov.W,
+                                   cov.logdet, cov.K, y[None], np.zeros((1, 300, 0)),
+                                   np.zeros((1, 12)), xp, xf, np.empty((1, 0, 4)), loglik, True)
+        out.append((xp, xf, loglik))
+    for a, b in zip(*out, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.all(np.isfinite(out[0][0]))

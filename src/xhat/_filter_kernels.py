@@ -387,16 +387,24 @@ def means_pass(A, B, C, D, G, M, W, logdet, K, y, u, x0, xp, xf, innov, loglik, 
     A, B, C and D are constant (2-D) or per step (``as_steps``). A long converged tail of a
     small model runs in ``_steady_tail``'s kernel compiled for its sizes (the same bits).
     """
+    from . import _large_kernels  # (which imports this module)
+
     nser, N, p = y.shape
+    n = A.shape[0]
     start = max(K - 1, 0)
-    tail = A.ndim == 2 and B.ndim == 2 and C.ndim == 2 and D.ndim == 2 and start < N and \
-        _steady_tail.use_tail(A.shape[0], p, B.shape[1], nser * (N - start))
+    constant = A.ndim == 2 and B.ndim == 2 and C.ndim == 2 and D.ndim == 2 and start < N
+    tail = constant and _steady_tail.use_tail(n, p, B.shape[1], nser * (N - start))
+    # a larger model's converged tail through BLAS, when nothing in it is missing
+    blas = constant and not tail and n >= _large_kernels.MEANS_FROM and \
+        not np.isnan(y[:, start:]).any()
     means_pass_steps(as_steps(A), as_steps(B), as_steps(C), as_steps(D), G, M, W, logdet, K,
-                     y, u, x0, xp, xf, innov, loglik, keep_filtered, start if tail else N)
-    if tail:
+                     y, u, x0, xp, xf, innov, loglik, keep_filtered,
+                     start if tail or blas else N)
+    if tail or blas:
         j = K - 1
-        _steady_tail.steady_tail(A, B, C, D, G[j], M[j], W[j], logdet[j], y, u, xp, xf, innov,
-                                 loglik, start, keep_filtered)
+        finish = _steady_tail.steady_tail if tail else _large_kernels.steady_means
+        finish(A, B, C, D, G[j], M[j], W[j], logdet[j], y, u, xp, xf, innov, loglik, start,
+               keep_filtered)
 
 
 @_jit

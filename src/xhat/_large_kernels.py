@@ -3,28 +3,37 @@
 ``_filter_kernels.covariance_pass`` writes small dense algebra out as loops: no call overhead,
 the fastest for a few states. Its cost grows as ``n^3 + n^2 p^2`` per step in scalar loops, and
 a record with gaps cannot stop at convergence, so a model of dozens of states with missing
-measurements spent milliseconds a step. This pass computes the same recursion with matrix
-products that numba hands to BLAS (tens of GFlop/s), in the standard form
+measurements spent milliseconds a step. This pass computes the same recursion with BLAS and
+LAPACK (``_blas``), in the standard form
 
-    Pf = P - M_o (P C_o')',     P+ = A Pf A' + Q - A M_o S_o' - S_o (A M_o)' - S_o Re_o^-1 S_o'
+    Pf = P - M (C P),     P+ = A Pf A' + Q - A M S' - S (A M)' - S W S',
+
+    W = Re_o^-1 padded with zeros at the missing rows and columns,  M = (C P)' W,
 
 which equals the Joseph forms of the small kernel in exact arithmetic, at ``2 n^3 + O(n^2 p)``
-per step. Its checks are the small kernel's: a variance that has lost all but six digits to
-cancellation, relative to the sizes of the terms it was summed from (here bounds of them, and
+per step. A step allocates nothing: every product is written into a buffer of the pass or
+straight into the outputs, and the zero-padded W turns the observed rows' products into
+products of all p rows (no gathering of the observed columns of each matrix, no scattering of
+the gains back). Its checks are the small kernel's: a variance that has lost all but six digits
+to cancellation, relative to the sizes of the terms it was summed from (here bounds of them, and
 with the gain's error to first order, as the standard form needs), stops the pass and asks for
 the square-root form.
 """
-
 from __future__ import annotations
 
 import math
 
 import numpy as np
 
-from ._filter_kernels import LOST_RTOL
+from ._blas import gemm, potrf, potri, routines, threads
+from ._filter_kernels import LOG_2PI, LOST_RTOL
 from ._kernels import as_steps, at_step, kernel_jit, relative_change, settled, spd_inverse
 
 _jit = kernel_jit()
+
+# From this many states on, a converged tail's means run through BLAS (``steady_means``): below
+# it the loops of ``_filter_kernels.means_pass_steps`` are as fast (measured).
+MEANS_FROM = 12
 
 
 def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
@@ -36,27 +45,42 @@ def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
                                  Pp, Pf, G, M, Re, W, logdet)
 
 
-@_jit
 def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
                           Pp, Pf, G, M, Re, W, logdet):
     """``covariance_pass`` with step k's matrices, each (N or 1, ., .); as the loop kernel's
     ``covariance_pass_steps``, only a model with every matrix constant stops at convergence."""
+    with threads(Pp.shape[1]):
+        return _covariance_pass(routines(), A, C, Q, R, S, P0, observed, last_missing, N,
+                                Pp, Pf, G, M, Re, W, logdet)
+
+
+@_jit
+def _covariance_pass(blas, A, C, Q, R, S, P0, observed, last_missing, N,
+                     Pp, Pf, G, M, Re, W, logdet):
     n = Pp.shape[1]
     p = Re.shape[1]
     constant = (A.shape[0] == 1 and C.shape[0] == 1 and Q.shape[0] == 1 and R.shape[0] == 1
                 and S.shape[0] == 1)
     cap = logdet.shape[0]
     all_observed = observed.shape[0] == 0
-    # the transposes (and whether w and v are correlated) once for a constant matrix
+    correlated = _nonzero(S[0])
+    # every temporary once: a step allocates nothing
+    obs = np.empty(p, np.int64)
+    CP = np.empty((p, n))  # C P, the transpose of P C'
+    # row-major X Y' runs through BLAS's slowest kernel: the transposes are formed instead
     At = np.ascontiguousarray(A[0].T)
     Ct = np.ascontiguousarray(C[0].T)
-    correlated = _nonzero(S[0])
-    P = P0.copy()
-    obs = np.empty(p, np.int64)
-    Reo = np.empty((p, p))
-    Lw = np.empty((p, p))
-    Rinv = np.empty((p, p))
-    root = np.empty(n)
+    Reo = np.empty((p, p))  # Re of the observed rows, then its inverse
+    diag = np.empty(p)
+    AM = np.empty((n, p))
+    SW = np.empty((n, p))
+    T = np.empty((n, n))
+    T2 = np.empty((n, n))
+    root = np.empty((n, 1))
+    bound = np.empty((n, 1))
+    absA = np.abs(A[0])
+    info = np.zeros(1, np.int32)
+    Pp[0] = P0
     change = math.inf
     for k in range(cap):
         Ak = at_step(A, k)
@@ -64,100 +88,112 @@ def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
         Qk = at_step(Q, k)
         Rk = at_step(R, k)
         Sk = at_step(S, k)
-        if k > 0:
-            if A.shape[0] > 1:
-                At = np.ascontiguousarray(Ak.T)
-            if C.shape[0] > 1:
-                Ct = np.ascontiguousarray(Ck.T)
-            if S.shape[0] > 1:
-                correlated = _nonzero(Sk)
-        Pp[k] = P
+        if k > 0 and S.shape[0] > 1:
+            correlated = _nonzero(Sk)
+        if k > 0 and A.shape[0] > 1:
+            absA = np.abs(Ak)
+            At[:] = Ak.T
+        if k > 0 and C.shape[0] > 1:
+            Ct[:] = Ck.T
+        P = Pp[k]
         no = np.int64(0)  # not Literal[int](0): one specialization of the callees
         for r in range(p):
             if all_observed or observed[k, r]:
                 obs[no] = r
                 no += 1
-        PCt = P @ Ct
-        Re[k] = Ck @ PCt + Rk
+        gemm(blas, False, False, p, n, n, 1.0, Ck, P, 0.0, CP)
+        Rek = Re[k]
+        Rek[:] = Rk
+        gemm(blas, False, False, p, p, n, 1.0, CP, Ct, 1.0, Rek)
         for a in range(no):
             for b in range(no):
-                Reo[a, b] = Re[k, obs[a], obs[b]]
-        ld = spd_inverse(Reo, no, Lw, Rinv)
-        if math.isnan(ld):
+                Reo[a, b] = Rek[obs[a], obs[b]]
+            diag[a] = Reo[a, a]
+        potrf(blas, no, Reo, info)
+        if info[0] != 0:
             return k, k
-        logdet[k] = ld
-        W[k] = 0.0
+        ld = 0.0
         for a in range(no):
-            for b in range(no):
-                W[k, obs[a], obs[b]] = Rinv[a, b]
-        PCo = np.empty((n, no))
-        So = np.empty((n, no))
-        for i in range(n):
-            for a in range(no):
-                PCo[i, a] = PCt[i, obs[a]]
-                So[i, a] = Sk[i, obs[a]]
-        Ri = np.ascontiguousarray(Rinv[:no, :no])
-        Mo = PCo @ Ri
-        AM = Ak @ Mo
-        SR = So @ Ri
-        G[k] = 0.0
-        M[k] = 0.0
-        for i in range(n):
-            for b in range(no):
-                G[k, i, obs[b]] = AM[i, b] + SR[i, b]
-                M[k, i, obs[b]] = Mo[i, b]
-        # Pf = P - M_o PC_o'; its entries' rounding is relative to |P| + |M_o| |PC_o'|, and an
-        # error dM ~ eps cond(Re_o) |M| of the gain enters to first order in this form: it must
-        # leave six digits too
-        T = P - Mo @ PCo.T
+            ld += math.log(Reo[a, a])
+        logdet[k] = 2.0 * ld
+        potri(blas, no, Reo, info)
+        if info[0] != 0:
+            return k, k
+        # W is Re_o^-1 padded with zeros at the missing rows and columns: the products below
+        # with all p columns are those of the observed ones, with exact zeros at the others
+        Wk = W[k]
+        Wk[:] = 0.0
         cond = 0.0
         for a in range(no):
-            cond = max(cond, Reo[a, a] * Rinv[a, a])
-        for i in range(n):
-            for j in range(n):
-                Pf[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+            cond = max(cond, diag[a] * Reo[a, a])
+            for b in range(a + 1):
+                Wk[obs[a], obs[b]] = Reo[a, b]
+                Wk[obs[b], obs[a]] = Reo[a, b]
+        Mk = M[k]
+        Gk = G[k]
+        gemm(blas, True, False, n, p, p, 1.0, CP, Wk, 0.0, Mk)
+        gemm(blas, False, False, n, p, n, 1.0, Ak, Mk, 0.0, Gk)
+        if correlated:
+            AM[:] = Gk
+            gemm(blas, False, False, n, p, p, 1.0, Sk, Wk, 0.0, SW)
+            gemm(blas, False, False, n, p, p, 1.0, Sk, Wk, 1.0, Gk)
+        # Pf = P - M PC'; its entries' rounding is relative to |P| + |M| |PC'|, and an error
+        # dM ~ eps cond(Re_o) |M| of the gain enters to first order in this form: it must leave
+        # six digits too
+        Pfk = Pf[k]
+        gemm(blas, False, False, n, n, p, 1.0, Mk, CP, 0.0, T)
+        _symmetric_sum(n, P, -1.0, T, Pfk)
         for i in range(n):
             terms = 0.0
-            for a in range(no):
-                terms += abs(Mo[i, a] * PCo[i, a])
+            for a in range(p):
+                terms += abs(Mk[i, a] * CP[a, i])
             size = abs(P[i, i]) + (1.0 + cond) * terms
-            if not Pf[k, i, i] >= LOST_RTOL * size:
+            if not Pfk[i, i] >= LOST_RTOL * size:
                 return k, -2 - k
-        T = (Ak @ Pf[k]) @ At + Qk
+        # P+ = A Pf A' + Q - A M S' - S (A M)' - S W S'
+        Pn = Pp[k + 1]
+        gemm(blas, False, False, n, n, n, 1.0, Ak, Pfk, 0.0, T)
+        gemm(blas, False, False, n, n, n, 1.0, T, At, 0.0, T2)
         if correlated and no:
-            T -= AM @ So.T
-            T -= So @ AM.T
-            T -= SR @ So.T
-        for i in range(n):
-            for j in range(n):
-                P[i, j] = 0.5 * (T[i, j] + T[j, i])
+            gemm(blas, False, True, n, n, p, -1.0, AM, Sk, 1.0, T2)
+            gemm(blas, False, True, n, n, p, -1.0, Sk, AM, 1.0, T2)
+            gemm(blas, False, True, n, n, p, -1.0, SW, Sk, 1.0, T2)
+        _symmetric_sum(n, Qk, 1.0, T2, Pn)
         # (A Pf A')_ii is summed from terms bounded by (sum_a |A_ia| sqrt(Pf_aa))^2 (Pf is
         # positive semi-definite: |Pf_ab| <= sqrt(Pf_aa Pf_bb))
         for a in range(n):
-            root[a] = math.sqrt(max(Pf[k, a, a], 0.0))
+            root[a, 0] = math.sqrt(max(Pfk[a, a], 0.0))
+        gemm(blas, False, False, n, 1, n, 1.0, absA, root, 0.0, bound)
         for i in range(n):
-            s = 0.0
-            for a in range(n):
-                s += abs(Ak[i, a]) * root[a]
-            size = s * s + abs(Qk[i, i])
+            size = bound[i, 0] * bound[i, 0] + abs(Qk[i, i])
             if correlated:
-                for b in range(no):
-                    size += 2.0 * abs(AM[i, b] * So[i, b]) + abs(SR[i, b] * So[i, b])
-            if not P[i, i] >= LOST_RTOL * size:
+                for b in range(p):
+                    size += 2.0 * abs(AM[i, b] * Sk[i, b]) + abs(SW[i, b] * Sk[i, b])
+            if not Pn[i, i] >= LOST_RTOL * size:
                 return k, -2 - k
         if constant:
             previous = change
             # no stop before the last gap: its changes are not needed until the step before
             if k >= last_missing:
-                change = relative_change(P, Pp[k])
-            cycle = relative_change(P, Pp[k - 1]) if k > last_missing else math.inf
+                change = relative_change(Pn, P)
+            cycle = relative_change(Pn, Pp[k - 1]) if k > last_missing else math.inf
             if k > last_missing and settled(change, previous, cycle):
-                Pp[k + 1] = Pp[k]
+                Pp[k + 1] = P
                 return k + 1, -1
         if k + 1 == N:
-            Pp[k + 1] = P
             return k + 1, -1
     return -1, -1
+
+
+@_jit
+def _symmetric_sum(n, base, sign, X, out):
+    """``out = base + sign (X + X') / 2``, exactly symmetric, ``base`` symmetric: one pass
+    instead of a copy, a product accumulated into it and a symmetrization."""
+    for i in range(n):
+        for j in range(i + 1):
+            v = base[i, j] + sign * (0.5 * (X[i, j] + X[j, i]))
+            out[i, j] = v
+            out[j, i] = v
 
 
 @_jit
@@ -178,8 +214,9 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     where the loop kernel's last product alone is ``n^4``. The matrices are constant (2-D) or
     per step (``as_steps``).
     """
-    return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y, Pp,
-                                 Pf, Jk, Ps, rtol)
+    with threads(Pf.shape[1]):
+        return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y,
+                                     Pp, Pf, Jk, Ps, rtol)
 
 
 @_jit
@@ -257,3 +294,78 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
             for j in range(n):
                 Ps[k, i, j] = 0.5 * (T[i, j] + T[j, i])
     return -1
+
+
+def steady_means(A, B, C, D, G, M, W, logdet, y, u, xp, xf, innov, loglik, start,
+                 keep_filtered):
+    """Steps ``start`` to N - 1 of ``_filter_kernels.means_pass_steps`` with the converged
+    gains, through BLAS; arguments as ``_steady_tail.steady_tail`` takes them. The tail must
+    be fully observed (the covariance pass stops only after the last gap).
+
+    With the gains fixed the recursion is ``x+ = F x + G y + H u``, ``F = A - G C``,
+    ``H = B - G D``: the inputs' part of every step is one matrix product over the whole
+    tail, the steps themselves one matrix-vector product each, and the innovations, filtered
+    means and log-likelihood terms matrix products over the tail once the means are known.
+    The operations differ from the loops' (round-off, not bits), at about a fifth of their
+    time for 64 states (measured).
+    """
+    with threads(A.shape[0]):
+        _steady_means(routines(), A, B, C, D, G, M, W, float(logdet), y, u, xp, xf, innov,
+                      loglik, int(start), bool(keep_filtered))
+
+
+@_jit
+def _steady_means(blas, A, B, C, D, G, M, W, logdet, y, u, xp, xf, innov, loglik, start,
+                  keep_filtered):
+    nser, N, p = y.shape
+    n = A.shape[0]
+    m = B.shape[1]
+    L = N - start
+    if L <= 0:
+        return
+    keep_innov = innov.shape[1] > 0
+    su = u.shape[0] > 1
+    # the transposes of x+' = x' F' + y' G' + u' H': row-major products of the tail's rows
+    F = A.copy()
+    gemm(blas, False, False, n, n, p, -1.0, G, C, 1.0, F)
+    Ft = np.ascontiguousarray(F.T)
+    H = B.copy()
+    gemm(blas, False, False, n, m, p, -1.0, G, D, 1.0, H)
+    Ht = np.ascontiguousarray(H.T)
+    Gt = np.ascontiguousarray(G.T)
+    Ct = np.ascontiguousarray(C.T)
+    Dt = np.ascontiguousarray(D.T)
+    Mt = np.ascontiguousarray(M.T)
+    E = np.empty((L, p))
+    EW = np.empty((L, p))
+    for s_ in range(nser):
+        us = s_ if su else 0
+        X = xp[s_]
+        Y = y[s_, start:]
+        U = u[us, start:]
+        # xp[k + 1] = drive[k] + xp[k] F', the drive written in place first
+        gemm(blas, False, False, L, n, p, 1.0, Y, Gt, 0.0, X[start + 1:])
+        if m > 0:  # (an empty inner dimension is a leading dimension of 0 to BLAS)
+            gemm(blas, False, False, L, n, m, 1.0, U, Ht, 1.0, X[start + 1:])
+        for k in range(start, N):
+            gemm(blas, False, False, 1, n, n, 1.0, X[k:k + 1], Ft, 1.0, X[k + 1:k + 2])
+        # e = y - C x - D u, xf = x + M e, and the log-likelihood's quadratic forms
+        E[:] = Y
+        gemm(blas, False, False, L, p, n, -1.0, X[start:N], Ct, 1.0, E)
+        if m > 0:
+            gemm(blas, False, False, L, p, m, -1.0, U, Dt, 1.0, E)
+        if keep_innov:
+            innov[s_, start:] = E
+        if keep_filtered:
+            Xf = xf[s_, start:]
+            Xf[:] = X[start:N]
+            gemm(blas, False, False, L, n, p, 1.0, E, Mt, 1.0, Xf)
+        gemm(blas, False, False, L, p, p, 1.0, E, W, 0.0, EW)
+        ll = loglik[s_]
+        constant = p * LOG_2PI + logdet
+        for k in range(L):
+            quad = 0.0
+            for r in range(p):
+                quad += EW[k, r] * E[k, r]
+            ll -= 0.5 * (constant + quad)
+        loglik[s_] = ll
