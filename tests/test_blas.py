@@ -13,12 +13,6 @@ def _gemm(blas, ta, tb, m, n, k, alpha, A, B, beta, C):
 
 
 @nb.njit
-def _syrk(blas, n, k, alpha, A, beta, C):
-    _blas.syrk(blas, n, k, alpha, A, beta, C)
-    _blas.mirror_lower(n, C)
-
-
-@nb.njit
 def _potrf(blas, n, S, info):
     _blas.potrf(blas, n, S, info)
 
@@ -28,12 +22,9 @@ def _inverse(blas, n, S, info):
     _blas.potrf(blas, n, S, info)
     if info[0] == 0:
         _blas.potri(blas, n, S, info)
-        _blas.mirror_lower(n, S)
-
-
-@nb.njit
-def _trmm(blas, m, n, L, B):
-    _blas.trmm_lower_right(blas, m, n, L, B)
+        for i in range(n):
+            for j in range(i):
+                S[j, i] = S[i, j]
 
 
 @pytest.mark.parametrize("ta", [False, True])
@@ -60,14 +51,6 @@ def test_an_empty_product_leaves_its_target_alone():
     assert np.all(C == 1.0)
 
 
-def test_syrk_is_a_times_its_transpose():
-    rng = np.random.default_rng(4)
-    A = rng.standard_normal((6, 4))
-    C = np.eye(6)
-    _syrk(_blas.routines(), 6, 4, 1.5, A, 2.0, C)
-    np.testing.assert_allclose(C, 1.5 * A @ A.T + 2.0 * np.eye(6), rtol=1e-13, atol=1e-13)
-
-
 def test_cholesky_and_inverse_of_a_leading_block():
     rng = np.random.default_rng(5)
     X = rng.standard_normal((4, 4))
@@ -89,15 +72,6 @@ def test_a_matrix_that_is_not_positive_definite_is_reported():
     info = np.zeros(1, np.int32)
     _potrf(_blas.routines(), 4, S, info)
     assert info[0] == 3  # the leading 3 x 3 block is the first that fails
-
-
-def test_trmm_multiplies_by_the_lower_triangle_from_the_right():
-    rng = np.random.default_rng(6)
-    L = rng.standard_normal((4, 4))
-    B = rng.standard_normal((3, 4))
-    want = B @ np.tril(L)
-    _trmm(_blas.routines(), 3, 4, L, B)
-    np.testing.assert_allclose(B, want, rtol=1e-13, atol=1e-13)
 
 
 def test_the_thread_count_is_one_inside_and_restored_after():

@@ -1,10 +1,11 @@
 """BLAS and LAPACK routines called from compiled kernels, row-major.
 
-numba's ``np.dot`` reaches only ``gemm`` and ``gemv``, and each call allocates its result. The
-covariance recursion of a larger model wants the symmetric routines (``syrk`` writes half of a
-product and ``potrf``/``potri`` give a Cholesky factor and an inverse in LAPACK's blocked code
-instead of scalar loops) writing into buffers the kernel owns. They are called here through
-scipy's ``cython_blas`` and ``cython_lapack``, the library numba's own ``np.dot`` uses.
+numba's ``np.dot`` allocates its result on every call and reaches no LAPACK routine without a
+copy. The covariance recursion of a larger model wants products accumulated into buffers the
+kernel owns (``gemm`` with ``beta``, on leading blocks) and the Cholesky factor and inverse of
+the innovation covariance in LAPACK's code (``potrf``, ``potri``) instead of scalar loops.
+They are called here through scipy's ``cython_blas`` and ``cython_lapack``, the library numba's
+own ``np.dot`` uses.
 
 The routines' addresses are not compiled into the kernels: they change from process to process,
 and a kernel holding one could not be cached on disk. :func:`routines` gives them as an array
@@ -31,12 +32,11 @@ from numba.extending import get_cython_function_address, intrinsic
 
 from ._kernels import kernel_jit
 
-__all__ = ["gemm", "mirror_lower", "potrf", "potri", "routines", "syrk"]
+__all__ = ["gemm", "potrf", "potri", "routines", "threads"]
 
 # positions in the array :func:`routines` returns
-GEMM, SYRK, POTRF, POTRI, TRMM = range(5)
-_NAMES = (("blas", "dgemm"), ("blas", "dsyrk"), ("lapack", "dpotrf"), ("lapack", "dpotri"),
-          ("blas", "dtrmm"))
+GEMM, POTRF, POTRI = range(3)
+_NAMES = (("blas", "dgemm"), ("lapack", "dpotrf"), ("lapack", "dpotri"))
 
 _jit = kernel_jit()
 
@@ -48,7 +48,7 @@ def routines() -> np.ndarray:
     Examples
     --------
     >>> routines().shape
-    (5,)
+    (3,)
     """
     return np.array([get_cython_function_address(f"scipy.linalg.cython_{lib}", name)
                      for lib, name in _NAMES], dtype=np.int64)
@@ -135,8 +135,6 @@ def _fortran_call(typingctx: Any, address: Any, args: Any) -> Any:
 _N = np.uint8(ord("N"))
 _T = np.uint8(ord("T"))
 _U = np.uint8(ord("U"))
-_L = np.uint8(ord("L"))
-_R = np.uint8(ord("R"))
 
 
 @_jit
@@ -148,15 +146,6 @@ def gemm(blas, trans_a, trans_b, m, n, k, alpha, A, B, beta, C):
         return
     _fortran_call(blas[GEMM], (_T if trans_b else _N, _T if trans_a else _N, n, m, k, alpha,
                                B, B.shape[1], A, A.shape[1], beta, C, C.shape[1]))
-
-
-@_jit
-def syrk(blas, n, k, alpha, A, beta, C):
-    """The lower triangle of ``C[:n, :n] = alpha A A' + beta C`` for ``A`` ``n x k`` (its
-    leading block): column-major, the upper triangle of ``(A')' (A')``."""
-    if n == 0:
-        return
-    _fortran_call(blas[SYRK], (_U, _T, n, k, alpha, A, A.shape[1], beta, C, C.shape[1]))
 
 
 @_jit
@@ -177,20 +166,3 @@ def potri(blas, n, L, info):
     if n == 0:
         return
     _fortran_call(blas[POTRI], (_U, n, L, L.shape[1], info))
-
-
-@_jit
-def trmm_lower_right(blas, m, n, L, B):
-    """``B[:m, :n] = B L`` in place, ``L`` the lower triangle of ``L[:n, :n]`` (column-major:
-    ``B' = L' B'``, the upper triangle from the left)."""
-    if m == 0 or n == 0:
-        return
-    _fortran_call(blas[TRMM], (_L, _U, _N, _N, n, m, 1.0, L, L.shape[1], B, B.shape[1]))
-
-
-@_jit
-def mirror_lower(n, S):
-    """Copy the lower triangle of ``S[:n, :n]`` onto its upper one."""
-    for i in range(n):
-        for j in range(i):
-            S[j, i] = S[i, j]
