@@ -1,4 +1,4 @@
-"""The row-major BLAS and LAPACK wrappers equal numpy, on whole arrays and leading blocks."""
+"""The row-major BLAS product equals numpy's, on whole arrays and leading blocks."""
 
 import numba as nb
 import numpy as np
@@ -10,21 +10,6 @@ from xhat import _blas
 @nb.njit
 def _gemm(blas, ta, tb, m, n, k, alpha, A, B, beta, C):
     _blas.gemm(blas, ta, tb, m, n, k, alpha, A, B, beta, C)
-
-
-@nb.njit
-def _potrf(blas, n, S, info):
-    _blas.potrf(blas, n, S, info)
-
-
-@nb.njit
-def _inverse(blas, n, S, info):
-    _blas.potrf(blas, n, S, info)
-    if info[0] == 0:
-        _blas.potri(blas, n, S, info)
-        for i in range(n):
-            for j in range(i):
-                S[j, i] = S[i, j]
 
 
 @pytest.mark.parametrize("ta", [False, True])
@@ -49,29 +34,6 @@ def test_an_empty_product_leaves_its_target_alone():
     _gemm(_blas.routines(), False, False, 0, 3, 2, 1.0, np.ones((3, 2)), np.ones((2, 3)), 0.0,
           C)
     assert np.all(C == 1.0)
-
-
-def test_cholesky_and_inverse_of_a_leading_block():
-    rng = np.random.default_rng(5)
-    X = rng.standard_normal((4, 4))
-    S = np.zeros((6, 6))
-    S[:4, :4] = X @ X.T + np.eye(4)
-    info = np.ones(1, np.int32)
-    L = S.copy()
-    _potrf(_blas.routines(), 4, L, info)
-    assert info[0] == 0
-    np.testing.assert_allclose(np.tril(L[:4, :4]), np.linalg.cholesky(S[:4, :4]), rtol=1e-13)
-    Si = S.copy()
-    _inverse(_blas.routines(), 4, Si, info)
-    np.testing.assert_allclose(Si[:4, :4], np.linalg.inv(S[:4, :4]), rtol=1e-12, atol=1e-12)
-    assert np.all(Si[4:] == 0.0) and np.all(Si[:, 4:] == 0.0)
-
-
-def test_a_matrix_that_is_not_positive_definite_is_reported():
-    S = np.diag([1.0, 2.0, -1.0, 4.0])
-    info = np.zeros(1, np.int32)
-    _potrf(_blas.routines(), 4, S, info)
-    assert info[0] == 3  # the leading 3 x 3 block is the first that fails
 
 
 def test_the_thread_count_is_one_inside_and_restored_after():

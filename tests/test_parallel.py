@@ -74,3 +74,24 @@ def test_the_setting_and_its_default(monkeypatch):
     monkeypatch.setenv("XHAT_WORKERS", "2")
     assert parallel.blocks(3, 10) == [slice(0, 3)]
     assert parallel.blocks(4, 100_000) == [slice(0, 2), slice(2, 4)]
+
+
+@pytest.mark.parametrize("gaps", [False, True])
+def test_a_larger_model_through_blas_on_two_threads_is_bit_for_bit(gaps):
+    # n >= MEANS_FROM: the covariance passes and (without gaps) the converged means run through
+    # BLAS, with one BLAS thread per calling thread
+    rng = np.random.default_rng(1)
+    model = random_model(rng, 12, 5, 0)
+    y = np.stack([record(model, 2000, seed)[1] for seed in range(16)])
+    if gaps:
+        y[rng.random(y.shape) < 0.1] = np.nan
+    runs = []
+    for count in (1, 2):
+        with xhat.workers(count):
+            r = xhat.kalman_filter(model, y, x0=np.zeros(12), P0=np.eye(12))
+            s = xhat.rts_smoother(model, y, x0=np.zeros(12), P0=np.eye(12))
+            runs.append([r.filtered_means, r.predicted_covariances, r.log_likelihood,
+                         s.means, s.covariances])
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(parallel.blocks(16, 2000)) == 2  # the two-thread run was split

@@ -1,20 +1,22 @@
-"""BLAS and LAPACK routines called from compiled kernels, row-major.
+"""BLAS's matrix product called from compiled kernels, row-major, into buffers they own.
 
-numba's ``np.dot`` allocates its result on every call and reaches no LAPACK routine without a
-copy. The covariance recursion of a larger model wants products accumulated into buffers the
-kernel owns (``gemm`` with ``beta``, on leading blocks) and the Cholesky factor and inverse of
-the innovation covariance in LAPACK's code (``potrf``, ``potri``) instead of scalar loops.
-They are called here through scipy's ``cython_blas`` and ``cython_lapack``, the library numba's
-own ``np.dot`` uses.
+numba's ``np.dot`` allocates its result on every call. The covariance recursion of a larger
+model wants products accumulated into buffers of the kernel or into its outputs (``gemm`` with
+``beta``, on leading blocks of a buffer), so that a step allocates nothing. ``gemm`` is called
+here through scipy's ``cython_blas``, the library numba's own ``np.dot`` uses. (LAPACK's
+``potrf`` and ``potri`` were tried for the innovation covariance's inverse and dropped: in
+OpenBLAS they round differently when two threads call them at once, measured, and a batch on two
+threads must give the one-thread bits. A Cholesky-factored time update through ``trmm`` and
+``syrk`` measured slower than two products at 16 to 64 states.)
 
 The routines' addresses are not compiled into the kernels: they change from process to process,
 and a kernel holding one could not be cached on disk. :func:`routines` gives them as an array
 that the caller passes in, and :func:`_fortran_call` jumps to one at run time.
 
 Fortran reads matrices by columns. A C-contiguous (row-major) matrix read by columns is its
-transpose, so each wrapper swaps the operands or the triangle to compute the row-major product it
-names; leading dimensions are the arrays' row strides (``X.shape[1]``), so a wrapper may act on
-the leading ``m x k`` block of a larger buffer.
+transpose, so ``gemm`` swaps the operands to compute the row-major product; leading dimensions
+are the arrays' row strides (``X.shape[1]``), so it may act on the leading ``m x k`` block of a
+larger buffer.
 """
 
 from __future__ import annotations
@@ -32,11 +34,11 @@ from numba.extending import get_cython_function_address, intrinsic
 
 from ._kernels import kernel_jit
 
-__all__ = ["gemm", "potrf", "potri", "routines", "threads"]
+__all__ = ["gemm", "routines", "threads"]
 
 # positions in the array :func:`routines` returns
-GEMM, POTRF, POTRI = range(3)
-_NAMES = (("blas", "dgemm"), ("lapack", "dpotrf"), ("lapack", "dpotri"))
+GEMM = 0
+_NAMES = (("blas", "dgemm"),)
 
 _jit = kernel_jit()
 
@@ -48,7 +50,7 @@ def routines() -> np.ndarray:
     Examples
     --------
     >>> routines().shape
-    (3,)
+    (1,)
     """
     return np.array([get_cython_function_address(f"scipy.linalg.cython_{lib}", name)
                      for lib, name in _NAMES], dtype=np.int64)
@@ -134,7 +136,6 @@ def _fortran_call(typingctx: Any, address: Any, args: Any) -> Any:
 
 _N = np.uint8(ord("N"))
 _T = np.uint8(ord("T"))
-_U = np.uint8(ord("U"))
 
 
 @_jit
@@ -146,23 +147,3 @@ def gemm(blas, trans_a, trans_b, m, n, k, alpha, A, B, beta, C):
         return
     _fortran_call(blas[GEMM], (_T if trans_b else _N, _T if trans_a else _N, n, m, k, alpha,
                                B, B.shape[1], A, A.shape[1], beta, C, C.shape[1]))
-
-
-@_jit
-def potrf(blas, n, S, info):
-    """The Cholesky factor ``L`` (``S = L L'``) of ``S[:n, :n]`` in its lower triangle, in
-    place; ``info[0]`` is 0, or ``j > 0`` when the leading ``j x j`` block is not positive
-    definite (column-major: the upper factor ``U = L'``)."""
-    info[0] = 0
-    if n == 0:
-        return
-    _fortran_call(blas[POTRF], (_U, n, S, S.shape[1], info))
-
-
-@_jit
-def potri(blas, n, L, info):
-    """``inv(L L')`` in the lower triangle of ``L[:n, :n]`` (``potrf``'s output), in place."""
-    info[0] = 0
-    if n == 0:
-        return
-    _fortran_call(blas[POTRI], (_U, n, L, L.shape[1], info))

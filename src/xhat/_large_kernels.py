@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from ._blas import gemm, potrf, potri, routines, threads
+from ._blas import gemm, routines, threads
 from ._filter_kernels import LOG_2PI, LOST_RTOL
 from ._kernels import as_steps, at_step, kernel_jit, relative_change, settled, spd_inverse
 
@@ -70,8 +70,9 @@ def _covariance_pass(blas, A, C, Q, R, S, P0, observed, last_missing, N,
     # row-major X Y' runs through BLAS's slowest kernel: the transposes are formed instead
     At = np.ascontiguousarray(A[0].T)
     Ct = np.ascontiguousarray(C[0].T)
-    Reo = np.empty((p, p))  # Re of the observed rows, then its inverse
-    diag = np.empty(p)
+    Reo = np.empty((p, p))  # Re of the observed rows
+    Lw = np.empty((p, p))
+    Rinv = np.empty((p, p))
     AM = np.empty((n, p))
     SW = np.empty((n, p))
     T = np.empty((n, n))
@@ -79,7 +80,6 @@ def _covariance_pass(blas, A, C, Q, R, S, P0, observed, last_missing, N,
     root = np.empty((n, 1))
     bound = np.empty((n, 1))
     absA = np.abs(A[0])
-    info = np.zeros(1, np.int32)
     Pp[0] = P0
     change = math.inf
     for k in range(cap):
@@ -108,27 +108,22 @@ def _covariance_pass(blas, A, C, Q, R, S, P0, observed, last_missing, N,
         for a in range(no):
             for b in range(no):
                 Reo[a, b] = Rek[obs[a], obs[b]]
-            diag[a] = Reo[a, a]
-        potrf(blas, no, Reo, info)
-        if info[0] != 0:
+        # the inverse by the loops every kernel shares, not LAPACK: OpenBLAS's potrf and potri
+        # round differently when two threads call them at once (measured), and a batch on two
+        # threads must give the one-thread bits
+        ld = spd_inverse(Reo, no, Lw, Rinv)
+        if math.isnan(ld):
             return k, k
-        ld = 0.0
-        for a in range(no):
-            ld += math.log(Reo[a, a])
-        logdet[k] = 2.0 * ld
-        potri(blas, no, Reo, info)
-        if info[0] != 0:
-            return k, k
+        logdet[k] = ld
         # W is Re_o^-1 padded with zeros at the missing rows and columns: the products below
         # with all p columns are those of the observed ones, with exact zeros at the others
         Wk = W[k]
         Wk[:] = 0.0
         cond = 0.0
         for a in range(no):
-            cond = max(cond, diag[a] * Reo[a, a])
-            for b in range(a + 1):
-                Wk[obs[a], obs[b]] = Reo[a, b]
-                Wk[obs[b], obs[a]] = Reo[a, b]
+            cond = max(cond, Reo[a, a] * Rinv[a, a])
+            for b in range(no):
+                Wk[obs[a], obs[b]] = Rinv[a, b]
         Mk = M[k]
         Gk = G[k]
         gemm(blas, True, False, n, p, p, 1.0, CP, Wk, 0.0, Mk)
