@@ -65,3 +65,18 @@ def test_the_count_is_restored_when_the_block_raises():
         assert setter(2) == 2
     finally:
         setter(before)
+
+
+@nb.njit
+def _solve(blas, n, m, L, B):
+    _blas.solve_lower(blas, n, m, L, B)
+
+
+def test_solve_lower_applies_the_inverse_of_the_lower_triangle():
+    rng = np.random.default_rng(8)
+    L = rng.standard_normal((5, 5)) + 4.0 * np.eye(5)  # the upper triangle must be ignored
+    B = rng.standard_normal((6, 4))  # a leading 5 x 3 block of a larger buffer
+    want = B.copy()
+    want[:5, :3] = np.linalg.solve(np.tril(L), B[:5, :3])
+    _solve(_blas.routines(), 5, 3, L, B)
+    np.testing.assert_allclose(B, want, rtol=1e-12, atol=1e-12)

@@ -149,3 +149,29 @@ def test_a_gap_in_a_converged_tail_keeps_the_loops(monkeypatch):
     for a, b in zip(*out, strict=True):
         np.testing.assert_array_equal(a, b)
     assert np.all(np.isfinite(out[0][0]))
+
+
+def test_the_blas_smoother_pass_with_matrices_per_step_is_the_loop_pass():
+    # a time-varying model of 9 states, with S and gaps: each step's own A, C, R and S
+    from xhat import _kernels
+
+    rng = np.random.default_rng(21)
+    N, n, p = 80, 9, 3
+    models = [random_model(rng, n, p, 0, cross=True) for _ in range(2)]
+    pick = rng.integers(0, 2, N)
+    mats = [np.ascontiguousarray(np.stack([getattr(models[i], name) for i in pick]))
+            for name in ("A", "C", "Ry", "Sxy")]
+    Q = np.stack([models[i].Qx for i in pick])  # each step's noise is one model's: PSD
+    model = xhat.LinearModel(mats[0], None, mats[1], Q=Q, R=mats[2], S=mats[3])
+    _, y, _ = record(models[0], N, 3, missing=0.2)
+    f = xhat.kalman_filter(model, y, x0=np.zeros(n), P0=np.eye(n))
+    Pp = np.ascontiguousarray(f.predicted_covariances)
+    Pf = np.ascontiguousarray(f.filtered_covariances)
+    mask = np.where(np.isnan(y), np.nan, 0.0)
+    out = []
+    for kernel in (_kernels.rts_covariances_steps, _large_kernels.rts_covariances_steps):
+        J, Ps = np.empty((N, n, n)), np.empty((N + 1, n, n))
+        assert kernel(*mats, mask, Pp, Pf, J, Ps, 1e-10) == -1
+        out.append((J, Ps))
+    for a, b in zip(out[0], out[1], strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-11 * np.max(np.abs(a)))

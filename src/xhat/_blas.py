@@ -3,7 +3,8 @@
 numba's ``np.dot`` allocates its result on every call. The covariance recursion of a larger
 model wants products accumulated into buffers of the kernel or into its outputs (``gemm`` with
 ``beta``, on leading blocks of a buffer), so that a step allocates nothing. ``gemm`` is called
-here through scipy's ``cython_blas``, the library numba's own ``np.dot`` uses. (LAPACK's
+here through scipy's ``cython_blas``, the library numba's own ``np.dot`` uses, and so is
+``trsm``, the triangular solve that inverts a Cholesky factor. (LAPACK's
 ``potrf`` and ``potri`` were tried for the innovation covariance's inverse and dropped: in
 OpenBLAS they round differently when two threads call them at once, measured, and a batch on two
 threads must give the one-thread bits. A Cholesky-factored time update through ``trmm`` and
@@ -34,11 +35,11 @@ from numba.extending import get_cython_function_address, intrinsic
 
 from ._kernels import kernel_jit
 
-__all__ = ["gemm", "routines", "threads"]
+__all__ = ["gemm", "routines", "solve_lower", "threads"]
 
 # positions in the array :func:`routines` returns
-GEMM = 0
-_NAMES = (("blas", "dgemm"),)
+GEMM, TRSM = range(2)
+_NAMES = (("blas", "dgemm"), ("blas", "dtrsm"))
 
 _jit = kernel_jit()
 
@@ -50,7 +51,7 @@ def routines() -> np.ndarray:
     Examples
     --------
     >>> routines().shape
-    (1,)
+    (2,)
     """
     return np.array([get_cython_function_address(f"scipy.linalg.cython_{lib}", name)
                      for lib, name in _NAMES], dtype=np.int64)
@@ -136,6 +137,8 @@ def _fortran_call(typingctx: Any, address: Any, args: Any) -> Any:
 
 _N = np.uint8(ord("N"))
 _T = np.uint8(ord("T"))
+_U = np.uint8(ord("U"))
+_R = np.uint8(ord("R"))
 
 
 @_jit
@@ -147,3 +150,12 @@ def gemm(blas, trans_a, trans_b, m, n, k, alpha, A, B, beta, C):
         return
     _fortran_call(blas[GEMM], (_T if trans_b else _N, _T if trans_a else _N, n, m, k, alpha,
                                B, B.shape[1], A, A.shape[1], beta, C, C.shape[1]))
+
+
+@_jit
+def solve_lower(blas, n, m, L, B):
+    """``B[:n, :m] = L^-1 B`` in place, ``L`` the lower triangle of ``L[:n, :n]``: column-major,
+    ``B' = B' (L')^-1`` with ``L'`` the upper triangle read from the right."""
+    if n == 0 or m == 0:
+        return
+    _fortran_call(blas[TRSM], (_R, _U, _N, _N, m, n, 1.0, L, L.shape[1], B, B.shape[1]))

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from ._blas import gemm, routines, threads
+from ._blas import gemm, routines, solve_lower, threads
 from ._filter_kernels import LOG_2PI, LOST_RTOL
 from ._kernels import as_steps, at_step, kernel_jit, relative_change, settled, spd_inverse
 
@@ -209,14 +209,18 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     where the loop kernel's last product alone is ``n^4``. The matrices are constant (2-D) or
     per step (``as_steps``).
     """
+    return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y, Pp,
+                                 Pf, Jk, Ps, rtol)
+
+
+def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
+    """``rts_covariances`` with step k's A, C, R and S, each (N or 1, ., .)."""
     with threads(Pf.shape[1]):
-        return rts_covariances_steps(as_steps(A), as_steps(C), as_steps(R), as_steps(S), y,
-                                     Pp, Pf, Jk, Ps, rtol)
+        return _rts_covariances(routines(), A, C, R, S, y, Pp, Pf, Jk, Ps, rtol)
 
 
 @_jit
-def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
-    """``rts_covariances`` with step k's A, C, R and S, each (N or 1, ., .)."""
+def _rts_covariances(blas, A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     N = Pf.shape[0]
     n = Pf.shape[1]
     p = y.shape[1]
@@ -225,22 +229,37 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     Ct = np.ascontiguousarray(at_step(C, last).T)
     correlated = _nonzero(at_step(S, last))
     Ps[N] = Pp[N]
+    # every temporary once: a step allocates nothing but the Cholesky factor
     obs = np.empty(p, np.int64)
     Reo = np.empty((p, p))
     Lw = np.empty((p, p))
     Rinv = np.empty((p, p))
+    PCt = np.empty((n, p))
+    Rek = np.empty((p, p))
+    PCo = np.empty((n, p))
+    SoT = np.empty((p, n))
+    MR = np.empty((n, p))
+    cross = np.empty((n, n))
+    corr = np.empty((n, n))
+    Linv = np.empty((n, n))
+    Pinv = np.empty((n, n))
+    D = np.empty((n, n))
+    T = np.empty((n, n))
+    Jt = np.empty((n, n))
+    root = np.empty(n)  # 1 / sqrt(diag P(k+1|k))
     for k in range(N - 1, -1, -1):
         Ck = at_step(C, k)
         Rk = at_step(R, k)
         Sk = at_step(S, k)
         if k < last:
             if A.shape[0] > 1:
-                At = np.ascontiguousarray(at_step(A, k).T)
+                At[:] = at_step(A, k).T
             if C.shape[0] > 1:
-                Ct = np.ascontiguousarray(Ck.T)
+                Ct[:] = Ck.T
             if S.shape[0] > 1:
                 correlated = _nonzero(Sk)
-        cross = Pf[k] @ At
+        # cross = P(k|k) A' - M_o S_o'
+        gemm(blas, False, False, n, n, n, 1.0, Pf[k], At, 0.0, cross)
         if correlated:
             no = np.int64(0)  # not Literal[int](0): one specialization of the callees
             for r in range(p):
@@ -248,46 +267,56 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
                     obs[no] = r
                     no += 1
             if no > 0:
-                PCt = Pp[k] @ Ct
-                Re = Ck @ PCt + Rk
+                gemm(blas, False, False, n, p, n, 1.0, Pp[k], Ct, 0.0, PCt)
+                Rek[:] = Rk
+                gemm(blas, False, False, p, p, n, 1.0, Ck, PCt, 1.0, Rek)
                 for a in range(no):
                     for b in range(no):
-                        Reo[a, b] = Re[obs[a], obs[b]]
+                        Reo[a, b] = Rek[obs[a], obs[b]]
                 spd_inverse(Reo, no, Lw, Rinv)
-                PCo = np.empty((n, no))
-                SoT = np.empty((no, n))
                 for i in range(n):
                     for a in range(no):
                         PCo[i, a] = PCt[i, obs[a]]
                         SoT[a, i] = Sk[i, obs[a]]
-                cross -= (PCo @ np.ascontiguousarray(Rinv[:no, :no])) @ SoT
-        P = np.ascontiguousarray(Pp[k + 1])
-        root = np.empty(n)
+                gemm(blas, False, False, n, no, no, 1.0, PCo, Rinv, 0.0, MR)
+                gemm(blas, False, False, n, n, no, -1.0, MR, SoT, 1.0, cross)
+        P = Pp[k + 1]
         for i in range(n):
             if not P[i, i] > 0.0:
                 return k + 1
-            root[i] = math.sqrt(P[i, i])
-        corr = P / np.outer(root, root)
+            root[i] = 1.0 / math.sqrt(P[i, i])
         # P^-1 through the correlation matrix (unit-free; its conditioning is what the trace
-        # test below judges)
+        # test below judges): corr = L L', corr^-1 = L^-T L^-1, trace(corr^-1) = |L^-1|_F^2
+        for i in range(n):
+            for j in range(n):
+                corr[i, j] = P[i, j] * (root[i] * root[j])
+                Linv[i, j] = 1.0 if i == j else 0.0
         try:
             L = np.linalg.cholesky(corr)
         except Exception:  # not positive definite
             return k + 1
-        Linv = np.linalg.inv(L)
-        inv_corr = Linv.T @ Linv
+        solve_lower(blas, n, n, L, Linv)
         trace = 0.0
         for i in range(n):
-            trace += inv_corr[i, i]
+            for j in range(i + 1):
+                trace += Linv[i, j] * Linv[i, j]
         if not trace * rtol <= 1.0:
             return k + 1
-        Pinv = inv_corr / np.outer(root, root)
-        J = cross @ Pinv
-        Jk[k] = J
-        T = Pf[k] + (J @ (Ps[k + 1] - Pp[k + 1])) @ np.ascontiguousarray(J.T)
+        gemm(blas, True, False, n, n, n, 1.0, Linv, Linv, 0.0, Pinv)
         for i in range(n):
             for j in range(n):
-                Ps[k, i, j] = 0.5 * (T[i, j] + T[j, i])
+                Pinv[i, j] *= root[i] * root[j]
+        J = Jk[k]
+        gemm(blas, False, False, n, n, n, 1.0, cross, Pinv, 0.0, J)
+        # Ps[k] = P(k|k) + J (Ps[k+1] - P(k+1|k)) J'
+        Pn = Ps[k + 1]
+        for i in range(n):
+            for j in range(n):
+                D[i, j] = Pn[i, j] - P[i, j]
+                Jt[j, i] = J[i, j]
+        gemm(blas, False, False, n, n, n, 1.0, J, D, 0.0, T)
+        gemm(blas, False, False, n, n, n, 1.0, T, Jt, 0.0, D)
+        _symmetric_sum(n, Pf[k], 1.0, D, Ps[k])
     return -1
 
 

@@ -237,9 +237,11 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     Ps = np.empty((N + 1, n, n))
     mask = np.where(np.isnan(innovations), np.nan, 0.0)
     Pp, Pf = np.ascontiguousarray(Pp), np.ascontiguousarray(Pf)
-    failed = _kernels.rts_covariances_steps(steps_of(model.A), steps_of(model.C),
-                                            steps_of(model.Ry), steps_of(model.Sxy), mask,
-                                            Pp, Pf, J, Ps, DEFINITE_RTOL)
+    # (the loops' last product is n^4 a step: a larger model's through BLAS)
+    kernel = (_large_kernels.rts_covariances_steps if n >= LARGE
+              else _kernels.rts_covariances_steps)
+    failed = kernel(steps_of(model.A), steps_of(model.C), steps_of(model.Ry),
+                    steps_of(model.Sxy), mask, Pp, Pf, J, Ps, DEFINITE_RTOL)
     if failed >= 0:  # a singular P(k+1|k): the gain through a generalized inverse
         J = _generalized_gains(model, np.isnan(innovations), Pp, Pf, Ps)
     return J, Ps
