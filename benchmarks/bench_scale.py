@@ -129,7 +129,44 @@ def kf_case(cfg: dict) -> list[Row]:
                                   f" statsmodels {version_of('statsmodels')}, "
                                   "FILTER_CONVENTIONAL, tolerance=0 (no steady-state "
                                   "shortcut)")))
+            if fraction and mlemodel is not None:
+                rows += smoother_rows(mlemodel, model, y, x0, P0, cfg["scale_reps"], case)
     return rows
+
+
+def smoother_rows(mlemodel, model: xhat.LinearModel, y: np.ndarray, x0: np.ndarray,
+                  P0: np.ndarray, reps: int, case: str) -> list[Row]:
+    """The RTS smoother on the same record with gaps against statsmodels' ``smooth()`` (the
+    issue sets no target here: a side-by-side measurement)."""
+    from statsmodels.tsa.statespace.kalman_filter import FILTER_CONVENTIONAL
+
+    mod = mlemodel.MLEModel(y, k_states=model.n)
+    ssm = mod.ssm
+    for key, value in (("design", model.C), ("transition", model.A),
+                       ("selection", np.eye(model.n)), ("state_cov", model.Q),
+                       ("obs_cov", model.R)):
+        ssm[key] = value
+    ssm.initialize_known(x0, P0)
+    ssm.set_filter_method(FILTER_CONVENTIONAL)
+    ssm.tolerance = 0.0
+
+    def peer():
+        r = ssm.smooth()
+        return r.smoothed_state.T, np.moveaxis(r.smoothed_state_cov, -1, 0)
+
+    tg = timed_group({"xhat": lambda: xhat.rts_smoother(model, y, x0=x0, P0=P0), "sm": peer},
+                     reps)
+    t_x, res, _ = tg["xhat"]
+    t_s, (xs, Ps), _ = tg["sm"]
+    N = len(y)
+    diffs = {"xs": rel_diff(res.means[:N], xs), "Ps": rel_diff(res.covariances[:N], Ps)}
+    speed = t_s / t_x
+    label = case.replace("KF", "RTS smoother")
+    return [Row(label, "xhat.rts_smoother", N, "step", t_x, t_x / N, 1.0),
+            Row(label, "statsmodels MLEModel.ssm.smooth() (conventional, exact)", N, "step",
+                t_s, t_s / N, speed, max_diff=max(diffs.values()), diff_what="xs, Ps rel",
+                note=f"xhat {speed:.2f}x faster (no target); "
+                + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))]
 
 
 # ------------------------------------------------------------------ 2. batches against dynamax
