@@ -219,7 +219,7 @@ def test_fifos_and_endless_devices_as_inputs_fail_at_once(files):
 # The run stops itself at a known point (in the middle of writing the output, or of the
 # estimation), says so on stderr, and waits there for the signal: no timing involved.
 STALL_IN_WRITE = """
-import signal, sys, xhat.io
+import signal, sys, xhat.io, xhat._estimate_files
 real = xhat.io.atomic_write
 def stalled(path, write, **options):
     def stall(fh):
@@ -229,6 +229,7 @@ def stalled(path, write, **options):
         signal.pause()
     return real(path, stall, **options)
 xhat.io.atomic_write = stalled
+xhat._estimate_files.atomic_write = stalled  # where the estimate writers take it from
 """
 STALL_IN_RUN = """
 import signal, sys, xhat
