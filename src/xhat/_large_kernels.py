@@ -3,8 +3,8 @@
 ``_filter_kernels.covariance_pass`` writes small dense algebra out as loops: no call overhead,
 the fastest for a few states. Its cost grows as ``n^3 + n^2 p^2`` per step in scalar loops, and
 a record with gaps cannot stop at convergence, so a model of dozens of states with missing
-measurements spent milliseconds a step. This pass computes the same recursion with BLAS and
-LAPACK (``_blas``), in the standard form
+measurements spent milliseconds a step. This pass computes the same recursion with BLAS's
+matrix product (``_blas``), in the standard form
 
     Pf = P - M (C P),     P+ = A Pf A' + Q - A M S' - S (A M)' - S W S',
 
@@ -19,6 +19,7 @@ to cancellation, relative to the sizes of the terms it was summed from (here bou
 with the gain's error to first order, as the standard form needs), stops the pass and asks for
 the square-root form.
 """
+
 from __future__ import annotations
 
 import math
