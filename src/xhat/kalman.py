@@ -481,8 +481,11 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
         cap = min(N, 8 * cap)
 
 
-# From this many states on, the covariance recursion runs through BLAS (``_large_kernels``):
-# below it, a matrix product's call costs more than the loops of the small kernel.
+# From this many states on, the covariance recursion runs through BLAS (``_large_kernels``).
+# Below it the small kernel's loops keep the Joseph forms, which hold where the standard form
+# runs out of digits (an almost exact sensor), at a few microseconds a step at most; the BLAS
+# pass is the faster from 4 states (with 20 % gaps: 0.45 against 0.96 us a step at n = 4, 0.77
+# against 4.3 at n = 8, measured).
 LARGE = 8
 
 _UNSEEN = ("an unstable mode that the measurements do not see grows without bound; (A, C) "
