@@ -80,3 +80,12 @@ def test_solve_lower_applies_the_inverse_of_the_lower_triangle():
     want[:5, :3] = np.linalg.solve(np.tril(L), B[:5, :3])
     _solve(_blas.routines(), 5, 3, L, B)
     np.testing.assert_allclose(B, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", ["strided rows", "broadcast"])
+def test_an_operand_blas_cannot_read_is_refused_when_the_kernel_compiles(bad):
+    A = np.ones((4, 6))[:, ::2] if bad == "strided rows" else np.broadcast_to(np.ones(3), (4, 3))
+    B, C = np.ones((3, 2)), np.zeros((4, 2))
+    with pytest.raises(nb.core.errors.TypingError, match="C-contiguous"):
+        _gemm(_blas.routines(), False, False, 4, 2, 3, 1.0, A, B, 0.0, C)
+    assert np.all(C == 0.0)

@@ -16,8 +16,9 @@ that the caller passes in, and :func:`_fortran_call` jumps to one at run time.
 
 Fortran reads matrices by columns. A C-contiguous (row-major) matrix read by columns is its
 transpose, so ``gemm`` swaps the operands to compute the row-major product; leading dimensions
-are the arrays' row strides (``X.shape[1]``), so it may act on the leading ``m x k`` block of a
-larger buffer.
+are the arrays' row lengths (``X.shape[1]``), so it may act on the leading ``m x k`` block of a
+larger buffer. An operand numba does not know to be C-contiguous (a view of some columns, a
+broadcast array) is refused when the kernel compiles: its rows would be read wrong.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 from llvmlite import ir
-from numba.core import cgutils, types
+from numba.core import cgutils, errors, types
 from numba.extending import get_cython_function_address, intrinsic
 
 from ._kernels import kernel_jit
@@ -107,6 +108,9 @@ def _fortran_call(typingctx: Any, address: Any, args: Any) -> Any:
     ``int`` (scipy's BLAS interface) and a float as a double."""
     if not isinstance(address, types.Integer) or not isinstance(args, types.BaseTuple):
         return None
+    for ty in args:
+        if isinstance(ty, types.Array) and ty.layout != "C":
+            raise errors.TypingError(f"a BLAS operand must be C-contiguous, got {ty}")
 
     def codegen(context: Any, builder: Any, signature: Any, llargs: Any) -> Any:
         byte_ptr = ir.IntType(8).as_pointer()
