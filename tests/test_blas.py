@@ -89,3 +89,9 @@ def test_an_operand_blas_cannot_read_is_refused_when_the_kernel_compiles(bad):
     with pytest.raises(nb.core.errors.TypingError, match="C-contiguous"):
         _gemm(_blas.routines(), False, False, 4, 2, 3, 1.0, A, B, 0.0, C)
     assert np.all(C == 0.0)
+
+
+def test_integer_scale_factors_are_taken_as_numbers():
+    A, B, C = np.eye(2), np.full((2, 2), 3.0), np.ones((2, 2))
+    _gemm(_blas.routines(), False, False, 2, 2, 2, 2, A, B, 1, C)
+    np.testing.assert_array_equal(C, np.full((2, 2), 7.0))

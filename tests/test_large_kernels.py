@@ -175,3 +175,36 @@ def test_the_blas_smoother_pass_with_matrices_per_step_is_the_loop_pass():
         out.append((J, Ps))
     for a, b in zip(out[0], out[1], strict=True):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-11 * np.max(np.abs(a)))
+
+
+def test_matrices_in_fortran_order_run_through_blas():
+    # a model built from DataFrames keeps Fortran-ordered matrices, and the steady filter's
+    # gains are Fortran-ordered: the BLAS routes (covariances, the converged tail's means, the
+    # smoother) must take them as the loops do
+    import pandas as pd
+    rng = np.random.default_rng(23)
+    model = random_model(rng, 12, 3, 2)
+    fortran = xhat.LinearModel(pd.DataFrame(model.A), pd.DataFrame(model.B),
+                               pd.DataFrame(model.C), pd.DataFrame(model.D), Q=model.Q,
+                               R=model.R, S=model.S)
+    assert not fortran.C.flags.c_contiguous or not fortran.A.flags.c_contiguous
+    _, y, u = record(model, 300, 4)
+    x0, P0 = np.zeros(12), np.eye(12)
+    for run in (lambda m: xhat.kalman_filter(m, y, u, x0=x0, P0=P0).filtered_means,
+                lambda m: xhat.rts_smoother(m, y, u, x0=x0, P0=P0).means,
+                lambda m: xhat.steady_state_filter(m, y, u, x0=x0).filtered_means):
+        np.testing.assert_allclose(run(fortran), run(model), rtol=0, atol=1e-12)
+
+
+def test_the_steady_filter_of_a_larger_model_is_the_loops_one(monkeypatch):
+    rng = np.random.default_rng(29)
+    model = random_model(rng, 16, 3, 1)
+    _, y, u = record(model, 400, 5)
+    out = []
+    for start in (_MEANS_FROM, 10**9):
+        monkeypatch.setattr(_large_kernels, "MEANS_FROM", start)
+        out.append(xhat.steady_state_filter(model, y, u, x0=np.zeros(16)))
+    for key in ("predicted_means", "filtered_means"):
+        a, b = getattr(out[1], key), getattr(out[0], key)
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * np.max(np.abs(a)), err_msg=key)
+    np.testing.assert_allclose(out[0].log_likelihood, out[1].log_likelihood, rtol=1e-12)

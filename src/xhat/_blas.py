@@ -152,8 +152,10 @@ def gemm(blas, trans_a, trans_b, m, n, k, alpha, A, B, beta, C):
     with the operands swapped."""
     if m == 0 or n == 0:
         return
-    _fortran_call(blas[GEMM], (_T if trans_b else _N, _T if trans_a else _N, n, m, k, alpha,
-                               B, B.shape[1], A, A.shape[1], beta, C, C.shape[1]))
+    # (an int alpha or beta would be passed as a 32-bit int: the floats are made here)
+    _fortran_call(blas[GEMM], (_T if trans_b else _N, _T if trans_a else _N, n, m, k,
+                               float(alpha), B, B.shape[1], A, A.shape[1], float(beta), C,
+                               C.shape[1]))
 
 
 @_jit

@@ -50,6 +50,7 @@ def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
                           Pp, Pf, G, M, Re, W, logdet):
     """``covariance_pass`` with step k's matrices, each (N or 1, ., .); as the loop kernel's
     ``covariance_pass_steps``, only a model with every matrix constant stops at convergence."""
+    A, C, Q, R, S = (np.ascontiguousarray(X) for X in (A, C, Q, R, S))  # BLAS reads rows
     with threads(Pp.shape[1]):
         return _covariance_pass(routines(), A, C, Q, R, S, P0, observed, last_missing, N,
                                 Pp, Pf, G, M, Re, W, logdet)
@@ -216,6 +217,7 @@ def rts_covariances(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
 
 def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
     """``rts_covariances`` with step k's A, C, R and S, each (N or 1, ., .)."""
+    A, C, R, S, Pp, Pf = (np.ascontiguousarray(X) for X in (A, C, R, S, Pp, Pf))
     with threads(Pf.shape[1]):
         return _rts_covariances(routines(), A, C, R, S, y, Pp, Pf, Jk, Ps, rtol)
 
@@ -334,6 +336,9 @@ def steady_means(A, B, C, D, G, M, W, logdet, y, u, xp, xf, innov, loglik, start
     The operations differ from the loops' (round-off, not bits), at about a fifth of their
     time for 64 states (measured).
     """
+    # BLAS reads rows: a model's matrices keep the order they were given in (Fortran from a
+    # DataFrame), and the steady filter's gains are Fortran-ordered; these are small
+    A, B, C, D, G, M, W = (np.ascontiguousarray(X) for X in (A, B, C, D, G, M, W))
     with threads(A.shape[0]):
         _steady_means(routines(), A, B, C, D, G, M, W, float(logdet), y, u, xp, xf, innov,
                       loglik, int(start), bool(keep_filtered))
