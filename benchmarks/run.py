@@ -40,7 +40,7 @@ FULL = dict(
     scale_reps=5, scale_kf_n=(16, 32, 64), scale_kf_N=2000,
     dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=5, single_N=10**6,
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=1000, mhe_scale_peer_horizon=30,
-    mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=5,
+    mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=9,
     dask_S=2000, dask_N=1000, dask_reps=5,
     fit_N=5000, fit_em_iterations=20, fit_reps=3,
 )

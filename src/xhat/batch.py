@@ -497,7 +497,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
                u3[b] if len(u3) > 1 else u3, x03[b] if len(x03) > 1 else x03, X[b], w[b], v[b],
                cost[b])
 
-    parallel.run_blocks(block, parallel.blocks(nser, N), (X, w, v) if n > 1 else ())
+    parallel.run_blocks(block, parallel.blocks(nser, N))
     check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)

@@ -523,9 +523,7 @@ def _means(model: LinearModel, cov: _Covariances, y3: np.ndarray, u3: np.ndarray
                y3[b], u3[b] if len(u3) > 1 else u3, x03[b] if len(x03) > 1 else x03, xp[b],
                xf[b], innov[b], loglik[b], True)
 
-    # one state: a few multiply-adds per number written, so touching the outputs first would
-    # double the cost (measured); larger models compute far more per number (parallel.py)
-    parallel.run_blocks(block, parallel.blocks(nser, N), (xp, xf, innov) if n > 1 else ())
+    parallel.run_blocks(block, parallel.blocks(nser, N))
     check_estimates(xp, loglik, first=first)
     return dict(xp=xp, xf=xf, innov=innov, loglik=loglik)
 

@@ -128,20 +128,17 @@ def blocks(series: int, steps: int) -> list[slice]:
     return [slice(a, b) for a, b in itertools.pairwise(edges)]
 
 
-def run_blocks(work: Callable[[slice], object], parts: list[slice],
-               outputs: tuple[Any, ...] = ()) -> list[object]:
+def run_blocks(work: Callable[[slice], object], parts: list[slice]) -> list[object]:
     """``work(block)`` for every block, on threads when there are several; the first error
     raised by a block is raised here.
 
-    ``outputs`` are the fresh arrays the blocks write: with several threads they are touched
-    on this thread first. The page faults of fresh memory serialize (in a virtual machine,
-    badly: two threads faulting at once ran at half the speed of one), so that the threads
-    only compute.
+    Each thread faults in the fresh pages of its own block as it writes them. (Touching every
+    output on the calling thread first, so that the threads only compute, measured slower:
+    the 4x2 batch of 2000 x 1000 steps, medians of 15 calls in three fresh processes, 58-64 ms
+    on two threads against 40-45 ms without it, 69 ms on one.)
     """
     if len(parts) == 1:
         return [work(parts[0])]
-    for arr in outputs:
-        arr.fill(0.0)
     futures = _submit(work, parts)
     return [f.result() for f in futures]
 

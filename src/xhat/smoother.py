@@ -210,7 +210,7 @@ def smooth_filtered(model: LinearModel, filt: KalmanResult, gains: Any) -> Smoot
         first = (0,) * len(batch)
         J, Ps = gains(model, series(innovations)[0], Pp[first], Pf[first])
         parallel.run_blocks(lambda b: _kernels.rts_means(J, xp[b], xf[b], xs[b]),
-                            parallel.blocks(flat, N), (xs,) if n > 1 else ())
+                            parallel.blocks(flat, N))
         Ps_out = Ps if not batch else np.broadcast_to(Ps, (*batch, *Ps.shape))
     else:  # series with different gaps have different covariances
         Ps_all = np.empty((flat, N + 1, n, n))
