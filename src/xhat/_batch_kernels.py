@@ -13,7 +13,7 @@ import numpy as np
 
 from ._kernels import (
     kernel_jit,
-    relative_change,
+    relative_change_in,
     relative_change_scalar,
     settled,
     spd_inverse,
@@ -46,6 +46,7 @@ def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     n = Dinv.shape[1]
     D = np.empty((n, n))
     L = np.empty((n, n))
+    root = np.empty(n)
     Kc = N  # until converged, every block has its own slot
     k = 0
     change = math.inf
@@ -81,8 +82,8 @@ def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
                 Mk[slot, i, j] = s
         if k > max(last_missing, 0) and Kc == N:
             previous = change
-            change = relative_change(Dinv[k], Dinv[k - 1])
-            cycle = relative_change(Dinv[k], Dinv[k - 2]) if k > 1 else math.inf
+            change = relative_change_in(Dinv[k], Dinv[k - 1], root)
+            cycle = relative_change_in(Dinv[k], Dinv[k - 2], root) if k > 1 else math.inf
             if settled(change, previous, cycle):
                 Kc = k
                 k = N  # every later interior block equals this one; only the last remains
@@ -136,6 +137,7 @@ def covariances(Dinv, Mk, Kc, cov):
     N = Mk.shape[0]
     n = Dinv.shape[1]
     T = np.empty((n, n))
+    root = np.empty(n)
     change = math.inf
     for i in range(n):
         for j in range(n):
@@ -158,8 +160,8 @@ def covariances(Dinv, Mk, Kc, cov):
                 cov[k, j, i] = s
         if k > Kc and k < N - 2:
             previous = change
-            change = relative_change(cov[k], cov[k + 1])
-            done = settled(change, previous, relative_change(cov[k], cov[k + 2]))
+            change = relative_change_in(cov[k], cov[k + 1], root)
+            done = settled(change, previous, relative_change_in(cov[k], cov[k + 2], root))
         else:
             done = False
         if done:

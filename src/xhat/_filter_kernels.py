@@ -24,7 +24,7 @@ from . import _steady_tail
 from ._kernels import (
     as_steps,
     kernel_jit,
-    relative_change,
+    relative_change_in,
     relative_change_scalar,
     settled,
     spd_inverse,
@@ -90,6 +90,7 @@ def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
     cap = logdet.shape[0]
     all_observed = observed.shape[0] == 0
     P = P0.copy()
+    root = np.empty(n)
     PCt = np.empty((n, p))
     obs = np.empty(p, np.int64)
     Reo = np.empty((p, p))
@@ -234,8 +235,8 @@ def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
                 return k, -2 - k
         if constant:
             previous = change
-            change = relative_change(P, Pp[k])
-            cycle = relative_change(P, Pp[k - 1]) if k > 0 else math.inf
+            change = relative_change_in(P, Pp[k], root)
+            cycle = relative_change_in(P, Pp[k - 1], root) if k > 0 else math.inf
             if k > last_missing and settled(change, previous, cycle):
                 for i in range(n):
                     for j in range(n):

@@ -126,8 +126,14 @@ def relative_change(new, old):
     matrices: each entry's change in the units of its own variances, so that a state of
     variance 1e-6 next to one of 1e4 is judged on its own scale. A change where the diagonal
     is zero counts as infinite; no change there counts as none."""
+    return relative_change_in(new, old, np.empty(new.shape[0]))
+
+
+@_jit
+def relative_change_in(new, old, root):
+    """``relative_change`` with ``root`` (n,) as scratch: a recursion that tests every step
+    allocates nothing (an allocation costs as much as the test of a small matrix)."""
     n = new.shape[0]
-    root = np.empty(n)
     for i in range(n):
         root[i] = math.sqrt(abs(new[i, i]))
     worst = 0.0

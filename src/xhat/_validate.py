@@ -51,9 +51,16 @@ def describe(value: Any) -> str:
 def all_finite(arr: np.ndarray) -> bool:
     """Whether every entry is finite, in one pass (a sum is NaN or infinite otherwise, or it
     overflowed, in which case the entries are checked one by one)."""
+    if arr.size <= _SMALL:
+        # np.isfinite's mask is small here, and it needs no floating-point state switched
+        # (errstate costs more than the check: 0.9 against 2.0 us for 100 numbers)
+        return bool(np.isfinite(arr).all())
     with np.errstate(invalid="ignore", over="ignore"):
         total = arr.sum()
     return bool(np.isfinite(total)) or bool(np.isfinite(arr).all())
+
+
+_SMALL = 1 << 16
 
 
 def as_real_array(
@@ -174,8 +181,11 @@ def _to_float(item: Any, name: str, where: tuple[int, ...]) -> float:
     """A real number as a float; one beyond the float64 range is an error, not infinity."""
     at = f" at index {where}" if where else ""
     try:
-        with np.errstate(over="ignore"):
-            value = float(item)
+        if type(item) is float:
+            value = item  # (no floating-point state to switch: the common case, cheaply)
+        else:
+            with np.errstate(over="ignore"):  # a long double beyond float64
+                value = float(item)
     except OverflowError:
         value = math.inf
     except (TypeError, ValueError):  # a signalling Decimal NaN, a broken __float__
