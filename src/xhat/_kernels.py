@@ -551,6 +551,36 @@ def _smoothed_step(J, Pf, Pp_next, Ps_next, dP, work, out):
 
 
 @_jit
+def smoothed_covariances(J, Pf, Pp, Ps, start):
+    """``Ps[k] = sym(Pf[k] + J[k] (Ps[k+1] - Pp[k+1]) J[k]')`` from ``k = start - 1`` down to
+    0, with given gains J (N, n, n) and ``Ps[start]``: the smoother's backward covariance
+    recursion (2 n^3 a step)."""
+    n = Pf.shape[1]
+    dP = np.empty((n, n))
+    T = np.empty((n, n))
+    for k in range(start - 1, -1, -1):
+        for i in range(n):
+            for j in range(n):
+                dP[i, j] = Ps[k + 1, i, j] - Pp[k + 1, i, j]
+        for i in range(n):  # T = J dP, then J dP J' by rows of T
+            for b in range(n):
+                s = 0.0
+                for a in range(n):
+                    s += J[k, i, a] * dP[a, b]
+                T[i, b] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = 0.0
+                t = 0.0
+                for b in range(n):
+                    s += T[i, b] * J[k, j, b]
+                    t += T[j, b] * J[k, i, b]
+                v = 0.5 * ((Pf[k, i, j] + s) + (Pf[k, j, i] + t))
+                Ps[k, i, j] = v
+                Ps[k, j, i] = v
+
+
+@_jit
 def rts_means(J, xp, xf, xs):
     """The smoothed means of many series, ``x(k|N) = x(k|k) + J[k] (x(k+1|N) - x(k+1|k))``:
     ``xp`` (S, N+1, n), ``xf`` (S, N, n), ``xs`` (S, N+1, n) out; ``J`` (N, n, n) shared."""

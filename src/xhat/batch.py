@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from . import _batch_kernels, _display, _kernels, _memory, _qp, parallel, per_series
+from . import _batch_kernels, _display, _kernels, _memory, _qp, _smoothed_cost, parallel, per_series
+from ._generalized import generalized_inverse
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -35,7 +36,7 @@ from .exceptions import NumericalError, ShapeError
 from .frames import take_data, with_labels
 from .kalman import check_estimates
 from .model import LinearModel
-from .smoother import generalized_inverse, rts_smoother
+from .smoother import rts_smoother
 from .varying import refuse_time_varying
 
 __all__ = ["BatchResult", "batch_estimate", "batch_problem"]
@@ -214,11 +215,19 @@ def noise_weight(joint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def observation_patterns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The distinct rows of the observed-mask (c, p) and each sample's row index (N,)."""
+    """The distinct rows of the observed-mask (c, p), in lexicographic order, and each
+    sample's row index (N,)."""
+    N, p = mask.shape
     if mask.all():
-        return np.ones((1, mask.shape[1]), dtype=bool), np.zeros(mask.shape[0], dtype=np.int64)
-    observed, pattern = np.unique(mask, axis=0, return_inverse=True)
-    return observed, pattern.reshape(-1).astype(np.int64)
+        return np.ones((1, p), dtype=bool), np.zeros(N, dtype=np.int64)
+    if p > 62:
+        observed, pattern = np.unique(mask, axis=0, return_inverse=True)
+        return observed, pattern.reshape(-1).astype(np.int64)
+    # a row as the bits of one integer, the first column the highest: one sort of integers
+    # (the same order as rows sorted), where sorting rows costs ten times as much
+    bits = np.left_shift(1, np.arange(p - 1, -1, -1, dtype=np.int64))
+    codes, pattern = np.unique(mask @ bits, return_inverse=True)
+    return (codes[:, None] & bits) != 0, pattern.reshape(-1).astype(np.int64)
 
 
 def information_form(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
@@ -533,29 +542,10 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any, y3: np.ndarr
     weighs the noise and the prior by generalized inverses.
     """
     s = rts_smoother(model, y, u, x0=x0, P0=P0)
-    X, cov = s.means, s.covariances
-    K, n = X.shape[-2:]
-    X = X.reshape(-1, K, n)
-    if batch and all(stride == 0 for stride in cov.strides[:len(batch)]):
-        cov = cov[(0,) * len(batch)]  # one sequence shared by every series
-    elif batch:
-        cov = cov.reshape(-1, K, n, n)
-    w = X[:, 1:] - X[:, :-1] @ model.A.T - u3 @ model.B.T
-    v = y3 - X[:, :-1] @ model.C.T - u3 @ model.D.T
-    d0 = X[:, 0] - x03
     P0inv, E0 = prior_weight(P0)
-    if E0.shape[0]:
-        P0inv = generalized_inverse(P0)
-    cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
-    joint = np.block([[model.Qx, model.Sxy], [model.Sxy.T, model.Ry]])
-    for i in range(len(X)):
-        observed, pattern = observation_patterns(~np.isnan(y3[i]))
-        for c, obs in enumerate(observed):
-            idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
-            Wg = generalized_inverse(joint[np.ix_(idx, idx)])
-            rows = pattern == c
-            z = np.hstack([w[i, rows], v[i, rows][:, obs]])
-            cost[i] += float(np.einsum("ki,ij,kj->", z, Wg, z))
+    X, w, v, cost, cov = _smoothed_cost.from_smoother(
+        model, s.means, s.covariances, y3, u3, x03,
+        generalized_inverse(P0) if E0.shape[0] else P0inv, batch)
     check_estimates(X, cost, "full-information cost")
     return BatchResult(X, w, v, cost, cov, "solved")
 

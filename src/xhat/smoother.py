@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _display, _kernels, _large_kernels, _memory, parallel, per_series
+from . import _display, _generalized, _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
 from .kalman import LARGE, KalmanResult, check_estimates, confidence_bounds, kalman_filter
@@ -234,43 +234,6 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     failed = kernel(model.A, model.C, model.Ry, model.Sxy, mask, np.ascontiguousarray(Pp),
                     np.ascontiguousarray(Pf), J, Ps, DEFINITE_RTOL)
     if failed >= 0:  # a singular P(k+1|k): the gain through a generalized inverse
-        J = _generalized_gains(model, np.isnan(innovations), np.ascontiguousarray(Pp),
-                               np.ascontiguousarray(Pf), Ps)
+        _generalized.gains(model, np.isnan(innovations), np.ascontiguousarray(Pp),
+                           np.ascontiguousarray(Pf), J, Ps, failed)
     return J, Ps
-
-
-def generalized_inverse(joint: np.ndarray) -> np.ndarray:
-    """A generalized inverse ``X`` (``joint X joint = joint``) of a covariance, which weighs a
-    noise in its range as the inverse would: ``D^-1 pinv(corr) D^-1`` with the correlation
-    matrix ``corr``, so that the rank decided by pinv's relative cut (the tolerance of
-    :func:`xhat.batch.noise_weight`) is free of units."""
-    sd = np.sqrt(np.diag(joint))
-    sd = np.where(sd > 0, sd, 1.0)  # a zero variance has a zero row and column
-    X = np.linalg.pinv(joint / np.outer(sd, sd), rcond=DEFINITE_RTOL, hermitian=True) \
-        / np.outer(sd, sd)
-    return 0.5 * (X + X.T)
-
-
-def _generalized_gains(model: LinearModel, missing: np.ndarray, Pp: np.ndarray,
-                       Pf: np.ndarray, Ps: np.ndarray) -> np.ndarray:
-    """The RTS gains with ``J[k] = Cov(x[k], x[k+1] | y[..k]) P(k+1|k)^+``, a generalized
-    inverse, for predicted covariances that are singular (a singular P0 or Q, a singular A):
-    the cross-covariance lies in the range of P(k+1|k), so the gain gives the exact
-    conditional means and covariances where ``P(k+1|k)^-1`` does not exist (and its numerical
-    inverse is round-off). Gains (N, n, n) of one series; smoothed covariances into ``Ps``
-    (N+1, n, n)."""
-    N = Pf.shape[0]
-    cross = Pf @ model.A.T
-    if np.any(model.Sxy != 0):  # w[k] correlated with v[k]: cross -= P C_o' Re^-1 S_o'
-        for k in range(N):
-            o = np.flatnonzero(~missing[k])
-            if o.size:
-                PC = Pp[k] @ model.C[o].T
-                Re = model.C[o] @ PC + model.Ry[np.ix_(o, o)]
-                cross[k] -= PC @ np.linalg.solve(Re, model.Sxy[:, o].T)
-    J = cross @ np.array([generalized_inverse(P) for P in Pp[1:]])
-    Ps[N] = Pp[N]
-    for k in range(N - 1, -1, -1):
-        S = Pf[k] + J[k] @ (Ps[k + 1] - Pp[k + 1]) @ J[k].T
-        Ps[k] = 0.5 * (S + S.T)
-    return np.ascontiguousarray(J)

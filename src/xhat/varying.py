@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _filter_kernels, _kernels, _large_kernels, _memory, _varying_kernels
+from . import _filter_kernels, _generalized, _kernels, _large_kernels, _memory, _varying_kernels
 from ._validate import (
     DEFINITE_RTOL,
     all_finite,
@@ -243,36 +243,8 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
     failed = kernel(steps_of(model.A), steps_of(model.C), steps_of(model.Ry),
                     steps_of(model.Sxy), mask, Pp, Pf, J, Ps, DEFINITE_RTOL)
     if failed >= 0:  # a singular P(k+1|k): the gain through a generalized inverse
-        J = _generalized_gains(model, np.isnan(innovations), Pp, Pf, Ps)
+        _generalized.gains(model, np.isnan(innovations), Pp, Pf, J, Ps, failed)
     return J, Ps
-
-
-def _generalized_gains(model: LinearModel, missing: np.ndarray, Pp: np.ndarray,
-                       Pf: np.ndarray, Ps: np.ndarray) -> np.ndarray:
-    """``smoother._generalized_gains`` with step k's matrices (see there)."""
-    from .smoother import generalized_inverse
-
-    N = Pf.shape[0]
-    A, C, Ry, Sxy = (steps_of(X) for X in (model.A, model.C, model.Ry, model.Sxy))
-
-    def at(X: np.ndarray, k: int) -> np.ndarray:
-        return X[k] if len(X) > 1 else X[0]
-
-    cross = Pf @ np.swapaxes(A, 1, 2)
-    for k in range(N):
-        o = np.flatnonzero(~missing[k])
-        S = at(Sxy, k)
-        if o.size and np.any(S != 0):
-            Ck = at(C, k)[o]
-            PC = Pp[k] @ Ck.T
-            Re = Ck @ PC + at(Ry, k)[np.ix_(o, o)]
-            cross[k] -= PC @ np.linalg.solve(Re, S[:, o].T)
-    J = cross @ np.array([generalized_inverse(P) for P in Pp[1:]])
-    Ps[N] = Pp[N]
-    for k in range(N - 1, -1, -1):
-        S = Pf[k] + J[k] @ (Ps[k + 1] - Pp[k + 1]) @ J[k].T
-        Ps[k] = 0.5 * (S + S.T)
-    return np.ascontiguousarray(J)
 
 
 def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
@@ -291,9 +263,10 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     >>> batch_estimate(m, np.full(5, 2.0), np.ones(5), 10.0, 0.2, None).means.shape
     (6, 1)
     """
+    from ._generalized import generalized_inverse
+    from ._smoothed_cost import from_smoother
     from .batch import BatchResult, _reshape, prior_weight
     from .constraints import Constraints
-    from .smoother import generalized_inverse
 
     if constraints is not None and not isinstance(constraints, Constraints):
         raise ShapeError(f"constraints: expected xhat.Constraints, got "
@@ -302,35 +275,10 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     x03 = as_batch_state(x0, "x0", model.n, batch)
     P0 = as_covariance(P0, "P0", model.n)
     s = rts_smoother(model, y, u, x0, P0)
-    X, cov = s.means, s.covariances
-    K, n = X.shape[-2:]
-    X = X.reshape(-1, K, n)
-    if batch and all(stride == 0 for stride in cov.strides[:len(batch)]):
-        cov = cov[(0,) * len(batch)]
-    elif batch:
-        cov = cov.reshape(-1, K, n, n)
-    A, B, C, D = (steps_of(M) for M in (model.A, model.B, model.C, model.D))
-    w = X[:, 1:] - np.einsum("kij,skj->ski", A, X[:, :-1]) - np.einsum("kij,skj->ski", B, u3)
-    v = y3 - np.einsum("kij,skj->ski", C, X[:, :-1]) - np.einsum("kij,skj->ski", D, u3)
-    d0 = X[:, 0] - x03
     P0inv, E0 = prior_weight(P0)
-    if E0.shape[0]:
-        P0inv = generalized_inverse(P0)
-    cost = np.einsum("si,ij,sj->s", d0, P0inv, d0)
-    Qx, Sxy, Ry = (steps_of(M) for M in (model.Qx, model.Sxy, model.Ry))
-    observed = ~np.isnan(y3)
-    for k in range(K - 1):
-        joint = np.block([[Qx[min(k, len(Qx) - 1)], Sxy[min(k, len(Sxy) - 1)]],
-                          [Sxy[min(k, len(Sxy) - 1)].T, Ry[min(k, len(Ry) - 1)]]])
-        weights: dict[bytes, np.ndarray] = {}
-        for i in range(len(X)):
-            obs = observed[i, k]
-            idx = np.concatenate([np.arange(n), n + np.flatnonzero(obs)])
-            key = obs.tobytes()
-            if key not in weights:
-                weights[key] = generalized_inverse(joint[np.ix_(idx, idx)])
-            z = np.concatenate([w[i, k], v[i, k][obs]])
-            cost[i] += float(z @ weights[key] @ z)
+    X, w, v, cost, cov = from_smoother(model, s.means, s.covariances, y3, u3, x03,
+                                       generalized_inverse(P0) if E0.shape[0] else P0inv,
+                                       batch)
     check_estimates(X, cost, "full-information cost")
     return _reshape(BatchResult(X, w, v, cost, cov, "solved"), batch)
 
