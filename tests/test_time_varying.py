@@ -440,3 +440,38 @@ def test_forecasts_past_a_time_varying_model_are_refused():
     r = xhat.kalman_filter(model, y, u, x0=X0, P0=P0)
     with pytest.raises(xhat.ShapeError, match=r"model: forecast \(past the model's steps\)"):
         xhat.forecast(model, r, 3, u[:3])
+
+
+@pytest.mark.parametrize("gaps", ["none", "shared", "per series"])
+def test_varying_batch_solve_equals_the_smoothers_trajectory(gaps, monkeypatch):
+    """Full information of a time-varying model by the block-tridiagonal solve and by the
+    smoother (its route for singular noise): two algorithms, one minimizer."""
+    from xhat import _varying_batch
+
+    rng = np.random.default_rng(41)
+    n, p, m, N = 3, 2, 1, 60
+    k = np.arange(N)[:, None, None]
+    A0 = rng.standard_normal((n, n))
+    A0 *= 0.9 / max(abs(np.linalg.eigvals(A0)))
+    model = xhat.LinearModel(A0 * (1 + 0.1 * np.sin(k / 7.0)), rng.standard_normal((n, m)),
+                             rng.standard_normal((p, n)) * (1 + 0.2 * np.cos(k / 5.0)),
+                             Q=np.eye(n) * (1 + 0.5 * np.sin(k / 3.0)), R=np.eye(p),
+                             S=0.1 * np.ones((n, p)))
+    u = rng.standard_normal((N, m))
+    y = np.stack([xhat.simulate(model, u, np.zeros(n), seed=s).y for s in range(3)])
+    if gaps == "shared":
+        y[:, [4, 17], 0] = np.nan
+        y[:, 30] = np.nan
+    elif gaps == "per series":
+        y[0, 4, 1] = np.nan
+        y[2, 10] = np.nan
+    x0, P0 = rng.standard_normal(n), 0.5 * np.eye(n)
+    fast = xhat.batch_estimate(model, y, u, x0=x0, P0=P0)
+    monkeypatch.setattr(_varying_batch, "definite", lambda model: False)
+    ref = xhat.batch_estimate(model, y, u, x0=x0, P0=P0)
+    scale = np.abs(ref.means).max()
+    np.testing.assert_allclose(fast.means, ref.means, rtol=1e-9, atol=1e-10 * scale)
+    np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-9)
+    np.testing.assert_allclose(fast.covariances, ref.covariances, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.measurement_noise, ref.measurement_noise, rtol=1e-8,
+                               atol=1e-10 * scale)

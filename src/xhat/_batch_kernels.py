@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ._kernels import (
+    at_step,
     kernel_jit,
     relative_change_in,
     relative_change_scalar,
@@ -184,11 +185,13 @@ def solve(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C, D, P0
     ``rhs[k] = (Ju_k u_k + Jy_k y_k) + (Ju_next u_{k-1} + Jy_next y_{k-1})`` (plus
     ``P0^-1 x0`` at k = 0), forward ``z[k] = rhs[k] - Mk[k-1] z[k-1]``, backward
     ``X[k] = Dinv[k] z[k] - Mk[k]' X[k+1]``. Missing (NaN) measurements contribute nothing;
-    their ``v`` is NaN. ``cost`` is the lab's J.
+    their ``v`` is NaN. ``cost`` is the lab's J. A, B, C and D are per step (N, ., .) or
+    constant (1, ., .) (``_kernels.as_steps``), as the residuals read them; the blocks are
+    per pattern, or per step with ``pattern = arange(N)`` for a time-varying model.
     """
     nser, N, p = y.shape
-    n = A.shape[0]
-    m = B.shape[1]
+    n = A.shape[1]
+    m = B.shape[2]
     su = u.shape[0] > 1
     sx = x0.shape[0] > 1
     z = np.empty((N + 1, n))
@@ -244,20 +247,24 @@ def solve(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C, D, P0
                 total += d0 * P0inv[i, j] * (X[s_, 0, j] - x0[xs, j])
         for k in range(N):
             c = pattern[k]
+            kA = k if A.shape[0] > 1 else 0
+            kB = k if B.shape[0] > 1 else 0
+            kC = k if C.shape[0] > 1 else 0
+            kD = k if D.shape[0] > 1 else 0
             for i in range(n):
                 acc = X[s_, k + 1, i]
                 for j in range(n):
-                    acc -= A[i, j] * X[s_, k, j]
+                    acc -= A[kA, i, j] * X[s_, k, j]
                 for j in range(m):
-                    acc -= B[i, j] * u[us, k, j]
+                    acc -= B[kB, i, j] * u[us, k, j]
                 w[s_, k, i] = acc
                 r[i] = acc
             for i in range(p):
                 acc = y[s_, k, i]
                 for j in range(n):
-                    acc -= C[i, j] * X[s_, k, j]
+                    acc -= C[kC, i, j] * X[s_, k, j]
                 for j in range(m):
-                    acc -= D[i, j] * u[us, k, j]
+                    acc -= D[kD, i, j] * u[us, k, j]
                 v[s_, k, i] = acc
                 r[n + i] = 0.0 if math.isnan(acc) else acc
             for i in range(n + p):
@@ -343,3 +350,61 @@ def solve_scalar(pattern, Ju_next, Jy_next, Ju_k, Jy_k, W, Dinv, Mk, Kc, A, B, C
         d0 = xk - x0s
         total += d0 * p0 * d0
         cost[s_] = total
+
+
+@_jit
+def step_blocks(A, B, C, D, W, which, Hkk, Hnn, Hoff, Ju_next, Jy_next, Ju_k, Jy_k):
+    """The normal-equation blocks of every step of a time-varying model, as ``batch``'s
+    ``_step_weights`` forms those of one pattern: with ``G = [A_k; C_k]``, ``BD = [B_k; D_k]``
+    and the step's weight ``W[which[k]]`` (zero at missing outputs), ``Hkk = G' W G``,
+    ``Hnn = W_xx``, ``Hoff = -W_x. G``, ``Ju_next = W_x. BD``, ``Jy_next = -W_xy``,
+    ``Ju_k = -G' W BD``, ``Jy_k = G' W_.y``. A, B, C, D per step or constant
+    (``as_steps``); each output (N, ., .)."""
+    N = which.shape[0]
+    n = Hkk.shape[1]
+    p = C.shape[1]
+    m = B.shape[2]
+    d = n + p
+    G = np.empty((d, n))
+    BD = np.empty((d, m))
+    GtW = np.empty((n, d))
+    for k in range(N):
+        Ak, Bk, Ck, Dk = at_step(A, k), at_step(B, k), at_step(C, k), at_step(D, k)
+        Wk = W[which[k]]
+        for i in range(n):
+            for j in range(n):
+                G[i, j] = Ak[i, j]
+            for j in range(m):
+                BD[i, j] = Bk[i, j]
+        for i in range(p):
+            for j in range(n):
+                G[n + i, j] = Ck[i, j]
+            for j in range(m):
+                BD[n + i, j] = Dk[i, j]
+        for i in range(n):
+            for b in range(d):
+                s = 0.0
+                for a in range(d):
+                    s += G[a, i] * Wk[a, b]
+                GtW[i, b] = s
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                h = 0.0
+                for b in range(d):
+                    s += GtW[i, b] * G[b, j]
+                    h += Wk[i, b] * G[b, j]
+                Hkk[k, i, j] = s
+                Hnn[k, i, j] = Wk[i, j]
+                Hoff[k, i, j] = -h
+            for j in range(m):
+                s = 0.0
+                h = 0.0
+                for b in range(d):
+                    s += GtW[i, b] * BD[b, j]
+                    h += Wk[i, b] * BD[b, j]
+                Ju_k[k, i, j] = -s
+                Ju_next[k, i, j] = h
+            for j in range(p):
+                Jy_k[k, i, j] = GtW[i, n + j]
+                Jy_next[k, i, j] = -Wk[i, n + j]

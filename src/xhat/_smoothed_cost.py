@@ -13,6 +13,8 @@ from .model import LinearModel
 
 # residuals weighed per piece of this many steps: the gathered weights stay small
 PIECE = 1 << 15
+# up to this many distinct weights, each is applied to its own rows (a pass over the mask each)
+FEW = 16
 
 
 def from_smoother(model: LinearModel, means: np.ndarray, covariances: np.ndarray,
@@ -57,17 +59,43 @@ def noise_cost(model: LinearModel, w: np.ndarray, v: np.ndarray, observed: np.nd
     (``_generalized.padded``) and the missing residuals zero, so that all patterns share one
     stacked call.
     """
-    from .batch import observation_patterns  # (batch imports this module)
-
     S_, N, n = w.shape
     p = v.shape[-1]
-    Qx, Sxy, Ry = (_kernels.as_steps(M) for M in (model.Qx, model.Sxy, model.Ry))
-    T = max(len(Qx), len(Sxy), len(Ry))
-    joint = np.empty((T, n + p, n + p))
-    joint[:, :n, :n] = Qx
-    joint[:, :n, n:] = Sxy
-    joint[:, n:, :n] = np.swapaxes(Sxy, 1, 2)
-    joint[:, n:, n:] = Ry
+    weights, _, which = step_weights(model, observed)
+    z = np.concatenate([w, np.where(observed, v, 0.0)], axis=2).reshape(-1, n + p)
+    if len(weights) == 1:
+        terms = np.einsum("gi,ij,gj->g", z, weights[0], z)
+    elif len(weights) <= FEW:  # a few patterns: each weight for its rows, no gathered copies
+        terms = np.empty(len(z))
+        for key in range(len(weights)):
+            rows = which == key
+            terms[rows] = np.einsum("gi,ij,gj->g", z[rows], weights[key], z[rows])
+    else:  # a weight per step: gathered, a piece at a time
+        terms = np.empty(len(z))
+        for start in range(0, len(z), PIECE):
+            part = slice(start, start + PIECE)
+            terms[part] = np.einsum("gi,gij,gj->g", z[part], weights[which[part]], z[part])
+    return terms.reshape(S_, N).sum(axis=1)
+
+
+def step_weights(model: LinearModel, observed: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weights of the noise ``[w; v]`` of every series and step, ``observed`` (S, N, p):
+    ``(weights, kept, which)`` with one generalized inverse (U, n+p, n+p) per distinct (step's
+    covariance, observation pattern), the components each keeps (U, n+p), and the index of
+    each series-step's (S * N,).
+
+    A model whose noise covariance is constant takes one weight per pattern, whatever the
+    length. Each is of the joint covariance with the missing outputs' rows and columns those of
+    the identity (``_generalized.padded``), so that all patterns share one stacked call; a
+    residual that is zero at the missing outputs meets only its own block.
+    """
+    from .batch import observation_patterns  # (batch imports this module)
+
+    S_, N, p = observed.shape
+    n = model.n
+    joint = joint_covariances(model)
+    T = len(joint)
     patterns, which = observation_patterns(observed.reshape(-1, p))
     if T > 1:  # each step's covariance with each pattern it meets
         step = np.broadcast_to(np.arange(N), (S_, N)).reshape(-1)
@@ -78,13 +106,17 @@ def noise_cost(model: LinearModel, w: np.ndarray, v: np.ndarray, observed: np.nd
                           axis=1)
     weights = _generalized.generalized_inverses(
         _generalized.padded(joint[keys // len(patterns) if T > 1 else 0], kept))
-    z = np.concatenate([w, np.where(observed, v, 0.0)], axis=2).reshape(-1, n + p)
-    if len(keys) == 1:
-        terms = np.einsum("gi,ij,gj->g", z, weights[0], z)
-    else:
-        terms = np.empty(len(z))
-        for start in range(0, len(z), PIECE):
-            part = slice(start, start + PIECE)
-            terms[part] = np.einsum("gi,gij,gj->g", z[part], weights[which[part]], z[part])
-    return terms.reshape(S_, N).sum(axis=1)
+    return weights, kept, which
 
+
+def joint_covariances(model: LinearModel) -> np.ndarray:
+    """``[[Q, S], [S', R]]`` of the noise ``[w; v]`` at every step (N, n+p, n+p), or once
+    (1, n+p, n+p) when Q, S and R are all constant."""
+    Qx, Sxy, Ry = (_kernels.as_steps(M) for M in (model.Qx, model.Sxy, model.Ry))
+    n, p = model.n, model.p
+    joint = np.empty((max(len(Qx), len(Sxy), len(Ry)), n + p, n + p))
+    joint[:, :n, :n] = Qx
+    joint[:, :n, n:] = Sxy
+    joint[:, n:, :n] = np.swapaxes(Sxy, 1, 2)
+    joint[:, n:, n:] = Ry
+    return joint

@@ -499,10 +499,12 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     cost = np.empty(nser)
     scalar = n == 1 and p == 1 and model.m <= 1
     kernel = _batch_kernels.solve_scalar if scalar else _batch_kernels.solve
+    ABCD = (model.A, model.B, model.C, model.D) if scalar else \
+        tuple(_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
 
     def block(b: slice) -> None:  # series b (shared u, x0 stay whole)
         kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"], stack["Jy_k"], W,
-               Dinv, Mk, Kc, model.A, model.B, model.C, model.D, P0inv, y3[b],
+               Dinv, Mk, Kc, *ABCD, P0inv, y3[b],
                u3[b] if len(u3) > 1 else u3, x03[b] if len(x03) > 1 else x03, X[b], w[b], v[b],
                cost[b])
 

@@ -1,0 +1,69 @@
+"""Unconstrained full information of a time-varying model by the block-tridiagonal solve.
+
+The normal equations of a time-varying model are block-tridiagonal as for a constant one; only
+no two steps share their blocks. Each step's blocks are formed here for the whole record at
+once (stacked matrix products), and the time-invariant estimate's kernels (``_batch_kernels``)
+solve them with every step its own "pattern" and no convergence shortcut. A step whose joint
+noise covariance is singular has no such blocks (its weight is not an inverse): the caller
+takes the smoother's route then (``_smoothed_cost``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _batch_kernels, _kernels
+from ._smoothed_cost import joint_covariances, step_weights
+from ._validate import DEFINITE_RTOL
+from .exceptions import NumericalError
+from .model import LinearModel
+
+
+def definite(model: LinearModel) -> bool:
+    """Whether ``[[Q, S], [S', R]]`` is positive definite at every step, judged on its
+    correlation matrix as ``batch._joint_definite`` judges a constant one (every observed
+    subset of a definite covariance is definite too)."""
+    joint = joint_covariances(model)
+    sd = np.sqrt(np.diagonal(joint, axis1=1, axis2=2))
+    if not (sd > 0).all():
+        return False
+    corr = joint / (sd[:, :, None] * sd[:, None, :])
+    return bool((np.linalg.eigvalsh(corr)[:, 0] > DEFINITE_RTOL).all())
+
+
+def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray,
+             P0inv: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(X, w, v, cost, covariances)`` of series ``y3`` (S, N, p) that share one observation
+    pattern, for a model whose joint noise covariance is definite at every step (``definite``)
+    and a definite prior weight ``P0inv``."""
+    S_, N, p = y3.shape
+    n, m = model.n, model.m
+    # one weight per distinct (step's noise covariance, pattern); here definite, so the
+    # generalized inverse is the inverse; zero at the missing outputs, where G has C's rows
+    weights, kept, which = step_weights(model, np.isnan(y3[:1]) == 0)
+    W = np.where(kept[:, :, None] & kept[:, None, :], weights, 0.0)
+    A, B, C, D = (_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
+    blocks = {k: np.empty((N, n, c)) for k, c in (("Hkk", n), ("Hnn", n), ("Hoff", n),
+                                                  ("Ju_next", m), ("Jy_next", p),
+                                                  ("Ju_k", m), ("Jy_k", p))}
+    _batch_kernels.step_blocks(A, B, C, D, W, which, *blocks.values())
+    pattern = np.arange(N)  # every step its own blocks
+    W = W[which]
+    Dinv = np.empty((N + 2, n, n))
+    Mk = np.empty((N, n, n))
+    Kc, failed = _batch_kernels.factor(pattern, blocks["Hkk"], blocks["Hnn"], blocks["Hoff"],
+                                       P0inv, N, Dinv, Mk)  # (last_missing = N: no shortcut)
+    if failed >= 0:
+        raise NumericalError(f"the full-information Hessian lost definiteness at state "
+                             f"{failed}; the problem is too ill-conditioned")
+    X = np.empty((S_, N + 1, n))
+    w = np.empty((S_, N, n))
+    v = np.empty((S_, N, p))
+    cost = np.empty(S_)
+    _batch_kernels.solve(pattern, blocks["Ju_next"], blocks["Jy_next"], blocks["Ju_k"],
+                         blocks["Jy_k"], W, Dinv, Mk, Kc, A, B, C, D, P0inv, y3,
+                         u3, x03, X, w, v, cost)
+    cov = np.empty((N + 1, n, n))
+    _batch_kernels.covariances(Dinv, Mk, Kc, cov)
+    return X, w, v, cost, cov
