@@ -272,6 +272,42 @@ def single_case(cfg: dict) -> list[Row]:
                 diff_what="xp vs store='all'", note=f"{per_m * 1e9:.1f} ns/step")]
 
 
+def varying_case(cfg: dict) -> list[Row]:
+    """A time-varying 4x2 model (A per step) against the same constant model run without the
+    convergence shortcut (a gap at the last sample keeps the covariance recursion going to the
+    end): every estimator, side by side, the issue's 2x cost target on each."""
+    N = cfg["varying_N"]
+    case = f"time-varying 4x2+input, N={sci(N)}"
+    model, x0, P0 = random_model()
+    rng = np.random.default_rng(43)
+    u = rng.standard_normal((N, 1))
+    y = xhat.simulate(model, u, x0, seed=44).y
+    y[-1, 0] = np.nan
+    wobble = 1.0 + 0.01 * np.sin(np.arange(N) / 50.0)
+    varying = xhat.LinearModel(model.A[None] * wobble[:, None, None], model.B, model.C,
+                               Q=model.Q, R=model.R)
+    estimators = (
+        ("kalman_filter", lambda m: xhat.kalman_filter(m, y, u, x0=x0, P0=P0)),
+        ("kalman_filter(method='square_root')",
+         lambda m: xhat.kalman_filter(m, y, u, x0=x0, P0=P0, method="square_root")),
+        ("rts_smoother", lambda m: xhat.rts_smoother(m, y, u, x0=x0, P0=P0)),
+        ("batch_estimate", lambda m: xhat.batch_estimate(m, y, u, x0=x0, P0=P0)),
+    )
+    rows: list[Row] = []
+    for name, run in estimators:
+        tg = timed_group({"constant": lambda run=run: run(model),
+                          "varying": lambda run=run: run(varying)}, cfg["scale_reps"])
+        t_c, t_v = tg["constant"][0], tg["varying"][0]
+        ratio = t_v / t_c
+        rows.append(Row(case, f"xhat.{name}, constant model, no shortcut", N, "step", t_c,
+                        t_c / N, 1.0, note="the same model with A fixed; a gap at the last "
+                        "sample"))
+        rows.append(Row(case, f"xhat.{name}, A per step", N, "step", t_v, t_v / N, ratio,
+                        target="<= 2x the constant model", passed=ratio <= 2.0,
+                        note=f"{ratio:.2f}x the constant model"))
+    return rows
+
+
 # ------------------------------------------------------------------ 4. MHE at longer horizons
 BOX_QUANTILE = 0.99
 
