@@ -124,3 +124,27 @@ def test_equal_matrices_give_the_time_invariant_answer():
     ys = np.stack([y, xhat.simulate(ti, u, np.zeros(2), seed=7).y])
     both = xhat.batch_estimate(tv, ys, u, x0=np.zeros(2), P0=np.eye(2), constraints=c)
     np.testing.assert_allclose(both.means[0], b.means, rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("P0", [np.eye(2) * 0.3, np.diag([0.3, 0.0])])
+def test_whole_record_assembly_equals_the_step_by_step_one(P0, monkeypatch):
+    """A model definite at every step has its normal equations formed for the whole record at
+    once (``_varying_batch``); the step-by-step assembly that singular steps need gives the same
+    QP and the same answer, with a known state component (P0 singular) too."""
+    from xhat import _varying_batch
+
+    rng = np.random.default_rng(51)
+    model = _model(rng, N=30)
+    y, u = _data(model, 52, missing=(3, 11))
+    cons = xhat.Constraints(x_min=[-0.2, -np.inf], x_max=[0.25, np.inf])
+    fast = xhat.batch_estimate(model, y, u, x0=np.zeros(2), P0=P0, constraints=cons)
+    monkeypatch.setattr(_varying_batch, "definite", lambda model: False)
+    ref = xhat.batch_estimate(model, y, u, x0=np.zeros(2), P0=P0, constraints=cons)
+    assert fast.status == ref.status
+    np.testing.assert_allclose(fast.means, ref.means, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-9)
+    np.testing.assert_allclose(fast.measurement_noise, ref.measurement_noise, rtol=1e-9,
+                               atol=1e-11)
+    x = fast.means[:, 0]
+    assert x.max() <= 0.25 + 1e-12 and x.min() >= -0.2 - 1e-12
+    assert np.isclose(x, 0.25, rtol=0, atol=1e-12).any()  # the bound is active

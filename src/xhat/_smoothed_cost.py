@@ -32,12 +32,20 @@ def from_smoother(model: LinearModel, means: np.ndarray, covariances: np.ndarray
         cov = cov[(0,) * len(batch)]  # one sequence shared by every series
     elif batch:
         cov = cov.reshape(-1, K, n, n)
+    return (X, *residuals_and_cost(model, X, y3, u3, x03, P0_weight), cov)
+
+
+def residuals_and_cost(model: LinearModel, X: np.ndarray, y3: np.ndarray, u3: np.ndarray,
+                       x03: np.ndarray, P0_weight: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The noises ``w`` (S, N, n), ``v`` (S, N, p) of trajectories ``X`` (S, N+1, n) and
+    their cost J (S,): the prior's term by ``P0_weight``, each step's by its weight."""
     w = X[:, 1:] - _times(model.A, X[:, :-1]) - _times(model.B, u3)
     v = y3 - _times(model.C, X[:, :-1]) - _times(model.D, u3)
     d0 = X[:, 0] - x03
     cost = np.einsum("si,ij,sj->s", d0, P0_weight, d0) + noise_cost(model, w, v,
                                                                      ~np.isnan(y3))
-    return X, w, v, cost, cov
+    return w, v, cost
 
 
 def _times(M: np.ndarray, Z: np.ndarray) -> np.ndarray:

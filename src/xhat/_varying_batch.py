@@ -38,18 +38,10 @@ def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray
     pattern, for a model whose joint noise covariance is definite at every step (``definite``)
     and a definite prior weight ``P0inv``."""
     S_, N, p = y3.shape
-    n, m = model.n, model.m
-    # one weight per distinct (step's noise covariance, pattern); here definite, so the
-    # generalized inverse is the inverse; zero at the missing outputs, where G has C's rows
-    weights, kept, which = step_weights(model, np.isnan(y3[:1]) == 0)
-    W = np.where(kept[:, :, None] & kept[:, None, :], weights, 0.0)
+    n = model.n
+    blocks, W = step_blocks(model, ~np.isnan(y3[0]))
     A, B, C, D = (_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
-    blocks = {k: np.empty((N, n, c)) for k, c in (("Hkk", n), ("Hnn", n), ("Hoff", n),
-                                                  ("Ju_next", m), ("Jy_next", p),
-                                                  ("Ju_k", m), ("Jy_k", p))}
-    _batch_kernels.step_blocks(A, B, C, D, W, which, *blocks.values())
     pattern = np.arange(N)  # every step its own blocks
-    W = W[which]
     Dinv = np.empty((N + 2, n, n))
     Mk = np.empty((N, n, n))
     Kc, failed = _batch_kernels.factor(pattern, blocks["Hkk"], blocks["Hnn"], blocks["Hoff"],
@@ -67,3 +59,40 @@ def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
     return X, w, v, cost, cov
+
+
+def step_blocks(model: LinearModel, observed: np.ndarray
+                ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The normal-equation blocks of every step (``_batch_kernels.step_blocks``) of a record
+    whose observed outputs are ``observed`` (N, p), and the weights W (N, n+p, n+p), zero at
+    the missing outputs; the joint noise covariance definite at every step."""
+    N, p = observed.shape
+    n, m = model.n, model.m
+    # one weight per distinct (step's noise covariance, pattern): the generalized inverse,
+    # here the inverse; zero at the missing outputs, where G has C's rows
+    weights, kept, which = step_weights(model, observed[None])
+    W = np.where(kept[:, :, None] & kept[:, None, :], weights, 0.0)
+    A, B, C, D = (_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
+    blocks = {k: np.empty((N, n, c)) for k, c in (("Hkk", n), ("Hnn", n), ("Hoff", n),
+                                                  ("Ju_next", m), ("Jy_next", p),
+                                                  ("Ju_k", m), ("Jy_k", p))}
+    _batch_kernels.step_blocks(A, B, C, D, W, which, *blocks.values())
+    return blocks, W[which]
+
+
+def normal_equations(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                     P0inv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The block-tridiagonal normal equations ``H X = rhs`` of one series ``y`` (N, p):
+    diagonal blocks (N+1, n, n), sub-diagonal blocks (N, n, n) and rhs (N+1, n)."""
+    blocks, _ = step_blocks(model, ~np.isnan(y))
+    N, n = y.shape[0], model.n
+    y0 = np.where(np.isnan(y), 0.0, y)  # (a missing output's weight is zero)
+    Hd = np.zeros((N + 1, n, n))
+    Hd[0] = P0inv
+    Hd[:N] += blocks["Hkk"]
+    Hd[1:] += blocks["Hnn"]
+    rhs = np.zeros((N + 1, n))
+    rhs[0] = P0inv @ x0
+    rhs[:N] += (blocks["Ju_k"] @ u[:, :, None] + blocks["Jy_k"] @ y0[:, :, None])[..., 0]
+    rhs[1:] += (blocks["Ju_next"] @ u[:, :, None] + blocks["Jy_next"] @ y0[:, :, None])[..., 0]
+    return Hd, blocks["Hoff"], rhs

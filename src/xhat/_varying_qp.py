@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from . import _varying_batch
 from ._validate import as_batch, as_batch_state, as_covariance
 from .kalman import check_estimates
 
@@ -53,15 +54,11 @@ def _at(M: np.ndarray, k: int) -> np.ndarray:
 
 def _one(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, P0inv: np.ndarray,
          E0: np.ndarray, constraints: Any) -> Any:
-    from .batch import (
-        BatchResult,
-        _solve_qp,
-        block_tridiagonal_matrix,
-        noise_weight,
-        prior_equalities,
-    )
+    from .batch import BatchResult, noise_weight
 
     N, n = y.shape[0], model.n
+    if _varying_batch.definite(model):  # no step's noise needs equalities
+        return _definite(model, y, u, x0, P0inv, E0, constraints)
     Hd = np.zeros((N + 1, n, n))
     Hs = np.zeros((N, n, n))
     rhs = np.zeros((N + 1, n))
@@ -98,20 +95,12 @@ def _one(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, P0inv: np.nda
                 vals.append(block.ravel())
             eq_rhs.append(E @ d)
             count += s
-    A_c, lower, upper = constraints.rows(model, y, u)
     extra = []
     if count:
         extra.append((sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
                                                             np.concatenate(cols))),
                                     shape=(count, (N + 1) * n)), np.concatenate(eq_rhs)))
-    if E0.shape[0]:
-        extra.append(prior_equalities(E0, x0, N + 1))
-    for Ae, be in extra:
-        A_c = sp.vstack([A_c, Ae], format="csr")
-        lower, upper = np.concatenate([lower, be]), np.concatenate([upper, be])
-    flat, status = _solve_qp(block_tridiagonal_matrix(Hd, Hs), rhs.reshape(-1), A_c, lower,
-                             upper, n)
-    X = flat.reshape(N + 1, n)
+    X, status = _solve(model, y, u, x0, E0, constraints, Hd, Hs, rhs, extra)
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
         w = np.empty((N, n))
         v = np.empty((N, model.p))
@@ -125,3 +114,37 @@ def _one(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, P0inv: np.nda
             cost += float(z @ W @ z)
     check_estimates(X[None], np.array([cost]), "full-information cost")
     return BatchResult(X[None], w[None], v[None], np.array([cost]), None, status)
+
+
+def _solve(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, E0: np.ndarray,
+           constraints: Any, Hd: np.ndarray, Hs: np.ndarray, rhs: np.ndarray,
+           extra: list) -> tuple[np.ndarray, str]:
+    """The exact QP of the normal equations with the constraints, the equalities ``extra``
+    and the prior's; the states (N+1, n) and the status."""
+    from .batch import _solve_qp, block_tridiagonal_matrix, prior_equalities
+
+    N, n = y.shape[0], model.n
+    A_c, lower, upper = constraints.rows(model, y, u)
+    if E0.shape[0]:
+        extra = [*extra, prior_equalities(E0, x0, N + 1)]
+    for Ae, be in extra:
+        A_c = sp.vstack([A_c, Ae], format="csr")
+        lower, upper = np.concatenate([lower, be]), np.concatenate([upper, be])
+    flat, status = _solve_qp(block_tridiagonal_matrix(Hd, Hs), rhs.reshape(-1), A_c, lower,
+                             upper, n)
+    return flat.reshape(N + 1, n), status
+
+
+def _definite(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, P0inv: np.ndarray,
+              E0: np.ndarray, constraints: Any) -> Any:
+    """``_one`` for a model whose joint noise covariance is definite at every step: the
+    normal equations and the cost for the whole record at once (``_varying_batch``)."""
+    from ._smoothed_cost import residuals_and_cost
+    from .batch import BatchResult
+
+    Hd, Hs, rhs = _varying_batch.normal_equations(model, y, u, x0, P0inv)
+    X, status = _solve(model, y, u, x0, E0, constraints, Hd, Hs, rhs, [])
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
+        w, v, cost = residuals_and_cost(model, X[None], y[None], u[None], x0[None], P0inv)
+    check_estimates(X[None], cost, "full-information cost")
+    return BatchResult(X[None], w, v, cost, None, status)
