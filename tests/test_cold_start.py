@@ -162,9 +162,14 @@ def test_the_scalar_factor_is_the_loop_kernel_bit_for_bit():
         runs = []
         for kernel in (_batch_kernels.factor_loops, _batch_kernels.factor_scalar):
             Dinv, Mk = np.full((N + 2, 1, 1), 7.0), np.full((N, 1, 1), 7.0)
-            runs.append((kernel(pattern, Hkk, Hnn, Hoff, P0inv, last, Dinv, Mk), Dinv, Mk))
-        (ret1, D1, M1), (ret2, D2, M2) = runs
+            kept = np.full(1, 7.0)
+            runs.append((kernel(pattern, Hkk, Hnn, Hoff, P0inv, last, Dinv, Mk, kept), Dinv,
+                         Mk, kept))
+        (ret1, D1, M1, k1), (ret2, D2, M2, k2) = runs
         assert ret1 == ret2
+        assert np.array_equal(k1, k2, equal_nan=True)
+        if ret1[1] < 0:  # factored: each pivot keeps part of its diagonal
+            assert 0.0 <= k1[0] <= 1.0
         assert np.array_equal(D1.view(np.int64), D2.view(np.int64))
         assert np.array_equal(M1.view(np.int64), M2.view(np.int64))
         Kc, failed = ret1

@@ -159,3 +159,33 @@ def test_a_singular_model_costs_what_a_regular_one_does():
             mp.setattr(_generalized, "generalized_inverses", counted)
             xhat.batch_estimate(model, y, x0=np.zeros(4), P0=np.zeros((4, 4)))
         assert len(calls) <= 3, calls
+
+
+def _near_eigenvector_model() -> xhat.LinearModel:
+    """Noise along (almost) an eigenvector of A: the predicted covariance converges to one of
+    condition about 1e10 in correlation units, between the inverse's acceptance and the
+    generalized inverse's cut as they were (found by review)."""
+    A = np.array([[0.473528, 0.23516], [-0.337734, -0.109272]])
+    v = np.linalg.eig(A)[1][:, :1].real + 1e-4 * np.array([[1.0], [0.0]])
+    return xhat.LinearModel(A, None, [[0.542162, -0.612359]], Q=0.34, R=0.3,
+                            G=v / np.linalg.norm(v))
+
+
+@pytest.mark.parametrize("P0", [np.zeros((2, 2)), 0.5 * np.eye(2)])
+def test_an_ill_conditioned_prediction_takes_one_gain_either_way(P0):
+    """Where the kernel inverts, the generalized inverse keeps every direction: the backward
+    recursion no longer diverges (it reached 1e52 in 40 steps) and equals the posterior."""
+    from tests.test_time_varying import dense_posterior
+
+    model = _near_eigenvector_model()
+    y = np.random.default_rng(0).normal(size=(40, 1))
+    y[0] = np.nan
+    X, cov = dense_posterior(model, y, np.zeros((40, 0)), np.zeros(2), P0)
+    s = xhat.rts_smoother(model, y, x0=np.zeros(2), P0=P0)
+    b = xhat.batch_estimate(model, y, x0=np.zeros(2), P0=P0)
+    # the gain's inverse of a prediction of condition 3e9 (step 5, kept by both routes) still
+    # costs digits: 5e-6 in the covariances with the definite prior (an inverse-free backward
+    # pass would not; the divergence this guards against was 1e52)
+    np.testing.assert_allclose(s.covariances, cov, atol=2e-5 if P0.any() else 1e-7)
+    np.testing.assert_allclose(s.means, X, atol=1e-4)
+    np.testing.assert_allclose(b.means, X, atol=1e-4)

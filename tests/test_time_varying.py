@@ -475,3 +475,20 @@ def test_varying_batch_solve_equals_the_smoothers_trajectory(gaps, monkeypatch):
     np.testing.assert_allclose(fast.covariances, ref.covariances, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(fast.measurement_noise, ref.measurement_noise, rtol=1e-8,
                                atol=1e-10 * scale)
+
+
+@pytest.mark.parametrize("varying", [False, True])
+def test_normal_equations_that_cancel_take_the_covariance_form(varying):
+    """A process noise variance of 1e-9 next to 1: the block elimination cancels nine digits
+    of a pivot and lost four in the means (time-invariant and time-varying alike, found by
+    review); such a problem is solved by the smoother's recursion, which keeps them."""
+    rng = np.random.default_rng(0)
+    N = 6
+    A = rng.normal(size=(N, 2, 2)) * 0.3
+    model = xhat.LinearModel(A if varying else A[0], None, [[1.0, 0.0]],
+                             Q=np.diag([1.0, 1e-9]), R=1.0)
+    y = np.random.default_rng(1).normal(size=(N, 1))
+    X, cov = dense_posterior(model, y, np.zeros((N, 0)), np.zeros(2), np.eye(2))
+    b = xhat.batch_estimate(model, y, x0=np.zeros(2), P0=np.eye(2))
+    np.testing.assert_allclose(b.means, X, atol=1e-13)
+    np.testing.assert_allclose(b.covariances, cov, atol=1e-13)

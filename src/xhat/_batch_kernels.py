@@ -23,7 +23,7 @@ from ._kernels import (
 _jit = kernel_jit()
 
 
-def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk, kept):
     """Block LDL' of the Hessian: ``Dinv[k] = D[k]^-1``, ``Mk[k] = H[k+1, k] D[k]^-1``.
 
     ``H[k, k] = Hkk[c_k] + Hnn[c_{k-1}]`` (with ``P0^-1`` at k = 0 and no ``Hkk`` at k = N),
@@ -31,17 +31,20 @@ def factor(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     recursion it is (the information filter), D converges; once it repeats to a few ulps after
     the last missing sample, the interior blocks stop changing. ``Dinv`` has N + 2 slots:
     slots ``0..Kc`` hold blocks ``0..Kc`` and every interior block ``k > Kc`` equals slot Kc;
-    the last block (k = N, which has no ``Hkk``) goes to slot N + 1. Returns ``(Kc, failed)``.
+    the last block (k = N, which has no ``Hkk``) goes to slot N + 1. Returns ``(Kc, failed)``;
+    ``kept[0]`` is the least fraction ``D[k]_ii / H[k, k]_ii`` of a pivot's diagonal that the
+    elimination left (a small one is digits lost to cancellation: the normal equations of noise
+    far smaller than the states' uncertainty, which the covariance form does not suffer).
 
     One state (the tank) goes to ``factor_scalar``, the loop kernel's operations without the
     loops: a fraction of its compile time on a first run.
     """
     kernel = factor_scalar if Dinv.shape[1] == 1 else factor_loops
-    return kernel(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk)
+    return kernel(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk, kept)
 
 
 @_jit
-def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk, kept):
     """``factor`` for any number of states."""
     N = Mk.shape[0]
     n = Dinv.shape[1]
@@ -51,6 +54,7 @@ def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
     Kc = N  # until converged, every block has its own slot
     k = 0
     change = math.inf
+    kept[0] = 1.0
     while True:
         last = k == N
         slot = N + 1 if last else k
@@ -60,11 +64,14 @@ def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
                 s = P0inv[i, j] if k == 0 else Hnn[pattern[k - 1], i, j]
                 if not last:
                     s += Hkk[pattern[k], i, j]
+                h = s
                 if k > 0:
                     c = pattern[k - 1]
                     for a in range(n):
                         s -= Mk[prev, i, a] * Hoff[c, j, a]
                 D[i, j] = s
+                if i == j and h > 0.0:
+                    kept[0] = min(kept[0], s / h)
         for i in range(n):
             for j in range(i + 1, n):
                 s = 0.5 * (D[i, j] + D[j, i])
@@ -93,13 +100,14 @@ def factor_loops(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
 
 
 @_jit
-def factor_scalar(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
+def factor_scalar(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk, kept):
     """``factor_loops`` for one state, term for term and in its order (``spd_inverse`` of a
     1 x 1 block is ``0.0 + (1 / sqrt(d))^2``), so that the two agree bit for bit."""
     N = Mk.shape[0]
     Kc = N
     k = 0
     change = math.inf
+    kept[0] = 1.0
     while True:
         last = k == N
         slot = N + 1 if last else k
@@ -107,8 +115,11 @@ def factor_scalar(pattern, Hkk, Hnn, Hoff, P0inv, last_missing, Dinv, Mk):
         s = P0inv[0, 0] if k == 0 else Hnn[pattern[k - 1], 0, 0]
         if not last:
             s += Hkk[pattern[k], 0, 0]
+        h = s
         if k > 0:
             s -= Mk[prev, 0, 0] * Hoff[pattern[k - 1], 0, 0]
+        if h > 0.0:
+            kept[0] = min(kept[0], s / h)
         if not 0.0 < s < math.inf:
             return Kc, k
         inv = 1.0 / math.sqrt(s)

@@ -518,7 +518,12 @@ def rts_covariances_steps(A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
         trace = 0.0
         for i in range(n):
             trace += Pp[k + 1, i, i] * Pinv[i, i]
-        if not trace * rtol <= 1.0:
+        # trace(corr^-1) <= 1 / (n rtol) keeps every eigenvalue of corr above n rtol, which
+        # is at least rtol times the largest (corr's trace is n): the inverse is taken only
+        # where the generalized inverse would keep every direction too, so that the two
+        # routes give one gain (a direction between the cuts, inverted here, made the
+        # backward recursion diverge: review)
+        if not trace * rtol * n <= 1.0:
             return k + 1
         J = Jk[k]
         for i in range(n):

@@ -303,7 +303,12 @@ def _rts_covariances(blas, A, C, R, S, y, Pp, Pf, Jk, Ps, rtol):
         for i in range(n):
             for j in range(i + 1):
                 trace += Linv[i, j] * Linv[i, j]
-        if not trace * rtol <= 1.0:
+        # trace(corr^-1) <= 1 / (n rtol) keeps every eigenvalue of corr above n rtol, which
+        # is at least rtol times the largest (corr's trace is n): the inverse is taken only
+        # where the generalized inverse would keep every direction too, so that the two
+        # routes give one gain (a direction between the cuts, inverted here, made the
+        # backward recursion diverge: review)
+        if not trace * rtol * n <= 1.0:
             return k + 1
         gemm(blas, True, False, n, n, n, 1.0, Linv, Linv, 0.0, Pinv)
         for i in range(n):

@@ -15,7 +15,6 @@ import numpy as np
 from . import _batch_kernels, _kernels
 from ._smoothed_cost import joint_covariances, step_weights
 from ._validate import DEFINITE_RTOL
-from .exceptions import NumericalError
 from .model import LinearModel
 
 
@@ -36,7 +35,10 @@ def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(X, w, v, cost, covariances)`` of series ``y3`` (S, N, p) that share one observation
     pattern, for a model whose joint noise covariance is definite at every step (``definite``)
-    and a definite prior weight ``P0inv``."""
+    and a definite prior weight ``P0inv``; ``batch.Cancelled`` when the elimination loses
+    digits (``batch.CANCELLED``)."""
+    from .batch import CANCELLED, Cancelled
+
     S_, N, p = y3.shape
     n = model.n
     blocks, W = step_blocks(model, ~np.isnan(y3[0]))
@@ -44,11 +46,11 @@ def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray
     pattern = np.arange(N)  # every step its own blocks
     Dinv = np.empty((N + 2, n, n))
     Mk = np.empty((N, n, n))
+    kept = np.ones(1)
     Kc, failed = _batch_kernels.factor(pattern, blocks["Hkk"], blocks["Hnn"], blocks["Hoff"],
-                                       P0inv, N, Dinv, Mk)  # (last_missing = N: no shortcut)
-    if failed >= 0:
-        raise NumericalError(f"the full-information Hessian lost definiteness at state "
-                             f"{failed}; the problem is too ill-conditioned")
+                                       P0inv, N, Dinv, Mk, kept)  # (last_missing = N: no shortcut)
+    if failed >= 0 or not kept[0] >= CANCELLED:
+        raise Cancelled  # the caller takes the covariance form
     X = np.empty((S_, N + 1, n))
     w = np.empty((S_, N, n))
     v = np.empty((S_, N, p))

@@ -456,21 +456,40 @@ def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
         # the normal equations of the states are singular (or, with the prior's equalities,
         # not those of the kernel): the smoother's recursion is the exact minimizer
         return _reshape(_smoothed(model, y, u, x0, P0, y3, u3, x03, batch), batch)
-    if not constrained and not (missing and len(y3) > 1):
-        return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
-    runs = []
-    for i in range(len(y3)):
-        yi, ui = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3
-        xi = x03[i:i + 1] if len(x03) > 1 else x03
-        runs.append(_constrained(model, yi[0], ui[0], xi[0], P0inv, E0, constraints)
-                    if constrained
-                    else _unconstrained(model, yi, ui, xi, P0inv))
-    return _reshape(_stack(runs), batch)
+    try:
+        if not constrained and not (missing and len(y3) > 1):
+            return _reshape(_unconstrained(model, y3, u3, x03, P0inv, exact=True), batch)
+        runs = []
+        for i in range(len(y3)):
+            yi, ui = y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3
+            xi = x03[i:i + 1] if len(x03) > 1 else x03
+            runs.append(_constrained(model, yi[0], ui[0], xi[0], P0inv, E0, constraints)
+                        if constrained
+                        else _unconstrained(model, yi, ui, xi, P0inv, exact=True))
+        return _reshape(_stack(runs), batch)
+    except Cancelled:
+        # noise far below the states' uncertainty: the normal equations lose the digits that
+        # the covariance form keeps, and the smoother's trajectory is the same minimizer
+        return _reshape(_smoothed(model, y, u, x0, P0, y3, u3, x03, batch), batch)
+
+
+class Cancelled(Exception):
+    """The block elimination of the normal equations cancelled more than ``CANCELLED`` of a
+    pivot (``_batch_kernels.factor``'s ``kept``), or could not go on: an internal signal to
+    take the covariance form instead, never seen by a user."""
+
+
+# A pivot left with less than this fraction of its diagonal has lost three digits or more, and
+# the estimate carries the loss (measured: at 5e-8, errors of 1e-4 in the means of a model
+# with a process noise variance of 1e-9 next to 1; at 5e-5, 1e-10 to 6e-9). Models with noise
+# of the states' own size keep 0.1 to 0.5 (the tank, random models of 2 to 32 states).
+CANCELLED = 1e-3
 
 
 def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray,
-                   P0inv: np.ndarray, mk: bool = False) -> Any:
-    """Series (S, N, p) sharing one observation pattern: one factorization, S solves.
+                   P0inv: np.ndarray, mk: bool = False, exact: bool = False) -> Any:
+    """Series (S, N, p) sharing one observation pattern: one factorization, S solves. With
+    ``exact``, a factorization that fails or cancels (``Cancelled``) raises ``Cancelled``.
 
     ``mk=True`` returns ``(result, Mk)`` with the factor's ``Mk[k] = H[k+1, k] D[k]^-1``
     (N, n, n), one per step: ``Cov(x[k], x[k+1] | y) = -Mk[k]' covariances[k+1]`` (the fit's
@@ -488,8 +507,11 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     last_missing = int(gaps[-1]) + 1 if gaps.size else 0
     if not observed[pattern[-1]].all():
         last_missing = N  # the pattern at the end has gaps: no convergence shortcut
+    kept = np.ones(1)
     Kc, failed = _batch_kernels.factor(pattern, stack["Hkk"], stack["Hnn"], stack["Hoff"],
-                                       P0inv, last_missing, Dinv, Mk)
+                                       P0inv, last_missing, Dinv, Mk, kept)
+    if exact and (failed >= 0 or not kept[0] >= CANCELLED):
+        raise Cancelled
     if failed >= 0:
         raise NumericalError(f"the full-information Hessian lost definiteness at state "
                              f"{failed}; the problem is too ill-conditioned")

@@ -266,7 +266,7 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
     from . import _varying_batch
     from ._generalized import generalized_inverse
     from ._smoothed_cost import from_smoother
-    from .batch import BatchResult, _reshape, _stack, prior_weight
+    from .batch import BatchResult, Cancelled, _reshape, _stack, prior_weight
     from .constraints import Constraints
 
     if constraints is not None and not isinstance(constraints, Constraints):
@@ -280,17 +280,21 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
         # the block-tridiagonal solve, as for a constant model (one factorization for series
         # that share their gaps)
         _check_length(model, y3.shape[1])
-        if len(y3) == 1 or (np.isnan(y3) == np.isnan(y3[:1])).all():
-            result = BatchResult(*_varying_batch.estimate(model, y3, u3, x03, P0inv),
-                                 "solved")
-        else:
-            result = _stack([BatchResult(*_varying_batch.estimate(
-                model, y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3,
-                x03[i:i + 1] if len(x03) > 1 else x03, P0inv), "solved")
-                for i in range(len(y3))])
-        check_estimates(result.means, result.cost, "full-information cost")
-        return _reshape(result, batch)
-    # singular noise or prior: the smoother's trajectory is the minimizer
+        try:
+            if len(y3) == 1 or (np.isnan(y3) == np.isnan(y3[:1])).all():
+                result = BatchResult(*_varying_batch.estimate(model, y3, u3, x03, P0inv),
+                                     "solved")
+            else:
+                result = _stack([BatchResult(*_varying_batch.estimate(
+                    model, y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3,
+                    x03[i:i + 1] if len(x03) > 1 else x03, P0inv), "solved")
+                    for i in range(len(y3))])
+            check_estimates(result.means, result.cost, "full-information cost")
+            return _reshape(result, batch)
+        except Cancelled:
+            pass
+    # singular noise or prior, or normal equations that cancel: the smoother's trajectory is
+    # the minimizer
     s = rts_smoother(model, y, u, x0, P0)
     X, w, v, cost, cov = from_smoother(model, s.means, s.covariances, y3, u3, x03,
                                        generalized_inverse(P0) if E0.shape[0] else P0inv,
