@@ -37,30 +37,14 @@ def estimate(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray
     pattern, for a model whose joint noise covariance is definite at every step (``definite``)
     and a definite prior weight ``P0inv``; ``batch.Cancelled`` when the elimination loses
     digits (``batch.CANCELLED``)."""
-    from .batch import CANCELLED, Cancelled
+    from .batch import factored_solve
 
-    S_, N, p = y3.shape
-    n = model.n
+    N = y3.shape[1]
     blocks, W = step_blocks(model, ~np.isnan(y3[0]))
-    A, B, C, D = (_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
-    pattern = np.arange(N)  # every step its own blocks
-    Dinv = np.empty((N + 2, n, n))
-    Mk = np.empty((N, n, n))
-    kept = np.ones(1)
-    Kc, failed = _batch_kernels.factor(pattern, blocks["Hkk"], blocks["Hnn"], blocks["Hoff"],
-                                       P0inv, N, Dinv, Mk, kept)  # (last_missing = N: no shortcut)
-    if failed >= 0 or not kept[0] >= CANCELLED:
-        raise Cancelled  # the caller takes the covariance form
-    X = np.empty((S_, N + 1, n))
-    w = np.empty((S_, N, n))
-    v = np.empty((S_, N, p))
-    cost = np.empty(S_)
-    _batch_kernels.solve(pattern, blocks["Ju_next"], blocks["Jy_next"], blocks["Ju_k"],
-                         blocks["Jy_k"], W, Dinv, Mk, Kc, A, B, C, D, P0inv, y3,
-                         u3, x03, X, w, v, cost)
-    cov = np.empty((N + 1, n, n))
-    _batch_kernels.covariances(Dinv, Mk, Kc, cov)
-    return X, w, v, cost, cov
+    ABCD = tuple(_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
+    # every step its own blocks; no convergence shortcut (last_missing = N)
+    return factored_solve(np.arange(N), blocks, W, P0inv, N, ABCD, y3, u3, x03,
+                          exact=True)[:5]
 
 
 def step_blocks(model: LinearModel, observed: np.ndarray

@@ -501,12 +501,32 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
                     "(trajectories and their covariances)", "split the record or the batch")
     observed, pattern = observation_patterns(~np.isnan(y3[0]))
     stack, W = _stacked_weights(model, observed)
-    Dinv = np.empty((N + 2, n, n))
-    Mk = np.empty((N, n, n))
     gaps = np.flatnonzero(pattern != pattern[-1]) if len(observed) > 1 else np.empty(0, int)
     last_missing = int(gaps[-1]) + 1 if gaps.size else 0
     if not observed[pattern[-1]].all():
         last_missing = N  # the pattern at the end has gaps: no convergence shortcut
+    scalar = n == 1 and p == 1 and model.m <= 1
+    ABCD = (model.A, model.B, model.C, model.D) if scalar else \
+        tuple(_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
+    X, w, v, cost, cov, Mk, Kc = factored_solve(pattern, stack, W, P0inv, last_missing, ABCD,
+                                                y3, u3, x03, exact=exact, scalar=scalar)
+    result = BatchResult(X, w, v, cost, cov, "solved")
+    return (result, Mk[np.minimum(np.arange(N), Kc)]) if mk else result
+
+
+def factored_solve(pattern: np.ndarray, stack: dict[str, np.ndarray], W: np.ndarray,
+                   P0inv: np.ndarray, last_missing: int, ABCD: tuple[np.ndarray, ...],
+                   y3: np.ndarray, u3: np.ndarray, x03: np.ndarray, *, exact: bool = False,
+                   scalar: bool = False) -> tuple:
+    """Factor the block-tridiagonal normal equations whose blocks of step k are
+    ``stack[...][pattern[k]]`` (weights ``W[pattern[k]]``) and solve them for every series:
+    ``(X, w, v, cost, covariances, Mk, Kc)``. ``ABCD`` as the solve kernel reads them (per
+    step or constant, or 2-D for the one-state kernel with ``scalar``); with ``exact``, a
+    factorization that fails or cancels raises ``Cancelled``."""
+    nser, N, p = y3.shape
+    n = P0inv.shape[0]
+    Dinv = np.empty((N + 2, n, n))
+    Mk = np.empty((N, n, n))
     kept = np.ones(1)
     Kc, failed = _batch_kernels.factor(pattern, stack["Hkk"], stack["Hnn"], stack["Hoff"],
                                        P0inv, last_missing, Dinv, Mk, kept)
@@ -519,10 +539,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     w = np.empty((nser, N, n))
     v = np.empty((nser, N, p))
     cost = np.empty(nser)
-    scalar = n == 1 and p == 1 and model.m <= 1
     kernel = _batch_kernels.solve_scalar if scalar else _batch_kernels.solve
-    ABCD = (model.A, model.B, model.C, model.D) if scalar else \
-        tuple(_kernels.as_steps(M) for M in (model.A, model.B, model.C, model.D))
 
     def block(b: slice) -> None:  # series b (shared u, x0 stay whole)
         kernel(pattern, stack["Ju_next"], stack["Jy_next"], stack["Ju_k"], stack["Jy_k"], W,
@@ -534,8 +551,7 @@ def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.n
     check_estimates(X, cost, "full-information cost")
     cov = np.empty((N + 1, n, n))
     _batch_kernels.covariances(Dinv, Mk, Kc, cov)
-    result = BatchResult(X, w, v, cost, cov, "solved")
-    return (result, Mk[np.minimum(np.arange(N), Kc)]) if mk else result
+    return X, w, v, cost, cov, Mk, Kc
 
 
 def _noise_definite(model: LinearModel) -> bool:
