@@ -1,7 +1,8 @@
 """Full information read off the RTS smoother, for the problems whose normal equations the
-block-tridiagonal solve cannot take: a singular noise or prior covariance, or a model that
-changes from step to step. The smoother's trajectory is the minimizer of the lab's cost J;
-this module forms its noises and weighs them, every step and series at once.
+block-tridiagonal solve cannot take: a singular noise or prior covariance, or an elimination
+that cancels digits (noise far below the states' uncertainty). The smoother's trajectory is
+the minimizer of the lab's cost J; this module forms its noises and weighs them, every step
+and series at once (for any trajectory: the constrained time-varying QP's too).
 """
 
 from __future__ import annotations

@@ -4,8 +4,9 @@ The normal equations of a time-varying model are block-tridiagonal as for a cons
 no two steps share their blocks. Each step's blocks are formed here for the whole record at
 once (stacked matrix products), and the time-invariant estimate's kernels (``_batch_kernels``)
 solve them with every step its own "pattern" and no convergence shortcut. A step whose joint
-noise covariance is singular has no such blocks (its weight is not an inverse): the caller
-takes the smoother's route then (``_smoothed_cost``).
+noise covariance is singular has no such blocks (its weight is not an inverse), and an
+elimination that cancels digits (``batch.CANCELLED``) would lose them: the caller takes the
+smoother's route then (``_smoothed_cost``).
 """
 
 from __future__ import annotations

@@ -250,10 +250,13 @@ def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.n
 def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
                    constraints: Any) -> Any:
     """:func:`xhat.batch_estimate` of a time-varying model, unconstrained: the minimizer of
-    the lab's cost J with step k's matrices is the mean of the states given the record, the
-    smoother's (as for singular noise in the time-invariant case); J weighs step k's noise by
-    the (generalized) inverse of its own joint covariance. ``xhat.batch_estimate`` hands
-    constrained problems to ``_varying_qp`` instead; an empty ``Constraints`` is none.
+    the lab's cost J with step k's matrices, J weighing step k's noise by the (generalized)
+    inverse of its own joint covariance. With every step's noise and the prior definite, the
+    block-tridiagonal normal equations are solved as for a constant model
+    (``_varying_batch``); otherwise, or when their elimination cancels digits, the minimizer
+    is read off the smoother (the mean of the states given the record, as for singular noise
+    in the time-invariant case). ``xhat.batch_estimate`` hands constrained problems to
+    ``_varying_qp`` instead; an empty ``Constraints`` is none.
 
     Examples
     --------
