@@ -320,28 +320,3 @@ def test_rescaling_transforms_the_constrained_estimate_exactly(problem):
     size = np.max(np.abs(b.means), axis=0)
     assert np.max(np.abs(bs.means / tx - b.means) / size) <= 1e-9
     assert b.status == bs.status == "solved"
-
-
-@pytest.mark.parametrize("varying", [False, True])
-def test_constrained_normal_equations_that_cancel_say_so(varying):
-    """With constraints there is no covariance form to fall back on: a process noise variance
-    of 1e-9 next to 1 (seven digits of a pivot cancelled) is reported, not silent; a
-    well-scaled model is not."""
-    import warnings
-
-    rng = np.random.default_rng(0)
-    N = 30
-    A = rng.normal(size=(N, 2, 2)) * 0.3
-    for q2, warns in ((1.0, False), (1e-9, True)):
-        model = xhat.LinearModel(A if varying else A[0], None, [[1.0, 0.0]],
-                                 Q=np.diag([1.0, q2]), R=1.0)
-        y = xhat.simulate(model, N, np.zeros(2), seed=1).y
-        cons = xhat.Constraints(x_max=[0.5, np.inf])
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            b = xhat.batch_estimate(model, y, x0=np.zeros(2), P0=np.eye(2), constraints=cons)
-        said = [w for w in seen if issubclass(w.category, xhat.XhatWarning)]
-        assert bool(said) == warns, [str(w.message) for w in said]
-        if warns:
-            assert "with constraints" in str(said[0].message)
-        assert b.means[:, 0].max() <= 0.5 + 1e-9

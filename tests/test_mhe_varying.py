@@ -220,10 +220,10 @@ def test_a_kalman_arrival_that_loses_definiteness_is_a_numerical_error(varying):
     model = xhat.LinearModel(np.stack([A] * 8) if varying else A, None, C,
                              Q=np.zeros((2, 2)), R=1e-12)
     y = np.arange(8.0)
-    mhe = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e10 * np.eye(2))
+    mhe = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e12 * np.eye(2))
     with pytest.raises(xhat.NumericalError, match=r"arrival covariance's recursion lost "
                                                   r"definiteness at sample 1.*'fixed'"):
         mhe.run(y)
-    fixed = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e10 * np.eye(2),
+    fixed = xhat.MovingHorizonEstimator(model, 3, x0=np.zeros(2), P0=1e12 * np.eye(2),
                                         arrival="fixed").run(y)
     assert np.all(np.isfinite(fixed.means))

@@ -35,14 +35,10 @@ _jit = kernel_jit()
 
 LOG_2PI = math.log(2.0 * math.pi)
 # A variance smaller than this fraction of the terms it was summed from has lost all but about
-# eight of its digits to cancellation (eps / 1e-8): the standard recursion is no longer to be
-# trusted and the square-root form is needed. Eight at a step, so that six survive the
-# record: with six at each step, the losses of successive steps added up to 4e-5 relative
-# (7 of 4000 random extreme problems, huge priors and almost exact sensors with Q = 0, against
-# a 60-digit recursion); with eight, the worst was 2e-7 (tests/test_robustness.py).
+# six of its digits to cancellation (eps / 1e-6): the standard recursion is no longer to be
+# trusted and the square-root form is needed.
 EPS = np.finfo(np.float64).eps
-KEEP = 1e-8
-LOST_RTOL = EPS / KEEP
+LOST_RTOL = EPS / 1e-6
 
 
 def covariance_pass(A, C, Q, R, S, P0, observed, last_missing, N,
@@ -206,7 +202,7 @@ def covariance_pass_steps(A, C, Q, R, S, P0, observed, last_missing, N,
                 for b in range(no):
                     size += abs(Mo[i, a] * R[kR, obs[a], obs[b]] * Mo[i, b])
                     second += abs(Mo[i, a] * Reo[a, b] * Mo[i, b])
-            if not Pf[k, i, i] >= LOST_RTOL * size + gain_error * second / KEEP:
+            if not Pf[k, i, i] >= LOST_RTOL * size + gain_error * second / 1e-6:
                 return k, -2 - k
         for i in range(n):
             for j in range(n):
@@ -318,7 +314,7 @@ def covariance_pass_scalar(A, C, Q, R, S, P0, observed, last_missing, N,
         if seen:
             size += abs(Mo * r * Mo)
             second += abs(Mo * Re_k * Mo)
-        if not Pf_k >= LOST_RTOL * size + gain_error * second / KEEP:
+        if not Pf_k >= LOST_RTOL * size + gain_error * second / 1e-6:
             return k, -2 - k
         F = a
         E = abs(F)

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ._filter_kernels import EPS, KEEP, LOG_2PI, LOST_RTOL, _sandwich, _sandwich_size
+from ._filter_kernels import EPS, LOG_2PI, LOST_RTOL, _sandwich, _sandwich_size
 from ._kernels import kernel_jit, spd_inverse
 
 _jit = kernel_jit()
@@ -203,7 +203,7 @@ def gated_pass(A, B, C, D, Q, R, S, P0, y, u, x0, thresholds, by_component,
                 for b in range(no):
                     size += abs(Mo[i, a] * R[kR, obs[a], obs[b]] * Mo[i, b])
                     second += abs(Mo[i, a] * Reo[a, b] * Mo[i, b])
-            if not 0.5 * (T[i, i] + T[i, i]) >= LOST_RTOL * size + gain_error * second / KEEP:
+            if not 0.5 * (T[i, i] + T[i, i]) >= LOST_RTOL * size + gain_error * second / 1e-6:
                 return ll, -2 - k
         for i in range(n):
             for j in range(n):

@@ -14,10 +14,10 @@ which equals the Joseph forms of the small kernel in exact arithmetic, at ``2 n^
 per step. A step allocates nothing: every product is written into a buffer of the pass or
 straight into the outputs, and the zero-padded W turns the observed rows' products into
 products of all p rows (no gathering of the observed columns of each matrix, no scattering of
-the gains back). Its checks are the small kernel's: a variance that has lost all but eight
-digits to cancellation (``_filter_kernels.LOST_RTOL``), relative to the sizes of the terms it
-was summed from (here bounds of them, and with the gain's error to first order, as the
-standard form needs), stops the pass and asks for the square-root form.
+the gains back). Its checks are the small kernel's: a variance that has lost all but six digits
+to cancellation, relative to the sizes of the terms it was summed from (here bounds of them, and
+with the gain's error to first order, as the standard form needs), stops the pass and asks for
+the square-root form.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def _covariance_pass(blas, A, C, Q, R, S, P0, observed, last_missing, N,
             gemm(blas, False, False, n, p, p, 1.0, Sk, Wk, 1.0, Gk)
         # Pf = P - M PC'; its entries' rounding is relative to |P| + |M| |PC'|, and an error
         # dM ~ eps cond(Re_o) |M| of the gain enters to first order in this form: it must leave
-        # the same digits too
+        # six digits too
         Pfk = Pf[k]
         gemm(blas, False, False, n, n, p, 1.0, Mk, CP, 0.0, T)
         _symmetric_sum(n, P, -1.0, T, Pfk)

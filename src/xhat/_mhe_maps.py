@@ -19,8 +19,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _kernels, _window_qp
-from ._mhe_window import _EMPTY3, WindowProblem, dense_ok
-from .batch import block_tridiagonal_matrix, prior_equalities, warn_cancelled
+from ._mhe_window import _EMPTY3, WindowProblem, dense_ok, warn_cancelled
+from .batch import block_tridiagonal_matrix, prior_equalities
 from .exceptions import NumericalError
 
 # The full window's precomputed map and active-set data, up to this many variables: its
@@ -166,7 +166,7 @@ def linear_map(full: FullWindow, Pinv: np.ndarray, Ea: np.ndarray, t: int) -> Li
             raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
                                  "definite; the model's Q (or the arrival covariance) is "
                                  "too ill-conditioned")
-        warn_cancelled(kept[0], "MHE: the window's")
+        warn_cancelled(kept[0])
     # the window's last state is Z' (Rx xbar + Rd d), Rx = [Pinv; 0], and sample j's data
     # enter blocks j (step_k) and j + 1 (step_next) of Rd
     step_k, step_next = _data_steps(full.problem.blocks)

@@ -140,10 +140,9 @@ def _definite(model: Any, y: np.ndarray, u: np.ndarray, x0: np.ndarray, P0inv: n
     """``_one`` for a model whose joint noise covariance is definite at every step: the
     normal equations and the cost for the whole record at once (``_varying_batch``)."""
     from ._smoothed_cost import residuals_and_cost
-    from .batch import BatchResult, pivots_kept, warn_cancelled
+    from .batch import BatchResult
 
     Hd, Hs, rhs = _varying_batch.normal_equations(model, y, u, x0, P0inv)
-    warn_cancelled(pivots_kept(Hd, Hs), "full information with constraints: the")
     X, status = _solve(model, y, u, x0, E0, constraints, Hd, Hs, rhs, [])
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
         w, v, cost = residuals_and_cost(model, X[None], y[None], u[None], x0[None], P0inv)

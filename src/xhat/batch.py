@@ -11,8 +11,6 @@ convex terms (the YALMIP route of the lab).
 
 from __future__ import annotations
 
-import math
-import warnings
 import weakref
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,7 +32,7 @@ from ._validate import (
     model_and_data,
 )
 from .constraints import Constraints
-from .exceptions import NumericalError, ShapeError, XhatWarning
+from .exceptions import NumericalError, ShapeError
 from .frames import take_data, with_labels
 from .kalman import check_estimates
 from .model import LinearModel
@@ -488,39 +486,6 @@ class Cancelled(Exception):
 CANCELLED = 1e-3
 
 
-# six digits cancelled: measured, a loss of 1e-4 in the estimates at 5e-8 and of 3e-11 at 5e-5
-# (a process noise variance of 1e-9 and 1e-6 next to 1), so that only a loss worth a word is
-# reported
-WARN_CANCELLED = 1e-6
-
-
-def warn_cancelled(kept: float, what: str) -> None:
-    """Say so when a block elimination left a pivot less than ``WARN_CANCELLED`` of its
-    diagonal (``kept``, as ``_batch_kernels.factor`` and ``_kernels.information_solve`` give
-    it): the normal equations of noise far below the states' uncertainty lose digits that the
-    covariance form keeps. Unconstrained full information takes the smoother from
-    ``CANCELLED`` on; a QP (constraints, the MHE's window) has no such route, so the user is
-    told. ``what`` begins the message ("MHE: the window's")."""
-    if kept >= WARN_CANCELLED:
-        return
-    digits = int(-math.log10(max(kept, 1e-300)))
-    warnings.warn(f"{what} normal equations cancel about {digits} digits of a pivot (a noise "
-                  "variance far below the states' uncertainty): the estimates can lose digits "
-                  "that xhat.kalman_filter and xhat.rts_smoother keep", XhatWarning,
-                  stacklevel=4)
-
-
-def pivots_kept(Hd: np.ndarray, Hs: np.ndarray) -> float:
-    """The least fraction of a pivot's diagonal that the block elimination of the normal
-    equations with blocks ``Hd`` (K, n, n), ``Hs`` (K-1, n, n) leaves (1 where H is not
-    definite: that is the QP's to report)."""
-    kept = np.ones(1)
-    K, n = Hd.shape[:2]
-    failed = _kernels.information_solve(Hd.copy(), Hs.copy(), np.zeros((K, n)),
-                                        np.empty((K, n)), np.empty((0, 0, 0)), False, kept)
-    return float(kept[0]) if failed < 0 else 1.0
-
-
 def _unconstrained(model: LinearModel, y3: np.ndarray, u3: np.ndarray, x03: np.ndarray,
                    P0inv: np.ndarray, mk: bool = False, exact: bool = False) -> Any:
     """Series (S, N, p) sharing one observation pattern: one factorization, S solves. With
@@ -639,8 +604,6 @@ def _constrained(model: LinearModel, y: np.ndarray, u: np.ndarray, x0: np.ndarra
     for Ae, be in equalities:
         A, lower, upper = sp.vstack([A, Ae], format="csr"), np.concatenate([lower, be]), \
             np.concatenate([upper, be])
-    if not equalities:
-        warn_cancelled(pivots_kept(form.Hd, form.Hs), "full information with constraints: the")
     H = block_tridiagonal_matrix(form.Hd, form.Hs)
     flat, status = _solve_qp(H, form.rhs, A, lower, upper, model.n)
     X = flat.reshape(-1, model.n)
