@@ -197,8 +197,7 @@ def test_the_scalar_information_solve_is_the_loop_kernel_bit_for_bit():
         for kernel in (_kernels.information_solve_loops, _kernels.information_solve_scalar):
             D, S = Hd.copy(), Hs.copy()
             x, cov = np.full((N, 1), 7.0), np.full((N if want else 0, 1, 1), 7.0)
-            kept = np.full(1, 7.0)
-            runs.append((kernel(D, S, rhs, x, cov, want, kept), D, S, x, cov, kept))
+            runs.append((kernel(D, S, rhs, x, cov, want), D, S, x, cov))
         assert runs[0][0] == runs[1][0]
         for a, b in zip(runs[0][1:], runs[1][1:], strict=True):
             assert np.array_equal(a.view(np.int64), b.view(np.int64))

@@ -1,5 +1,3 @@
-import warnings
-
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -183,29 +181,6 @@ def test_near_singular_window_is_a_numerical_error_not_a_crash():
     y, u = rng.standard_normal((12, 2)), rng.standard_normal((12, 1))
     P0 = [[1.9e-19, 4.4e-19], [4.4e-19, 4.0]]
     try:
-        with warnings.catch_warnings():  # a window that factors says it cancelled digits
-            warnings.simplefilter("ignore", xhat.XhatWarning)
-            xhat.MovingHorizonEstimator(model, 4, x0=np.zeros(2), P0=P0).run(y, u)
+        xhat.MovingHorizonEstimator(model, 4, x0=np.zeros(2), P0=P0).run(y, u)
     except xhat.XhatError as exc:
         assert isinstance(exc, xhat.NumericalError | ValueError)
-
-
-def test_a_window_that_cancels_digits_says_so():
-    """Process noise of variance 1e-9 next to 1: the window's normal equations cancel seven
-    digits of a pivot, and the estimate loses four of them (1e-4 off the Kalman filter, which
-    it equals otherwise); the estimator warns, and a well-scaled model does not."""
-    rng = np.random.default_rng(0)
-    A = rng.normal(size=(2, 2)) * 0.3
-    for q2, warns in ((1.0, False), (1e-9, True)):
-        model = xhat.LinearModel(A, None, [[1.0, 0.0]], Q=np.diag([1.0, q2]), R=1.0)
-        y = xhat.simulate(model, 40, np.zeros(2), seed=1).y
-        est = xhat.MovingHorizonEstimator(model, horizon=10, x0=np.zeros(2), P0=np.eye(2))
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            r = est.run(y)
-        said = [w for w in seen if issubclass(w.category, xhat.XhatWarning)]
-        assert bool(said) == warns, [str(w.message) for w in said]
-        if warns:
-            assert "cancel about 7 digits" in str(said[0].message)
-        kf = xhat.kalman_filter(model, y, x0=np.zeros(2), P0=np.eye(2))
-        np.testing.assert_allclose(r.means, kf.predicted_means, atol=1e-3 if warns else 1e-12)

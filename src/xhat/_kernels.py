@@ -240,7 +240,7 @@ def _inverse_in_place(M, work):
     return True
 
 
-def information_solve(Hd, Hs, rhs, x, cov, want_cov, kept):
+def information_solve(Hd, Hs, rhs, x, cov, want_cov):
     """Solve the SPD block-tridiagonal system ``H x = rhs`` in O(N n^3).
 
     ``Hd`` (N+1, n, n) are the diagonal blocks, ``Hs`` (N, n, n) the sub-diagonal blocks
@@ -254,18 +254,17 @@ def information_solve(Hd, Hs, rhs, x, cov, want_cov, kept):
     kernel's operations without the loops: a fraction of its compile time on a first run.
     """
     kernel = information_solve_scalar if Hd.shape[1] == 1 else information_solve_loops
-    return kernel(Hd, Hs, rhs, x, cov, want_cov, kept)
+    return kernel(Hd, Hs, rhs, x, cov, want_cov)
 
 
 @_jit
-def information_solve_loops(Hd, Hs, rhs, x, cov, want_cov, kept):
+def information_solve_loops(Hd, Hs, rhs, x, cov, want_cov):
     """``information_solve`` for any number of states."""
     K = Hd.shape[0]
     n = Hd.shape[1]
     work = np.empty(n)
     tmp = np.empty((n, n))
     z = np.empty(n)
-    kept[0] = 1.0
     for k in range(K):
         if k > 0:
             # D[k] = Hd[k] - Hs[k-1] Dinv[k-1] Hs[k-1]' = Hd[k] - M[k-1] Hs[k-1]'
@@ -277,13 +276,10 @@ def information_solve_loops(Hd, Hs, rhs, x, cov, want_cov, kept):
                     tmp[i, j] = s  # M[k-1] = Hs[k-1] Dinv[k-1]
             for i in range(n):
                 for j in range(n):
-                    h = Hd[k, i, j]
-                    s = h
+                    s = Hd[k, i, j]
                     for a in range(n):
                         s -= tmp[i, a] * Hs[k - 1, j, a]
                     Hd[k, i, j] = s
-                    if i == j and h > 0.0:
-                        kept[0] = min(kept[0], s / h)
             for i in range(n):
                 for j in range(n):
                     Hs[k - 1, i, j] = tmp[i, j]
@@ -343,18 +339,14 @@ def information_solve_loops(Hd, Hs, rhs, x, cov, want_cov, kept):
 
 
 @_jit
-def information_solve_scalar(Hd, Hs, rhs, x, cov, want_cov, kept):
+def information_solve_scalar(Hd, Hs, rhs, x, cov, want_cov):
     """``information_solve_loops`` for one state, term for term and in its order (the
     1 x 1 ``_inverse_in_place`` is ``1 / pivot``), so that the two agree bit for bit."""
     K = Hd.shape[0]
-    kept[0] = 1.0
     for k in range(K):
         if k > 0:
             t = 0.0 + Hs[k - 1, 0, 0] * Hd[k - 1, 0, 0]
-            h = Hd[k, 0, 0]
-            Hd[k, 0, 0] = h - t * Hs[k - 1, 0, 0]
-            if h > 0.0:
-                kept[0] = min(kept[0], Hd[k, 0, 0] / h)
+            Hd[k, 0, 0] = Hd[k, 0, 0] - t * Hs[k - 1, 0, 0]
             Hs[k - 1, 0, 0] = t
             x[k, 0] = rhs[k, 0] - t * x[k - 1, 0]
         else:

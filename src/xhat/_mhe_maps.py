@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _kernels, _window_qp
-from ._mhe_window import _EMPTY3, WindowProblem, dense_ok, warn_cancelled
+from ._mhe_window import _EMPTY3, WindowProblem, dense_ok
 from .batch import block_tridiagonal_matrix, prior_equalities
 from .exceptions import NumericalError
 
@@ -159,14 +159,11 @@ def linear_map(full: FullWindow, Pinv: np.ndarray, Ea: np.ndarray, t: int) -> Li
     for c in range(n):
         rhs = np.zeros((K, n))
         rhs[-1, c] = 1.0
-        kept = np.ones(1)
-        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, Z[c], _EMPTY3, False,
-                                            kept)
+        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, Z[c], _EMPTY3, False)
         if failed >= 0 or not np.all(np.isfinite(Z[c])):
             raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
                                  "definite; the model's Q (or the arrival covariance) is "
                                  "too ill-conditioned")
-        warn_cancelled(kept[0])
     # the window's last state is Z' (Rx xbar + Rd d), Rx = [Pinv; 0], and sample j's data
     # enter blocks j (step_k) and j + 1 (step_next) of Rd
     step_k, step_next = _data_steps(full.problem.blocks)

@@ -14,8 +14,6 @@ precomputed map (:mod:`xhat._mhe_maps`).
 
 from __future__ import annotations
 
-import math
-import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -33,7 +31,7 @@ from .batch import (
     prior_equalities,
 )
 from .constraints import Constraints
-from .exceptions import NumericalError, XhatWarning
+from .exceptions import NumericalError
 from .model import LinearModel
 
 if TYPE_CHECKING:
@@ -132,26 +130,6 @@ def dense_ok(w: WindowProblem, Kn: int, r: int, q: int, most: int | None = None)
     return Kn <= most and dense_bytes(Kn, r, q, w.n) <= w.dense_budget
 
 
-# six digits cancelled: measured, a loss of 1e-4 in the estimates at 5e-8 and of 3e-11 at 5e-5
-# (a process noise variance of 1e-9 and 1e-6 next to 1), so that only a loss worth a word is
-# reported
-WARN_CANCELLED = 1e-6
-
-
-def warn_cancelled(kept: float) -> None:
-    """Say so when a window's block elimination left a pivot less than ``WARN_CANCELLED`` of
-    its diagonal: the normal equations of noise far below the states' uncertainty lose digits
-    that the covariance form keeps (full information takes the smoother from
-    ``batch.CANCELLED`` on; a window's QP has no such route)."""
-    if kept >= WARN_CANCELLED:
-        return
-    digits = int(-math.log10(max(kept, 1e-300)))
-    warnings.warn(f"MHE: the window's normal equations cancel about {digits} digits of a pivot "
-                  "(a noise variance far below the states' uncertainty): the estimates can "
-                  "lose digits that xhat.kalman_filter and xhat.rts_smoother keep",
-                  XhatWarning, stacklevel=4)
-
-
 def window_minimizer(Hd: np.ndarray, Hs: np.ndarray, rhs: np.ndarray, eqs: Any,
                      Ea: np.ndarray, xbar: np.ndarray, t: int,
                      check_finite: bool = False) -> tuple[np.ndarray, Any]:
@@ -167,14 +145,11 @@ def window_minimizer(Hd: np.ndarray, Hs: np.ndarray, rhs: np.ndarray, eqs: Any,
             sp.vstack([eqs[0], rows], format="csr"), np.concatenate([eqs[1], right]))
     if eqs is None:
         X = np.empty_like(rhs)
-        kept = np.ones(1)
-        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False,
-                                            kept)
+        failed = _kernels.information_solve(Hd.copy(), Hs.copy(), rhs, X, _EMPTY3, False)
         if failed >= 0 or (check_finite and not np.all(np.isfinite(X))):
             raise NumericalError(f"the MHE window Hessian at sample {t} is not positive "
                                  "definite; the model's Q (or the arrival covariance) is "
                                  "too ill-conditioned")
-        warn_cancelled(kept[0])
         return X, eqs
     # the exact minimizer on the equalities
     Z = _window_qp.equality_solve(block_tridiagonal_matrix(Hd, Hs), eqs[0],
