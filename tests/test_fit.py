@@ -733,3 +733,15 @@ def test_q_and_r_by_mle_with_a_nonzero_s_held_fixed():
         assert abs((Q if name == "Q" else R)[i, j] - true) <= 4 * se, name
     with pytest.raises(xhat.ShapeError, match="method='mle'"):
         fit_noise(start, y, x0=x0, P0=P0, method="em")
+
+
+@pytest.mark.parametrize("method", ["mle", "em"])
+def test_a_start_the_filter_refuses_is_its_numerical_error(method):
+    """A prior of 1e12 with a sensor of variance 1e-12: the standard filter refuses the very
+    first model; the fit says so with the filter's own error (MLE raised a raw KeyError of the
+    optimizer's cache, found by review)."""
+    model = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=1e-14 * np.eye(2), R=1e-12)
+    y = xhat.simulate(model, 100, np.ones(2), seed=1).y
+    with pytest.raises(xhat.NumericalError, match="lost definiteness"):
+        xhat.fit_noise(model, y, x0=np.zeros(2), P0=1e12 * np.eye(2), method=method,
+                       fit=("R",))

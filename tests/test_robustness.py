@@ -187,3 +187,18 @@ def test_stopping_the_covariance_recursion_at_convergence_changes_nothing(n, p):
     for f in ("predicted_means", "predicted_covariances", "filtered_means", "gains"):
         a, b = getattr(shortcut, f)[:-2], getattr(plain, f)[:-2]
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=f)
+
+
+def test_a_smoother_the_standard_filter_refuses_names_a_way_that_works():
+    """rts_smoother has no ``method``: where the standard recursion runs out of digits its
+    error names batch_estimate (it named method='square_root', which it does not take; found
+    by review), and batch_estimate's estimate ends on the square-root filter's prediction."""
+    model = xhat.LinearModel([[1, 1], [0, 1]], None, [[1, 0]], Q=1e-6 * np.eye(2), R=1e-10)
+    y = xhat.simulate(model, 20, np.ones(2), seed=1).y
+    P0 = 1e8 * np.eye(2)
+    with pytest.raises(xhat.NumericalError, match="batch_estimate"):
+        xhat.rts_smoother(model, y, x0=np.zeros(2), P0=P0)
+    b = xhat.batch_estimate(model, y, x0=np.zeros(2), P0=P0)
+    f = xhat.kalman_filter(model, y, x0=np.zeros(2), P0=P0, method="square_root")
+    np.testing.assert_allclose(b.means[-1], f.predicted_means[-1], rtol=1e-9)
+    np.testing.assert_allclose(b.covariances[-1], f.predicted_covariances[-1], rtol=1e-7)

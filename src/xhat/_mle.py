@@ -28,7 +28,7 @@ import scipy.linalg
 import scipy.optimize
 
 from ._em import Statistics, scalar_multiple
-from .exceptions import XhatError, XhatWarning
+from .exceptions import NumericalError, XhatError, XhatWarning
 
 __all__ = ["Blocks", "maximize", "q_function", "score_matrices", "standard_errors"]
 
@@ -360,6 +360,12 @@ def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], 
 
     phi0 = unconstrained(blocks, params)
     f0, _ = objective(phi0)
+    if phi0.tobytes() not in cache:
+        # the starting model itself fails: its own error says why (a filter that lost its
+        # digits, an overflow), not a search that had nowhere to start
+        evaluate(from_unconstrained(blocks, phi0, params))
+        raise NumericalError("fit: the log-likelihood of the starting Q and R cannot be "
+                             "evaluated; give a start closer to the data's noise levels")
     history = [-f0 * scale]
 
     def record(phi: np.ndarray) -> None:
@@ -375,6 +381,9 @@ def maximize(blocks: Blocks, evaluate: Evaluate, params: dict[str, np.ndarray], 
     phi = np.asarray(res.x, float)
     if phi.tobytes() not in cache:
         objective(phi)
+    if phi.tobytes() not in cache:  # the search ended where the model fails: its best point
+        phi = max(cache, key=lambda k: cache[k][1].log_likelihood)
+        phi = np.frombuffer(phi, dtype=float)
     best, stats = cache[phi.tobytes()]
     converged = bool(res.success) and res.nit < iterations
     return Optimum(best, stats, history, converged, int(res.nit))

@@ -34,7 +34,7 @@ from ._validate import (
 from .constraints import Constraints
 from .exceptions import NumericalError, ShapeError
 from .frames import take_data, with_labels
-from .kalman import check_estimates
+from .kalman import LostDigits, check_estimates
 from .model import LinearModel
 from .smoother import rts_smoother
 from .varying import refuse_time_varying
@@ -468,9 +468,19 @@ def _batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
                         else _unconstrained(model, yi, ui, xi, P0inv, exact=True))
         return _reshape(_stack(runs), batch)
     except Cancelled:
-        # noise far below the states' uncertainty: the normal equations lose the digits that
-        # the covariance form keeps, and the smoother's trajectory is the same minimizer
+        pass
+    # noise far below the states' uncertainty: the normal equations lose the digits that the
+    # covariance form keeps, and the smoother's trajectory is the same minimizer, unless the
+    # covariance form runs out of digits too: then the normal equations, as they are
+    try:
         return _reshape(_smoothed(model, y, u, x0, P0, y3, u3, x03, batch), batch)
+    except LostDigits:
+        if missing and len(y3) > 1:
+            return _reshape(_stack([_unconstrained(
+                model, y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3,
+                x03[i:i + 1] if len(x03) > 1 else x03, P0inv) for i in range(len(y3))]),
+                batch)
+        return _reshape(_unconstrained(model, y3, u3, x03, P0inv), batch)
 
 
 class Cancelled(Exception):

@@ -467,10 +467,10 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
                            N, Pp, Pf, G, M, Re, W, logdet)
         if failed >= 0:
             check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN, first=first)
-            raise NumericalError(f"innovation covariance C P C' + R at sample {first + failed} "
-                                 "is not positive definite; try method='square_root'")
+            raise LostDigits(f"innovation covariance C P C' + R at sample {first + failed} "
+                             "is not positive definite; try method='square_root'")
         if failed <= -2:
-            raise NumericalError(
+            raise LostDigits(
                 f"the covariance recursion lost definiteness at sample {first - 2 - failed}: a "
                 "variance came out negative or below the round-off of the terms it is made of "
                 "(a prior far larger than the noise, or an almost noise-free sensor); use "
@@ -479,6 +479,11 @@ def covariance_sequence(model: LinearModel, P0: np.ndarray, observed: np.ndarray
             check_finite(Pp[1:K + 1], "the predicted covariance P", _UNSEEN, first=first)
             return _Covariances(K, Pp[:K + 1], Pf[:K], G[:K], M[:K], Re[:K], W[:K], logdet[:K])
         cap = min(N, 8 * cap)
+
+
+class LostDigits(NumericalError):
+    """The standard covariance recursion ran out of digits: the square-root form is the remedy
+    (the smoother and the fits, which have no ``method``, take it themselves)."""
 
 
 # From this many states on, the covariance recursion runs through BLAS (``_large_kernels``).

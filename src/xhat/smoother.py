@@ -10,7 +10,14 @@ import numpy as np
 from . import _display, _generalized, _kernels, _large_kernels, _memory, parallel, per_series
 from ._validate import DEFINITE_RTOL, as_batch, held_inputs
 from .frames import take_data, with_labels
-from .kalman import LARGE, KalmanResult, check_estimates, confidence_bounds, kalman_filter
+from .kalman import (
+    LARGE,
+    KalmanResult,
+    LostDigits,
+    check_estimates,
+    confidence_bounds,
+    kalman_filter,
+)
 from .model import LinearModel
 
 __all__ = ["SmootherResult", "rts_smoother"]
@@ -184,7 +191,16 @@ def _smoothed(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> SmootherR
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")
-    return smooth_filtered(model, kalman_filter(model, y, u, x0=x0, P0=P0), _gains)
+    try:
+        filt = kalman_filter(model, y, u, x0=x0, P0=P0)
+    except LostDigits as err:
+        # (the backward pass over the square-root filter's covariances is no remedy: on a
+        # prior of 1e8 with a sensor of 1e-10 it came out 4 % off, where the normal equations
+        # are exact)
+        raise LostDigits(f"{err}; rts_smoother has no square-root form: xhat.batch_estimate "
+                         "gives the smoothed means and covariances from the normal "
+                         "equations") from None
+    return smooth_filtered(model, filt, _gains)
 
 
 def smooth_filtered(model: LinearModel, filt: KalmanResult, gains: Any) -> SmootherResult:

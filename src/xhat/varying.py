@@ -29,6 +29,7 @@ from .kalman import (
     _UNSEEN,
     LARGE,
     KalmanResult,
+    LostDigits,
     _assemble,
     _Covariances,
     _require_memory,
@@ -136,10 +137,10 @@ def covariance_steps(model: LinearModel, P0: np.ndarray, observed: np.ndarray
                        G, M, Re, W, logdet)
     if failed >= 0:
         check_finite(Pp[1:failed + 1], "the predicted covariance P", _UNSEEN)
-        raise NumericalError(f"innovation covariance C P C' + R at sample {failed} is not "
-                             "positive definite; try method='square_root'")
+        raise LostDigits(f"innovation covariance C P C' + R at sample {failed} is not "
+                         "positive definite; try method='square_root'")
     if failed <= -2:
-        raise NumericalError(
+        raise LostDigits(
             f"the covariance recursion lost definiteness at sample {-2 - failed}: a variance "
             "came out negative or below the round-off of the terms it is made of (a prior far "
             "larger than the noise, or an almost noise-free sensor); use "
@@ -227,7 +228,13 @@ def rts_smoother(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any) -> Any:
     N = as_batch(model, y, u)[0].shape[1]
     _memory.require(16.0 * (N + 1) * model.n**2, "y",
                     f"the smoother's gains and covariances of {N} samples", "split the record")
-    return smooth_filtered(model, kalman_filter(model, y, u, x0, P0, "standard", "all"), _gains)
+    try:
+        filt = kalman_filter(model, y, u, x0, P0, "standard", "all")
+    except LostDigits as err:  # as the constant model's smoother (smoother._smoothed)
+        raise LostDigits(f"{err}; rts_smoother has no square-root form: xhat.batch_estimate "
+                         "gives the smoothed means and covariances from the normal "
+                         "equations") from None
+    return smooth_filtered(model, filt, _gains)
 
 
 def _gains(model: LinearModel, innovations: np.ndarray, Pp: np.ndarray, Pf: np.ndarray
