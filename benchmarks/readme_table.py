@@ -59,8 +59,9 @@ def section(results: dict) -> str:
             _ratio(r.get("ratio")), r.get("target", ""), verdict)) + " |")
     summary = results.get("summary", {})
     lines += ["", f"{len(summary.get('pass', []))} targets pass and "
-              f"{len(summary.get('fail', []))} fail in this run; the open ones are issue 10's "
-              "(see `issues show 10`)."]
+              f"{len(summary.get('fail', []))} fail in this run (listed at the end of "
+              "`benchmarks/RESULTS.md`; a ratio against a peer moves with both tools' times "
+              "between runs). Issue 10's open rows are analysed in `issues show 10`."]
     for r in results["rows"]:
         extra = r.get("extra") or {}
         if r["case"].startswith("long record") and extra.get("store") == "means":
