@@ -308,6 +308,33 @@ def varying_case(cfg: dict) -> list[Row]:
     return rows
 
 
+def singular_case(cfg: dict) -> list[Row]:
+    """Process noise through one input (Q of rank 1) and a known initial state (P0 = 0), the
+    usual singular model, against the same model with a definite Q and prior: the smoother and
+    full information, side by side (no target: the issue asks for no Python per step, which
+    these times show)."""
+    N = cfg["singular_N"]
+    case = f"singular noise 4x2+input, N={sci(N)}"
+    model, x0, P0 = random_model()
+    rng = np.random.default_rng(45)
+    g = rng.standard_normal((4, 1))
+    singular = xhat.LinearModel(model.A, model.B, model.C, Q=g @ g.T, R=model.R)
+    u = rng.standard_normal((N, 1))
+    y = xhat.simulate(singular, u, x0, seed=46).y
+    rows: list[Row] = []
+    for name, run in (("rts_smoother", xhat.rts_smoother),
+                      ("batch_estimate", xhat.batch_estimate)):
+        tg = timed_group({"definite": lambda run=run: run(model, y, u, x0=x0, P0=P0),
+                          "singular": lambda run=run: run(singular, y, u, x0=x0,
+                                                          P0=np.zeros((4, 4)))},
+                         cfg["scale_reps"])
+        t_d, t_s = tg["definite"][0], tg["singular"][0]
+        rows.append(Row(case, f"xhat.{name}, Q and P0 definite", N, "step", t_d, t_d / N, 1.0))
+        rows.append(Row(case, f"xhat.{name}, Q of rank 1 and P0 = 0", N, "step", t_s, t_s / N,
+                        t_s / t_d, note=f"{t_s / t_d:.2f}x the definite model"))
+    return rows
+
+
 # ------------------------------------------------------------------ 4. MHE at longer horizons
 BOX_QUANTILE = 0.99
 

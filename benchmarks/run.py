@@ -38,7 +38,8 @@ FULL = dict(
     S_many=10**4, N_many=10**3, S_loop=1000,
     memory_runs=[(10**8, "means"), (10**7, "all")],
     scale_reps=5, scale_kf_n=(16, 32, 64), scale_kf_N=2000,
-    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=5, single_N=10**6, varying_N=10**5,
+    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=5, single_N=10**6,
+    varying_N=10**5, singular_N=10**4,
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=1000, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=150, mhe_scale_osqp=500, cores_S=2000, cores_N=1000, cores_reps=9,
     dask_S=2000, dask_N=1000, dask_reps=5,
@@ -53,15 +54,16 @@ QUICK = dict(
     S_many=2000, N_many=10**3, S_loop=200,
     memory_runs=[(10**7, "means")],
     scale_reps=1, scale_kf_n=(16, 32, 64), scale_kf_N=2000,
-    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=2, single_N=10**6, varying_N=10**4,
+    dx_S_scalar=2000, dx_S_4x2=500, dx_N=1000, dx_reps=2, single_N=10**6,
+    varying_N=10**4, singular_N=10**4,
     mhe_scale_horizons=(10, 30, 60), mhe_scale_updates=200, mhe_scale_peer_horizon=30,
     mhe_scale_cvxpy=30, mhe_scale_osqp=150, cores_S=2000, cores_N=1000, cores_reps=2,
     dask_S=2000, dask_N=1000, dask_reps=2,
     fit_N=2000, fit_em_iterations=10, fit_reps=1,
 )
 CASES = ("scalar", "multi", "batch", "mhe", "mhe_constrained", "many", "memory", "compile",
-         "scale_kf", "scale_dynamax", "scale_single", "scale_varying", "scale_mhe", "scale_cold",
-         "scale_cores", "dask", "fit_em", "fit_mle")
+         "scale_kf", "scale_dynamax", "scale_single", "scale_varying", "scale_singular",
+         "scale_mhe", "scale_cold", "scale_cores", "dask", "fit_em", "fit_mle")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         "scale_dynamax": lambda: bench_scale.dynamax_case(cfg),
         "scale_single": lambda: bench_scale.single_case(cfg),
         "scale_varying": lambda: bench_scale.varying_case(cfg),
+        "scale_singular": lambda: bench_scale.singular_case(cfg),
         "scale_mhe": lambda: bench_scale.mhe_case(cfg),
         "scale_cold": lambda: bench_scale.cold_case(cfg),
         "scale_cores": lambda: bench_scale.cores_case(cfg),
