@@ -52,7 +52,7 @@ def steps_of(X: np.ndarray) -> np.ndarray:
     >>> steps_of(np.eye(2)).shape, steps_of(np.zeros((5, 2, 2))).shape
     ((1, 2, 2), (5, 2, 2))
     """
-    return np.ascontiguousarray(X if X.ndim == 3 else X[None])
+    return _kernels.as_steps(X)
 
 
 def refuse_time_varying(model: Any, what: str, name: str = "model") -> None:
@@ -299,8 +299,7 @@ def batch_estimate(model: LinearModel, y: Any, u: Any, x0: Any, P0: Any,
                     model, y3[i:i + 1], u3[i:i + 1] if len(u3) > 1 else u3,
                     x03[i:i + 1] if len(x03) > 1 else x03, P0inv), "solved")
                     for i in range(len(y3))])
-            check_estimates(result.means, result.cost, "full-information cost")
-            return _reshape(result, batch)
+            return _reshape(result, batch)  # (factored_solve checked the estimates)
         except Cancelled:
             pass
     # singular noise or prior, or normal equations that cancel: the smoother's trajectory is
